@@ -1,0 +1,205 @@
+"""Checkpoints: safetensors weights + a JSON manifest; nothing is ever unpickled.
+
+A shipped model directory ``models/<name>/`` holds ``policy.safetensors`` (actor
+weights and the o/g normaliser mean and std) and ``manifest.json`` (task,
+sizes, config, env steps, curve, evaluation, versions, sha256 of the weights).
+``Policy.load`` refuses a file whose hash or tensor shapes disagree with it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.numpy import load_file as load_numpy
+from safetensors.numpy import save_file as save_numpy
+
+from trainer.networks import ACTION_DIM, GOAL_DIM, OBS_DIM, Actor, preprocess
+
+WEIGHTS = "policy.safetensors"
+MANIFEST = "manifest.json"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, tampered with, or of the wrong shape."""
+
+
+def versions() -> dict[str, str]:
+    """The versions that change results; every checkpoint records them."""
+    out = {}
+    for pkg in ("mujoco", "gymnasium", "gymnasium-robotics", "torch", "numpy"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            out[pkg] = "absent"
+    return out
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write via a temp file and rename, so an interrupted save never leaves half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: Path, data: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
+
+
+def save_policy(
+    out_dir: str | Path,
+    actor_weights: dict[str, np.ndarray],
+    stats: dict[str, np.ndarray],
+    manifest: dict[str, Any],
+) -> dict[str, Any]:
+    """Write weights then manifest (hash last), so a reader never sees a mismatched pair."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tensors = {f"actor.{k}": np.ascontiguousarray(v, np.float32) for k, v in actor_weights.items()}
+    tensors.update({k: np.ascontiguousarray(v, np.float64) for k, v in stats.items()})
+    fd, tmp = tempfile.mkstemp(dir=out, prefix=".policy.")
+    os.close(fd)
+    save_numpy(tensors, tmp)
+    os.replace(tmp, out / WEIGHTS)
+    full = {
+        **manifest,
+        "format_version": FORMAT_VERSION,
+        "weights": WEIGHTS,
+        "sha256": sha256_file(out / WEIGHTS),
+        "shapes": {k: list(v.shape) for k, v in sorted(tensors.items())},
+        "obs_dim": OBS_DIM,
+        "goal_dim": GOAL_DIM,
+        "action_dim": ACTION_DIM,
+    }
+    full.setdefault("versions", versions())
+    write_json(out / MANIFEST, full)
+    return full
+
+
+def read_manifest(model_dir: str | Path) -> dict[str, Any]:
+    path = Path(model_dir) / MANIFEST
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no manifest (is {model_dir} a model directory?)")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{path}: manifest is not valid JSON ({exc})") from exc
+    for key in ("sha256", "shapes", "config", "task", "weights"):
+        if key not in manifest:
+            raise CheckpointError(f"{path}: manifest lacks {key!r}")
+    return manifest
+
+
+class Policy:
+    """A deterministic actor loaded from a checkpoint: ``act(obs, goal) -> action``.
+
+    The evaluation, the chained executor and the service all act through this.
+    """
+
+    def __init__(self, manifest: dict[str, Any], tensors: dict[str, np.ndarray],
+                 path: Path | None = None) -> None:
+        cfg = manifest["config"]
+        self.manifest = manifest
+        self.path = path
+        self.name = manifest.get("name", path.name if path else "policy")
+        self.task: str = manifest["task"]
+        self.axis: str | None = manifest.get("axis")
+        self.sha256: str = manifest["sha256"]
+        self.clip_obs = float(cfg["clip_obs"])
+        self.norm_clip = float(cfg["norm_clip"])
+        self.stats = {k: tensors[k] for k in ("o_mean", "o_std", "g_mean", "g_std")}
+        self.actor = Actor(int(cfg["hidden"]), int(cfg["layers"]))
+        weights = {k[len("actor."):]: torch.from_numpy(v.copy()) for k, v in tensors.items()
+                   if k.startswith("actor.")}
+        try:
+            self.actor.load_state_dict(weights, strict=True)
+        except RuntimeError as exc:
+            raise CheckpointError(f"weights do not fit the manifest's network: {exc}") from exc
+        self.actor.eval()
+
+    @classmethod
+    def load(cls, model_dir: str | Path) -> Policy:
+        model_dir = Path(model_dir)
+        manifest = read_manifest(model_dir)
+        weights = model_dir / manifest["weights"]
+        if Path(manifest["weights"]).name != manifest["weights"] or not weights.is_file():
+            raise CheckpointError(f"{model_dir}: weight file {manifest['weights']!r} missing")
+        digest = sha256_file(weights)
+        if digest != manifest["sha256"]:
+            raise CheckpointError(
+                f"{weights}: sha256 {digest[:12]}... does not match the manifest's "
+                f"{manifest['sha256'][:12]}...; the file was changed or corrupted"
+            )
+        try:
+            tensors = load_numpy(str(weights))
+        except Exception as exc:  # safetensors raises its own error types
+            raise CheckpointError(f"{weights}: not a readable safetensors file ({exc})") from exc
+        expected = {k: tuple(v) for k, v in manifest["shapes"].items()}
+        actual = {k: tuple(v.shape) for k, v in tensors.items()}
+        if expected != actual:
+            raise CheckpointError(f"{weights}: tensor shapes differ from the manifest")
+        for k, dim in (("o_mean", OBS_DIM), ("o_std", OBS_DIM), ("g_mean", GOAL_DIM), ("g_std", GOAL_DIM)):
+            if actual.get(k) != (dim,):
+                raise CheckpointError(f"{weights}: normaliser {k} must have shape ({dim},)")
+        return cls(manifest, tensors, model_dir)
+
+    @torch.no_grad()
+    def act(self, observation: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
+        """Deterministic action(s): (61,) + (7,) -> (20,), or (B, 61) + (B, 7) -> (B, 20)."""
+        o = np.asarray(observation, np.float64)
+        g = np.asarray(desired_goal, np.float64)
+        single = o.ndim == 1
+        o2, g2 = np.atleast_2d(o), np.atleast_2d(g)
+        if o2.shape[1:] != (OBS_DIM,) or g2.shape[1:] != (GOAL_DIM,) or o2.shape[0] != g2.shape[0]:
+            raise ValueError(
+                f"expected observation (B, {OBS_DIM}) and desired_goal (B, {GOAL_DIM}), "
+                f"got {o.shape} and {g.shape}"
+            )
+        x = preprocess(o2, g2, self.stats, self.clip_obs, self.norm_clip)
+        u = self.actor(torch.from_numpy(x)).numpy().astype(np.float64)
+        return u[0] if single else u
+
+
+def save_untrained(out_dir: str | Path, task: str, hidden: int = 32, layers: int = 2,
+                   seed: int = 0) -> dict[str, Any]:
+    """A real, loadable checkpoint of a randomly initialised actor.
+
+    Tests and demos of the executor and the service need a model file before
+    any trained one exists; this goes through exactly the same save path.
+    """
+    from trainer.config import TrainConfig
+    from trainer.tasks import task_spec
+
+    spec = task_spec(task)
+    cfg = TrainConfig(task=task, seed=seed, hidden=hidden, layers=layers)
+    torch.manual_seed(seed)
+    actor = Actor(hidden, layers)
+    stats = {"o_mean": np.zeros(OBS_DIM), "o_std": np.ones(OBS_DIM),
+             "g_mean": np.zeros(GOAL_DIM), "g_std": np.ones(GOAL_DIM)}
+    weights = {k: v.detach().numpy() for k, v in actor.state_dict().items()}
+    manifest = {"name": Path(out_dir).name, "task": task, "axis": spec.axis, "start": spec.start,
+                "config": cfg.to_dict(), "env_steps": 0, "epochs": 0, "wall_s": 0.0,
+                "curve": {"env_steps": [], "test_success": []}, "untrained": True}
+    return save_policy(out_dir, weights, stats, manifest)

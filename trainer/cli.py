@@ -1,0 +1,111 @@
+"""Command line: train a primitive, evaluate a checkpoint, reproduce the paper's tables."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+from pathlib import Path
+
+from trainer.config import TrainConfig
+
+
+def _add_config_flags(p: argparse.ArgumentParser) -> None:
+    """Every TrainConfig field becomes a --flag, with its help string."""
+    for f in dataclasses.fields(TrainConfig):
+        if f.name in ("task", "seed", "total_steps", "n_envs"):
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        help_ = f.metadata.get("help", "")
+        if f.type in ("bool", bool):
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help_)
+        elif f.name in ("gamma",):
+            p.add_argument(flag, type=float, default=None, help=help_)
+        elif f.name == "start":
+            p.add_argument(flag, choices=["identity", "yaw", "quarter"], default=None, help=help_)
+        else:
+            typ = type(f.default) if f.default is not None else str
+            p.add_argument(flag, type=typ, default=None, help=help_)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from trainer.train import train
+
+    overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
+                 if getattr(args, f.name, None) is not None}
+    overrides.update(task=args.task, seed=args.seed, total_steps=args.steps)
+    if args.envs is not None:
+        overrides["n_envs"] = args.envs
+    if args.resume:
+        state = Path(args.out) / "resume" / "state.json"
+        if state.is_file():
+            saved = json.loads(state.read_text())["config"]
+            saved.update({k: v for k, v in overrides.items() if k in ("total_steps",)})
+            for k, v in overrides.items():
+                if k not in ("total_steps",) and getattr(args, k, None) is not None and k not in ("task", "seed"):
+                    saved[k] = v
+            cfg = TrainConfig.from_dict(saved)
+        else:
+            cfg = TrainConfig(**overrides)
+    else:
+        cfg = TrainConfig(**overrides)
+    result = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
+    print(json.dumps(result))
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from trainer.evaluate import evaluate_policy, record_evaluation
+
+    result = evaluate_policy(args.model, episodes=args.episodes, workers=args.workers,
+                             task=args.task)
+    print(f"{args.model}: success {result['success_rate']:.3f} over {result['episodes']} episodes "
+          f"on {result['task']}, mean final angle error {result['mean_angle_error']:.3f} rad "
+          f"(seeds {result['seeds'][0]}..{result['seeds'][1]}, {result['wall_s']} s)")
+    if args.record:
+        record_evaluation(args.model, result)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m trainer", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train a primitive or baseline with HER+DDPG")
+    t.add_argument("--task", default="rotate-z", help="rotate-x, rotate-y, rotate-z, ...")
+    t.add_argument("--steps", type=int, default=2_000_000, help="total env steps")
+    t.add_argument("--out", required=True, help="model directory, e.g. models/rotate-z")
+    t.add_argument("--resume", action="store_true", help="continue the run saved in --out")
+    t.add_argument("--envs", type=int, default=None, help="episodes per cycle")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--no-progress", action="store_true", help="log lines instead of a bar")
+    _add_config_flags(t)
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("evaluate", help="measure a checkpoint's success on its task")
+    e.add_argument("--model", required=True)
+    e.add_argument("--episodes", type=int, default=100)
+    e.add_argument("--workers", type=int, default=1)
+    e.add_argument("--task", default=None, help="another task than the checkpoint's own")
+    e.add_argument("--record", action="store_true", help="write the result into the manifest")
+    e.set_defaults(func=cmd_evaluate)
+
+    try:
+        from trainer.paper_tables import add_parser as add_tables
+    except ImportError:  # pragma: no cover - until the evaluation module exists
+        pass
+    else:
+        add_tables(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (ValueError, FileNotFoundError, FileExistsError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2

@@ -1,0 +1,113 @@
+"""The DDPG learner for HER, faithful to OpenAI baselines' ``her/ddpg.py``.
+
+One update: y = clip(r + gamma Q'(o2, g, pi'(o2, g)), -1/(1-gamma), 0);
+critic loss (Q(o, g, u) - y)^2; actor loss -Q(o, g, pi(o, g)) + l2 * pi^2.
+Targets move by polyak averaging once per cycle, not per batch.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+
+from trainer.config import TrainConfig
+from trainer.networks import GOAL_DIM, OBS_DIM, Actor, Critic, preprocess
+from trainer.normalizer import Normalizer
+
+
+class DDPGLearner:
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.cfg = cfg
+        torch.manual_seed(cfg.seed)
+        self.actor = Actor(cfg.hidden, cfg.layers)
+        self.critic = Critic(cfg.hidden, cfg.layers)
+        self.actor_target = copy.deepcopy(self.actor)
+        self.critic_target = copy.deepcopy(self.critic)
+        for p in (*self.actor_target.parameters(), *self.critic_target.parameters()):
+            p.requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
+        self.o_norm = Normalizer(OBS_DIM, cfg.norm_eps, cfg.norm_clip)
+        self.g_norm = Normalizer(GOAL_DIM, cfg.norm_eps, cfg.norm_clip)
+        gamma = cfg.discount
+        self.gamma = gamma
+        self.clip_return = 1.0 / (1.0 - gamma) if cfg.clip_return else np.inf
+
+    def norm_stats(self) -> dict[str, np.ndarray]:
+        return {"o_mean": self.o_norm.mean, "o_std": self.o_norm.std,
+                "g_mean": self.g_norm.mean, "g_std": self.g_norm.std}
+
+    def _inputs(self, o: np.ndarray, g: np.ndarray, stats: dict[str, np.ndarray]) -> torch.Tensor:
+        return torch.from_numpy(preprocess(o, g, stats, self.cfg.clip_obs, self.cfg.norm_clip))
+
+    def update(self, batch: dict[str, np.ndarray]) -> tuple[float, float]:
+        stats = self.norm_stats()
+        x = self._inputs(batch["o"], batch["g"], stats)
+        x2 = self._inputs(batch["o2"], batch["g"], stats)
+        u = torch.from_numpy(batch["u"])
+        r = torch.from_numpy(batch["r"])
+        with torch.no_grad():
+            q2 = self.critic_target(x2, self.actor_target(x2))
+            y = torch.clamp(r + self.gamma * q2, -self.clip_return, 0.0)
+        critic_loss = torch.mean(torch.square(self.critic(x, u) - y))
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        for p in self.critic.parameters():  # no critic weight grads for the actor's loss
+            p.requires_grad_(False)
+        pi = self.actor(x)
+        actor_loss = -self.critic(x, pi).mean() + self.cfg.action_l2 * torch.mean(torch.square(pi))
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+        for p in self.critic.parameters():
+            p.requires_grad_(True)
+        return float(critic_loss), float(actor_loss)
+
+    @torch.no_grad()
+    def update_targets(self) -> None:
+        tau = self.cfg.polyak
+        for net, tgt in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
+            for p, pt in zip(net.parameters(), tgt.parameters(), strict=True):
+                pt.mul_(tau).add_(p, alpha=1.0 - tau)
+
+    def actor_weights(self) -> dict[str, np.ndarray]:
+        return {k: v.detach().numpy().copy() for k, v in self.actor.state_dict().items()}
+
+    # --------------------------------------------------------------- resume state
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        out: dict[str, torch.Tensor] = {}
+        for prefix, mod in (("actor", self.actor), ("critic", self.critic),
+                            ("actor_target", self.actor_target),
+                            ("critic_target", self.critic_target)):
+            for k, v in mod.state_dict().items():
+                out[f"{prefix}.{k}"] = v.detach().clone().contiguous()
+        for prefix, opt in (("actor_opt", self.actor_opt), ("critic_opt", self.critic_opt)):
+            for idx, st in opt.state_dict()["state"].items():
+                for k, v in st.items():
+                    out[f"{prefix}.{idx}.{k}"] = torch.as_tensor(v).detach().clone().reshape(-1 if k == "step" else v.shape).contiguous()
+        for prefix, norm in (("o_norm", self.o_norm), ("g_norm", self.g_norm)):
+            for k, v in norm.state().items():
+                out[f"{prefix}.{k}"] = torch.from_numpy(np.ascontiguousarray(v))
+        return out
+
+    def load_state_tensors(self, t: dict[str, torch.Tensor]) -> None:
+        for prefix, mod in (("actor", self.actor), ("critic", self.critic),
+                            ("actor_target", self.actor_target),
+                            ("critic_target", self.critic_target)):
+            mod.load_state_dict({k[len(prefix) + 1:]: v for k, v in t.items()
+                                 if k.startswith(prefix + ".") and not k.startswith(prefix + "_")})
+        for prefix, opt in (("actor_opt", self.actor_opt), ("critic_opt", self.critic_opt)):
+            sd = opt.state_dict()
+            state: dict[int, dict[str, torch.Tensor]] = {}
+            for k, v in t.items():
+                if k.startswith(prefix + "."):
+                    _, idx, name = k.split(".")
+                    state.setdefault(int(idx), {})[name] = v.reshape(()) if name == "step" else v
+            sd["state"] = state
+            opt.load_state_dict(sd)
+        for prefix, norm in (("o_norm", self.o_norm), ("g_norm", self.g_norm)):
+            norm.load_state({k: t[f"{prefix}.{k}"].numpy() for k in ("sum", "sumsq", "count")})

@@ -1,0 +1,58 @@
+"""Actor and critic MLPs and the input preprocessing every consumer of a policy shares.
+
+Training workers, the learner, ``Policy.act`` and the service all go through
+``preprocess`` so a checkpoint acts the same wherever it is loaded.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+OBS_DIM, GOAL_DIM, ACTION_DIM = 61, 7, 20
+
+
+def mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
+    mods: list[nn.Module] = []
+    width = n_in
+    for _ in range(layers):
+        mods += [nn.Linear(width, hidden), nn.ReLU()]
+        width = hidden
+    mods.append(nn.Linear(width, n_out))
+    return nn.Sequential(*mods)
+
+
+class Actor(nn.Module):
+    """pi(o, g) in [-1, 1]^20 (tanh output, max_u = 1)."""
+
+    def __init__(self, hidden: int = 256, layers: int = 3,
+                 obs_dim: int = OBS_DIM, goal_dim: int = GOAL_DIM, act_dim: int = ACTION_DIM):
+        super().__init__()
+        self.net = mlp(obs_dim + goal_dim, act_dim, hidden, layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(x))
+
+
+class Critic(nn.Module):
+    """Q(o, g, u); the learner clips its targets to [-1/(1-gamma), 0]."""
+
+    def __init__(self, hidden: int = 256, layers: int = 3,
+                 obs_dim: int = OBS_DIM, goal_dim: int = GOAL_DIM, act_dim: int = ACTION_DIM):
+        super().__init__()
+        self.net = mlp(obs_dim + goal_dim + act_dim, 1, hidden, layers)
+
+    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([x, u], dim=-1)).squeeze(-1)
+
+
+def preprocess(
+    o: np.ndarray, g: np.ndarray, stats: dict[str, np.ndarray], clip_obs: float, clip_norm: float
+) -> np.ndarray:
+    """Clip raw inputs, normalise o and g with their own stats, concatenate (float32)."""
+    o = np.clip(o, -clip_obs, clip_obs)
+    g = np.clip(g, -clip_obs, clip_obs)
+    on = np.clip((o - stats["o_mean"]) / stats["o_std"], -clip_norm, clip_norm)
+    gn = np.clip((g - stats["g_mean"]) / stats["g_std"], -clip_norm, clip_norm)
+    return np.concatenate([on, gn], axis=-1).astype(np.float32)

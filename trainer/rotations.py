@@ -1,0 +1,62 @@
+"""Quaternion helpers shared by the tasks, the decomposition and the executor.
+
+Quaternions are (w, x, y, z) everywhere, as in MuJoCo's qpos and
+gymnasium-robotics' ``utils/rotations.py``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SUCCESS_THRESHOLD = 0.1
+"""Angle (rad) under which an orientation counts as reached (the paper's bar)."""
+
+AXES: dict[str, np.ndarray] = {
+    "x": np.array([1.0, 0.0, 0.0]),
+    "y": np.array([0.0, 1.0, 0.0]),
+    "z": np.array([0.0, 0.0, 1.0]),
+}
+
+
+def angle_between(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Sign-invariant rotation angle between two unit quaternions.
+
+    theta = arccos(2 <q1, q2>^2 - 1), the paper's metric. Unlike upstream's
+    ``_goal_distance`` (2 arccos <q1, q2>, no abs) it scores q and -q, which are
+    one orientation, as 0 rather than 2 pi. Works on (..., 4) arrays.
+    """
+    q1 = np.asarray(q1, dtype=np.float64)
+    q2 = np.asarray(q2, dtype=np.float64)
+    dot = np.sum(q1 * q2, axis=-1)
+    # 2 arccos|dot| equals arccos(2 dot^2 - 1) and is far better conditioned near 0.
+    return 2.0 * np.arccos(np.clip(np.abs(dot), 0.0, 1.0))
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of (..., 4) quaternions: rotate by b, then by a."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def quat_from_axis_angle(axis: str | np.ndarray, angle: float) -> np.ndarray:
+    """Unit quaternion for a rotation of ``angle`` rad about ``axis`` (a name or a vector)."""
+    vec = AXES[axis] if isinstance(axis, str) else np.asarray(axis, dtype=np.float64)
+    vec = vec / np.linalg.norm(vec)
+    half = 0.5 * float(angle)
+    return np.concatenate([[np.cos(half)], np.sin(half) * vec])
+
+
+def canonical(q: np.ndarray) -> np.ndarray:
+    """The representative of {q, -q} with w >= 0, normalised."""
+    q = np.asarray(q, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., :1] < 0, -q, q)

@@ -1,0 +1,243 @@
+"""The hand tasks: RotateX/Y/Z, RotateParallel and RotateXYZ on one fast env class.
+
+All tasks keep gymnasium-robotics' ``MujocoHandBlockEnv`` dynamics unchanged
+(same XML, 20 substeps, 100-step episodes, sparse reward, position ignored).
+What differs from upstream, and why:
+
+- success and reward use the sign-invariant angle (``rotations.angle_between``):
+  upstream scores q and -q as 2 pi apart, so ~18% of random-policy steps are
+  mislabelled (FACTS: sign bug);
+- the observation is read through precomputed qpos/qvel indices instead of 48
+  name look-ups per step (bitwise identical, see ``tests/test_tasks.py``);
+- ``step`` skips upstream's per-step re-derivation of the actuator ranges;
+- RotateX/RotateY exist (upstream has only z, parallel, xyz): their goal is a
+  uniform angle about the fixed world axis, applied to the start pose.
+
+Start poses for RotateX/RotateY (``start=``), a choice that matters for chaining:
+  ``identity``  the XML's flat pose, the paper's tasks; the goal is then R_axis(angle).
+  ``yaw``       flat, random yaw as RotateZ's start. In a chained episode every
+                x/y stage that follows a z stage, and every first stage (the test
+                set starts from RotateZ's start), begins from exactly this.
+  ``quarter``   a random multiple of pi/2 about the task's axis, then a random yaw:
+                flat on any face, which covers stages after a +-pi/2 step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import gymnasium
+import mujoco
+import numpy as np
+from gymnasium_robotics.envs.shadow_dexterous_hand.manipulate_block import MujocoHandBlockEnv
+
+from trainer.rotations import SUCCESS_THRESHOLD, angle_between, quat_from_axis_angle, quat_mul
+
+GoalMode = Literal["x", "y", "z", "parallel", "xyz"]
+StartMode = Literal["identity", "yaw", "quarter", "upstream"]
+
+EPISODE_STEPS = 100
+DROP_HEIGHT = 0.1
+"""World z (m) of the cube's centre under which it has left the palm (on the palm ~0.16+)."""
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A named task: which goals it draws and where the cube starts."""
+
+    name: str
+    goal: GoalMode
+    start: StartMode
+    axis: str | None
+    gym_id: str
+
+
+TASKS: dict[str, TaskSpec] = {
+    "rotate-x": TaskSpec("rotate-x", "x", "yaw", "x", "HandManipulateBlockRotateX-v1"),
+    "rotate-y": TaskSpec("rotate-y", "y", "yaw", "y", "HandManipulateBlockRotateY-v1"),
+    "rotate-z": TaskSpec("rotate-z", "z", "upstream", "z", "DavenportRotateZ-v1"),
+    "rotate-parallel": TaskSpec(
+        "rotate-parallel", "parallel", "upstream", None, "DavenportRotateParallel-v1"
+    ),
+    "rotate-xyz": TaskSpec("rotate-xyz", "xyz", "upstream", None, "DavenportRotateXYZ-v1"),
+}
+
+
+def task_spec(name: str) -> TaskSpec:
+    """Look a task up by name, naming the known ones when it is unknown."""
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}") from None
+
+
+class HandRotateEnv(MujocoHandBlockEnv):
+    """One-axis or multi-axis block rotation on the Shadow Hand, fast and sign-invariant."""
+
+    def __init__(
+        self,
+        goal_mode: GoalMode = "z",
+        start: StartMode = "upstream",
+        render_mode: str | None = None,
+        width: int = 480,
+        height: int = 480,
+    ) -> None:
+        if goal_mode not in ("x", "y", "z", "parallel", "xyz"):
+            raise ValueError(f"goal_mode must be x, y, z, parallel or xyz, not {goal_mode!r}")
+        if start not in ("identity", "yaw", "quarter", "upstream"):
+            raise ValueError(f"start must be identity, yaw, quarter or upstream, not {start!r}")
+        if start != "upstream" and goal_mode not in ("x", "y"):
+            raise ValueError("custom start poses are defined for the x and y tasks only")
+        if start == "upstream" and goal_mode in ("x", "y"):
+            start = "yaw"
+        self.goal_mode = goal_mode
+        self.start = start
+        self._start_quat = np.array([1.0, 0.0, 0.0, 0.0])
+        # The parent only knows five rotation modes and hard-wires its start
+        # randomisation to yaw; x/y tasks pass 'z' and draw their own start and goal.
+        custom = goal_mode in ("x", "y")
+        super().__init__(
+            target_position="ignore",
+            target_rotation="z" if custom else goal_mode,
+            reward_type="sparse",
+            randomize_initial_rotation=not custom,
+            render_mode=render_mode,
+            width=width,
+            height=height,
+        )
+
+    # ------------------------------------------------------------------ fast paths
+    def _env_setup(self, initial_qpos: dict) -> None:
+        super()._env_setup(initial_qpos)
+        self._index_model()  # the parent's __init__ reads an observation right after this
+
+    def _index_model(self) -> None:
+        """Precompute what upstream looks up by name on every step."""
+        model = self.model
+        robot = [n for n in self._model_names.joint_names if n.startswith("robot")]
+        jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in robot]
+        self._robot_qpos_idx = np.array([model.jnt_qposadr[j] for j in jids])
+        self._robot_qvel_idx = np.array([model.jnt_dofadr[j] for j in jids])
+        obj = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "object:joint")
+        qa, va = int(model.jnt_qposadr[obj]), int(model.jnt_dofadr[obj])
+        self._obj_qpos = slice(qa, qa + 7)
+        self._obj_qvel = slice(va, va + 6)
+        self._center_site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "object:center")
+        lo, hi = model.actuator_ctrlrange[:, 0].copy(), model.actuator_ctrlrange[:, 1].copy()
+        self._ctrl_lo, self._ctrl_hi = lo, hi
+        self._ctrl_center = (hi + lo) / 2.0
+        self._ctrl_half = (hi - lo) / 2.0
+
+    def _get_obs(self) -> dict[str, np.ndarray]:
+        qpos, qvel = self.data.qpos, self.data.qvel
+        achieved = qpos[self._obj_qpos].copy()
+        observation = np.concatenate(
+            [qpos[self._robot_qpos_idx], qvel[self._robot_qvel_idx], qvel[self._obj_qvel], achieved]
+        )
+        return {
+            "observation": observation,
+            "achieved_goal": achieved.copy(),
+            "desired_goal": self.goal.ravel().copy(),
+        }
+
+    def _set_action(self, action: np.ndarray) -> None:
+        ctrl = self._ctrl_center + action * self._ctrl_half
+        self.data.ctrl[:] = np.clip(ctrl, self._ctrl_lo, self._ctrl_hi)
+
+    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict[str, Any]]:
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (20,):
+            raise ValueError(f"action must have shape (20,), got {action.shape}")
+        self._set_action(np.clip(action, -1.0, 1.0))
+        mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+        if self.render_mode == "human":
+            self.render()
+        obs = self._get_obs()
+        success = float(angle_between(obs["achieved_goal"][3:], self.goal[3:]) < SUCCESS_THRESHOLD)
+        info = {"is_success": success}
+        return obs, success - 1.0, False, False, info
+
+    # ------------------------------------------------------------ goal and metric
+    def _is_success(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
+        theta = angle_between(achieved_goal[..., 3:], desired_goal[..., 3:])
+        return (theta < SUCCESS_THRESHOLD).astype(np.float32)
+
+    def compute_reward(self, achieved_goal, goal, info) -> np.ndarray:  # noqa: ANN001
+        """Sparse reward, 0 on success else -1, vectorised over leading axes (HER uses it)."""
+        return self._is_success(achieved_goal, goal) - 1.0
+
+    def cube_dropped(self) -> bool:
+        """True when the cube's centre fell below the palm (upstream never checks)."""
+        return bool(self.data.site_xpos[self._center_site, 2] < DROP_HEIGHT)
+
+    def _reset_sim(self) -> bool:
+        if self.goal_mode not in ("x", "y"):
+            return super()._reset_sim()
+        self.data.time = self.initial_time
+        self.data.qpos[:] = self.initial_qpos
+        self.data.qvel[:] = self.initial_qvel
+        mujoco.mj_forward(self.model, self.data)
+        pos = self.data.qpos[self._obj_qpos][:3].copy()
+        quat = np.array([1.0, 0.0, 0.0, 0.0])
+        if self.start == "quarter":
+            k = int(self.np_random.integers(4))
+            quat = quat_from_axis_angle(self.goal_mode, k * np.pi / 2)
+        if self.start in ("yaw", "quarter"):
+            quat = quat_mul(quat_from_axis_angle("z", self.np_random.uniform(-np.pi, np.pi)), quat)
+        pos += self.np_random.normal(size=3, scale=0.005)
+        self._start_quat = quat / np.linalg.norm(quat)
+        self.data.qpos[self._obj_qpos] = np.concatenate([pos, self._start_quat])
+        for _ in range(10):
+            self._set_action(np.zeros(20))
+            mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+        mujoco.mj_forward(self.model, self.data)
+        return bool(self.data.site_xpos[self._center_site, 2] > 0.04)
+
+    def _sample_goal(self) -> np.ndarray:
+        if self.goal_mode not in ("x", "y"):
+            return super()._sample_goal()
+        angle = self.np_random.uniform(-np.pi, np.pi)
+        quat = quat_mul(quat_from_axis_angle(self.goal_mode, angle), self._start_quat)
+        pos = self.data.qpos[self._obj_qpos][:3].copy()
+        return np.concatenate([pos, quat / np.linalg.norm(quat)])
+
+    # ----------------------------------------------------- state for the executor
+    def set_goal(self, goal_quat: np.ndarray) -> None:
+        """Point the episode at a new absolute orientation (chained stages do this)."""
+        q = np.asarray(goal_quat, dtype=np.float64)
+        self.goal = np.concatenate([self.data.qpos[self._obj_qpos][:3], q / np.linalg.norm(q)])
+
+    def cube_pose(self) -> np.ndarray:
+        """Cube position (3) and quaternion (4) as MuJoCo holds them."""
+        return self.data.qpos[self._obj_qpos].copy()
+
+    def set_cube_orientation(self, quat: np.ndarray) -> None:
+        """Place the cube at an orientation and settle it, as the reset does."""
+        q = np.asarray(quat, dtype=np.float64)
+        self.data.qpos[self._obj_qpos.start + 3 : self._obj_qpos.stop] = q / np.linalg.norm(q)
+        self.data.qvel[self._obj_qvel] = 0.0
+        for _ in range(10):
+            self._set_action(np.zeros(20))
+            mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+        mujoco.mj_forward(self.model, self.data)
+
+
+def make_env(task: str, render_mode: str | None = None, **kwargs: Any) -> HandRotateEnv:
+    """The bare env for a task name (no wrappers: the trainer counts its own steps)."""
+    spec = task_spec(task)
+    start = kwargs.pop("start", spec.start)
+    return HandRotateEnv(goal_mode=spec.goal, start=start, render_mode=render_mode, **kwargs)
+
+
+def register() -> None:
+    """Register every task with gymnasium (idempotent); ``import trainer`` calls it."""
+    for spec in TASKS.values():
+        if spec.gym_id in gymnasium.registry:
+            continue
+        gymnasium.register(
+            id=spec.gym_id,
+            entry_point="trainer.tasks:HandRotateEnv",
+            kwargs={"goal_mode": spec.goal, "start": spec.start},
+            max_episode_steps=EPISODE_STEPS,
+        )

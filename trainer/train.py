@@ -1,0 +1,297 @@
+"""The HER+DDPG training loop: epochs of cycles of (collect, store, update).
+
+An epoch is ``n_cycles`` cycles; a cycle collects ``n_envs`` episodes and does
+``n_batches`` gradient steps, then moves the targets. Every epoch ends with
+deterministic test episodes, a row in ``progress.csv`` and, when the smoothed
+test success is the best so far, the shipped policy. Every
+``checkpoint_every_s`` (and at the end) the full training state is written
+under ``<out>/resume/`` so ``--resume`` continues the run, on this machine or
+another; the replay buffer goes beside it when there is room and is never
+committed.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file as load_torch
+from safetensors.torch import save_file as save_torch
+
+from trainer.checkpoint import save_policy, versions, write_json
+from trainer.config import TrainConfig
+from trainer.ddpg import DDPGLearner
+from trainer.networks import ACTION_DIM, GOAL_DIM, OBS_DIM
+from trainer.replay import EpisodeBuffer, sample_her
+from trainer.rollout import RolloutSpec, WorkerPool
+from trainer.tasks import make_env, task_spec
+
+log = logging.getLogger("trainer")
+
+PROGRESS_FIELDS = ["epoch", "env_steps", "wall_s", "test_success", "test_angle_error",
+                   "train_success", "critic_loss", "actor_loss", "steps_per_s", "buffer_episodes"]
+SMOOTH = 3  # epochs averaged to pick the best checkpoint; 10 tests an epoch are noisy
+
+
+class _Progress:
+    """tqdm when available and wanted, else a log line per epoch."""
+
+    def __init__(self, total: int, initial: int, enabled: bool) -> None:
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True,
+                            smoothing=0.1, mininterval=2.0)
+
+    def update(self, n: int, **post: Any) -> None:
+        if self.bar is not None:
+            self.bar.update(n)
+            self.bar.set_postfix(post, refresh=False)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _read_progress(path: Path) -> list[dict[str, float]]:
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def plot_curve(progress_csv: Path, out_png: Path, title: str) -> None:
+    """Test success against env steps, the paper's Figure 2 view of a run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = _read_progress(progress_csv)
+    if not rows:
+        return
+    steps = np.array([r["env_steps"] for r in rows]) / 1e6
+    succ = np.array([r["test_success"] for r in rows])
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=110)
+    ax.plot(steps, succ, color="tab:blue", alpha=0.35, lw=1, label="test success (epoch)")
+    if len(succ) >= SMOOTH:
+        k = np.convolve(succ, np.ones(SMOOTH) / SMOOTH, mode="valid")
+        ax.plot(steps[SMOOTH - 1:], k, color="tab:blue", lw=2, label=f"mean of {SMOOTH}")
+    ax.set(xlabel="env steps (millions)", ylabel="success rate", ylim=(-0.02, 1.02), title=title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png)
+    plt.close(fig)
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, out_dir: str | Path, resume: bool = False,
+                 progress: bool = True, keep_buffer: bool = True) -> None:
+        self.cfg = cfg
+        self.out = Path(out_dir)
+        self.state_dir = self.out / "resume"
+        self.progress_csv = self.out / "progress.csv"
+        self.progress_enabled = progress
+        self.keep_buffer = keep_buffer
+        self.spec = task_spec(cfg.task)
+        torch.set_num_threads(cfg.torch_threads)
+        self.learner = DDPGLearner(cfg)
+        self.buffer = EpisodeBuffer(cfg.buffer_size, cfg.episode_steps,
+                                    {"o": OBS_DIM, "g": GOAL_DIM, "u": ACTION_DIM})
+        self.reward_env = make_env(cfg.task)  # compute_reward only: the task's own metric
+        self.future_p = 1.0 - 1.0 / (1.0 + cfg.replay_k)
+        self.rng = np.random.default_rng([cfg.seed, 11])
+        self.epoch = 0
+        self.env_steps = 0
+        self.wall_s = 0.0
+        self.best = -1.0
+        self.worker_rng: list[dict] | None = None
+        if resume:
+            self._load_state()
+        elif self.progress_csv.exists():
+            raise FileExistsError(
+                f"{self.out} already holds a run; pass --resume to continue it or pick another --out"
+            )
+
+    # ------------------------------------------------------------------- the loop
+    def run(self) -> dict[str, Any]:
+        cfg = self.cfg
+        spec = RolloutSpec(cfg.task, cfg.start, cfg.n_envs, cfg.seed, cfg.episode_steps,
+                           cfg.hidden, cfg.layers, cfg.clip_obs, cfg.norm_clip,
+                           cfg.noise_eps, cfg.random_eps)
+        pool = WorkerPool(spec, cfg.n_workers)
+        bar = _Progress(cfg.total_steps, self.env_steps, self.progress_enabled)
+        last_ckpt = time.monotonic()
+        try:
+            if self.worker_rng is not None:
+                pool.send("set_rng", self.worker_rng)
+                pool.gather()
+            while self.env_steps < cfg.total_steps:
+                t0 = time.monotonic()
+                row = self._epoch(pool)
+                self.wall_s += time.monotonic() - t0
+                row.update(epoch=self.epoch, env_steps=self.env_steps, wall_s=round(self.wall_s, 2),
+                           steps_per_s=round(cfg.steps_per_epoch / (time.monotonic() - t0), 1))
+                self._append_progress(row)
+                self._maybe_save_best()
+                bar.update(cfg.steps_per_epoch, test=f"{row['test_success']:.2f}",
+                           sps=f"{row['steps_per_s']:.0f}", best=f"{self.best:.2f}")
+                if not self.progress_enabled:
+                    log.info("epoch %d steps %d test %.2f (%.0f steps/s)", self.epoch,
+                             self.env_steps, row["test_success"], row["steps_per_s"])
+                if time.monotonic() - last_ckpt >= cfg.checkpoint_every_s:
+                    self._save_state(pool)
+                    last_ckpt = time.monotonic()
+            self._save_state(pool)
+        finally:
+            bar.close()
+            pool.close()
+        plot_curve(self.progress_csv, self.out / "curve.png", f"{cfg.task} (HER+DDPG)")
+        return {"epoch": self.epoch, "env_steps": self.env_steps, "best_success": self.best,
+                "wall_s": self.wall_s}
+
+    def _stats(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        stats = {k: v.copy() for k, v in self.learner.norm_stats().items()}
+        return self.learner.actor_weights(), stats
+
+    def _epoch(self, pool: WorkerPool) -> dict[str, Any]:
+        cfg = self.cfg
+        closs, aloss, train_succ = [], [], []
+        pool.broadcast("rollout", self._stats())
+        for cycle in range(cfg.n_cycles):
+            episodes = pool.gather_episodes()
+            self._store(episodes)
+            train_succ.append(float(episodes["success"].mean()))
+            last = cycle == cfg.n_cycles - 1
+            if cfg.overlap and not last:
+                pool.broadcast("rollout", self._stats())
+            for _ in range(cfg.n_batches):
+                batch = self.buffer.sample(cfg.batch_size, self.rng, self.reward_env.compute_reward,
+                                           self.future_p)
+                c, a = self.learner.update(batch)
+                closs.append(c)
+                aloss.append(a)
+            self.learner.update_targets()
+            if not cfg.overlap and not last:
+                pool.broadcast("rollout", self._stats())
+        self.epoch += 1
+        per = cfg.n_test_episodes // cfg.n_workers
+        pool.broadcast("test", (*self._stats(), per))
+        parts = pool.gather()
+        succ = np.concatenate([p["success"] for p in parts])
+        err = np.concatenate([p["angle_error"] for p in parts])
+        return {"test_success": float(succ.mean()), "test_angle_error": float(err.mean()),
+                "train_success": float(np.mean(train_succ)), "critic_loss": float(np.mean(closs)),
+                "actor_loss": float(np.mean(aloss)), "buffer_episodes": self.buffer.size}
+
+    def _store(self, episodes: dict[str, np.ndarray]) -> None:
+        """Store episodes and update the normaliser from their HER-relabelled samples."""
+        self.buffer.store(episodes)
+        self.env_steps += episodes["u"].shape[0] * self.cfg.episode_steps
+        n = episodes["u"].shape[0]
+        sample = sample_her(episodes, n, n * self.cfg.episode_steps, self.rng,
+                            self.reward_env.compute_reward, self.future_p)
+        self.learner.o_norm.update(np.clip(sample["o"], -self.cfg.clip_obs, self.cfg.clip_obs))
+        self.learner.g_norm.update(np.clip(sample["g"], -self.cfg.clip_obs, self.cfg.clip_obs))
+
+    # --------------------------------------------------------------- persistence
+    def _append_progress(self, row: dict[str, Any]) -> None:
+        new = not self.progress_csv.exists()
+        self.out.mkdir(parents=True, exist_ok=True)
+        with self.progress_csv.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=PROGRESS_FIELDS)
+            if new:
+                w.writeheader()
+            w.writerow({k: row[k] for k in PROGRESS_FIELDS})
+
+    def _manifest(self) -> dict[str, Any]:
+        rows = _read_progress(self.progress_csv)
+        return {
+            "name": self.out.name,
+            "task": self.cfg.task,
+            "axis": self.spec.axis,
+            "start": self.cfg.start or self.spec.start,
+            "config": self.cfg.to_dict(),
+            "env_steps": self.env_steps,
+            "epochs": self.epoch,
+            "wall_s": round(self.wall_s, 1),
+            "curve": {"env_steps": [int(r["env_steps"]) for r in rows],
+                      "test_success": [r["test_success"] for r in rows]},
+            "versions": versions(),
+        }
+
+    def _maybe_save_best(self) -> None:
+        rows = _read_progress(self.progress_csv)
+        recent = [r["test_success"] for r in rows[-SMOOTH:]]
+        score = float(np.mean(recent))
+        if score >= self.best:
+            self.best = score
+            actor, stats = self._stats()
+            manifest = self._manifest()
+            manifest["selection"] = {"smoothed_test_success": score, "epochs_averaged": len(recent),
+                                     "episodes_per_epoch": self.cfg.n_test_episodes}
+            # keep a previous measured evaluation out: it belonged to other weights
+            save_policy(self.out, actor, stats, manifest)
+
+    def _save_state(self, pool: WorkerPool) -> None:
+        pool.broadcast("get_rng")
+        worker_rng = pool.gather()
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        tensors = self.learner.state_tensors()
+        save_torch(tensors, str(self.state_dir / "state.safetensors.tmp"))
+        (self.state_dir / "state.safetensors.tmp").replace(self.state_dir / "state.safetensors")
+        if self.keep_buffer:
+            tmp = self.state_dir / "replay.tmp.npz"
+            np.savez(tmp, **self.buffer.arrays())
+            tmp.replace(self.state_dir / "replay.npz")
+        write_json(self.state_dir / "state.json", {
+            "config": self.cfg.to_dict(), "epoch": self.epoch, "env_steps": self.env_steps,
+            "wall_s": self.wall_s, "best": self.best, "rng": self.rng.bit_generator.state,
+            "worker_rng": worker_rng, "buffer_n_stored": self.buffer.n_stored,
+            "versions": versions(), "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        })
+        plot_curve(self.progress_csv, self.out / "curve.png", f"{self.cfg.task} (HER+DDPG)")
+
+    def _load_state(self) -> None:
+        path = self.state_dir / "state.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"--resume: no training state at {path}")
+        state = json.loads(path.read_text())
+        saved = TrainConfig.from_dict(state["config"])
+        for key in ("task", "start", "n_envs", "n_workers", "hidden", "layers", "seed"):
+            if getattr(saved, key) != getattr(self.cfg, key):
+                raise ValueError(f"--resume: {key} is {getattr(saved, key)!r} in the saved run, "
+                                 f"{getattr(self.cfg, key)!r} now; they must match")
+        self.learner.load_state_tensors(load_torch(str(self.state_dir / "state.safetensors")))
+        self.epoch, self.env_steps = int(state["epoch"]), int(state["env_steps"])
+        self.wall_s, self.best = float(state["wall_s"]), float(state["best"])
+        self.rng.bit_generator.state = state["rng"]
+        self.worker_rng = state["worker_rng"]
+        replay = self.state_dir / "replay.npz"
+        if replay.is_file():
+            with np.load(replay, allow_pickle=False) as data:
+                self.buffer.load_arrays({k: data[k] for k in data.files})
+            if self.buffer.n_stored != state["buffer_n_stored"]:
+                log.warning("replay buffer on disk is from another save; continuing with it anyway")
+        else:
+            log.warning("no replay buffer at %s: resuming with an empty buffer", replay)
+        # Drop progress rows written after the saved state (an interrupted epoch's rows).
+        rows = [r for r in _read_progress(self.progress_csv) if r["epoch"] <= self.epoch]
+        if self.progress_csv.exists():
+            self.progress_csv.unlink()
+            for r in rows:
+                self._append_progress({k: (int(r[k]) if k in ("epoch", "env_steps", "buffer_episodes") else r[k]) for k in PROGRESS_FIELDS})
+
+
+def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False,
+          progress: bool = True) -> dict[str, Any]:
+    return Trainer(cfg, out_dir, resume=resume, progress=progress).run()
