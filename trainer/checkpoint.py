@@ -26,6 +26,8 @@ from trainer.networks import ACTION_DIM, GOAL_DIM, OBS_DIM, Actor, preprocess
 WEIGHTS = "policy.safetensors"
 MANIFEST = "manifest.json"
 FORMAT_VERSION = 1
+INFERENCE_BLOCK = 16
+"""Rows per actor call; see ``Policy.act``. Set ``policy.block = 0`` for one unpadded call."""
 
 
 class CheckpointError(ValueError):
@@ -138,6 +140,7 @@ class Policy:
         except RuntimeError as exc:
             raise CheckpointError(f"weights do not fit the manifest's network: {exc}") from exc
         self.actor.eval()
+        self.block = INFERENCE_BLOCK
 
     @classmethod
     def load(cls, model_dir: str | Path) -> Policy:
@@ -160,7 +163,8 @@ class Policy:
         actual = {k: tuple(v.shape) for k, v in tensors.items()}
         if expected != actual:
             raise CheckpointError(f"{weights}: tensor shapes differ from the manifest")
-        for k, dim in (("o_mean", OBS_DIM), ("o_std", OBS_DIM), ("g_mean", GOAL_DIM), ("g_std", GOAL_DIM)):
+        norms = (("o_mean", OBS_DIM), ("o_std", OBS_DIM), ("g_mean", GOAL_DIM), ("g_std", GOAL_DIM))
+        for k, dim in norms:
             if actual.get(k) != (dim,):
                 raise CheckpointError(f"{weights}: normaliser {k} must have shape ({dim},)")
         return cls(manifest, tensors, model_dir)
@@ -178,7 +182,19 @@ class Policy:
                 f"got {o.shape} and {g.shape}"
             )
         x = preprocess(o2, g2, self.stats, self.clip_obs, self.norm_clip)
-        u = self.actor(torch.from_numpy(x)).numpy().astype(np.float64)
+        n = x.shape[0]
+        if self.block:
+            # A GEMM of one fixed shape does the same operations for every row,
+            # whatever the other rows hold; so padding every call to whole blocks
+            # makes an episode's actions independent of which episodes share its
+            # batch (1 or 2 workers, local or Ray, in-process or over HTTP).
+            pad = (-n) % self.block
+            x = np.concatenate([x, np.zeros((pad, x.shape[1]), np.float32)]) if pad else x
+            u = np.concatenate([self.actor(torch.from_numpy(x[i:i + self.block])).numpy()
+                                for i in range(0, x.shape[0], self.block)])[:n]
+        else:
+            u = self.actor(torch.from_numpy(x)).numpy()
+        u = u.astype(np.float64)
         return u[0] if single else u
 
 

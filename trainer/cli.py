@@ -15,7 +15,7 @@ from trainer.config import TrainConfig
 def _add_config_flags(p: argparse.ArgumentParser) -> None:
     """Every TrainConfig field becomes a --flag, with its help string."""
     for f in dataclasses.fields(TrainConfig):
-        if f.name in ("task", "seed", "total_steps", "n_envs"):
+        if f.name in ("task", "seed", "total_steps", "n_envs"):  # named flags below
             continue
         flag = "--" + f.name.replace("_", "-")
         help_ = f.metadata.get("help", "")
@@ -31,26 +31,17 @@ def _add_config_flags(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    """A resumed run takes its saved config; flags given now override it."""
     from trainer.train import train
 
-    overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
-                 if getattr(args, f.name, None) is not None}
-    overrides.update(task=args.task, seed=args.seed, total_steps=args.steps)
-    if args.envs is not None:
-        overrides["n_envs"] = args.envs
-    if args.resume:
-        state = Path(args.out) / "resume" / "state.json"
-        if state.is_file():
-            saved = json.loads(state.read_text())["config"]
-            saved.update({k: v for k, v in overrides.items() if k in ("total_steps",)})
-            for k, v in overrides.items():
-                if k not in ("total_steps",) and getattr(args, k, None) is not None and k not in ("task", "seed"):
-                    saved[k] = v
-            cfg = TrainConfig.from_dict(saved)
-        else:
-            cfg = TrainConfig(**overrides)
-    else:
-        cfg = TrainConfig(**overrides)
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
+             if getattr(args, f.name, None) is not None}
+    for flag, name in (("steps", "total_steps"), ("envs", "n_envs")):
+        if getattr(args, flag) is not None:
+            given[name] = getattr(args, flag)
+    state = Path(args.out) / "resume" / "state.json"
+    base = json.loads(state.read_text())["config"] if args.resume and state.is_file() else {}
+    cfg = TrainConfig.from_dict({**base, **given})
     result = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
     print(json.dumps(result))
     return 0
@@ -74,12 +65,12 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     t = sub.add_parser("train", help="train a primitive or baseline with HER+DDPG")
-    t.add_argument("--task", default="rotate-z", help="rotate-x, rotate-y, rotate-z, ...")
-    t.add_argument("--steps", type=int, default=2_000_000, help="total env steps")
+    t.add_argument("--task", default=None, help="rotate-x, rotate-y, rotate-z, ... (rotate-z)")
+    t.add_argument("--steps", type=int, default=None, help="total env steps (2,000,000)")
     t.add_argument("--out", required=True, help="model directory, e.g. models/rotate-z")
     t.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     t.add_argument("--envs", type=int, default=None, help="episodes per cycle")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=int, default=None, help="seed (0)")
     t.add_argument("--no-progress", action="store_true", help="log lines instead of a bar")
     _add_config_flags(t)
     t.set_defaults(func=cmd_train)

@@ -65,7 +65,7 @@ class DDPGLearner:
         self.actor_opt.step()
         for p in self.critic.parameters():
             p.requires_grad_(True)
-        return float(critic_loss), float(actor_loss)
+        return float(critic_loss.detach()), float(actor_loss.detach())
 
     @torch.no_grad()
     def update_targets(self) -> None:
@@ -88,7 +88,8 @@ class DDPGLearner:
         for prefix, opt in (("actor_opt", self.actor_opt), ("critic_opt", self.critic_opt)):
             for idx, st in opt.state_dict()["state"].items():
                 for k, v in st.items():
-                    out[f"{prefix}.{idx}.{k}"] = torch.as_tensor(v).detach().clone().reshape(-1 if k == "step" else v.shape).contiguous()
+                    v = torch.as_tensor(v).detach().clone()
+                    out[f"{prefix}.{idx}.{k}"] = (v.reshape(1) if k == "step" else v).contiguous()
         for prefix, norm in (("o_norm", self.o_norm), ("g_norm", self.g_norm)):
             for k, v in norm.state().items():
                 out[f"{prefix}.{k}"] = torch.from_numpy(np.ascontiguousarray(v))
@@ -99,7 +100,7 @@ class DDPGLearner:
                             ("actor_target", self.actor_target),
                             ("critic_target", self.critic_target)):
             mod.load_state_dict({k[len(prefix) + 1:]: v for k, v in t.items()
-                                 if k.startswith(prefix + ".") and not k.startswith(prefix + "_")})
+                                 if k.startswith(prefix + ".")})
         for prefix, opt in (("actor_opt", self.actor_opt), ("critic_opt", self.critic_opt)):
             sd = opt.state_dict()
             state: dict[int, dict[str, torch.Tensor]] = {}

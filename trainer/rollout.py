@@ -33,10 +33,12 @@ class RolloutSpec:
     random_eps: float
 
 
-def run_episodes(envs: list, actor_fn, T: int, explore_fn=None, seeds=None) -> dict[str, np.ndarray]:
+def run_episodes(envs: list, actor_fn, T: int, explore_fn=None,
+                 seeds=None) -> dict[str, np.ndarray]:
     """Run one episode per env side by side; actions for all envs come from one batch call."""
     n = len(envs)
-    obs = [env.reset(seed=None if seeds is None else int(seeds[i]))[0] for i, env in enumerate(envs)]
+    obs = [env.reset(seed=None if seeds is None else int(seeds[i]))[0]
+           for i, env in enumerate(envs)]
     o = np.zeros((n, T + 1, obs[0]["observation"].shape[0]), np.float64)
     ag = np.zeros((n, T + 1, 7), np.float64)
     g = np.zeros((n, T, 7), np.float64)
@@ -101,8 +103,10 @@ def _worker_main(conn, spec: RolloutSpec, index: int) -> None:
         elif cmd == "test":
             weights, stats, n = payload
             act = set_policy(weights, stats)
-            results = [run_episodes(test_envs, act, spec.T) for _ in range(n // spec.n_envs + (n % spec.n_envs > 0))]
-            conn.send({k: np.concatenate([r[k] for r in results])[:n] for k in ("success", "angle_error")})
+            rounds = -(-n // spec.n_envs)
+            results = [run_episodes(test_envs, act, spec.T) for _ in range(rounds)]
+            conn.send({k: np.concatenate([r[k] for r in results])[:n]
+                       for k in ("success", "angle_error")})
         elif cmd == "get_rng":
             conn.send({"rng": rng.bit_generator.state,
                        "envs": [e.np_random.bit_generator.state for e in envs],

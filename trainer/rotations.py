@@ -19,17 +19,23 @@ AXES: dict[str, np.ndarray] = {
 
 
 def angle_between(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
-    """Sign-invariant rotation angle between two unit quaternions.
+    """Sign-invariant rotation angle between two quaternions, in [0, pi].
 
-    theta = arccos(2 <q1, q2>^2 - 1), the paper's metric. Unlike upstream's
+    The paper's metric, theta = arccos(2 <q1, q2>^2 - 1). Unlike upstream's
     ``_goal_distance`` (2 arccos <q1, q2>, no abs) it scores q and -q, which are
-    one orientation, as 0 rather than 2 pi. Works on (..., 4) arrays.
+    one orientation, as 0 rather than 2 pi. Computed as
+    4 atan2(|q1 - s q2|, |q1 + s q2|) with s = sign <q1, q2>, which equals the
+    formula for unit quaternions but keeps full precision near 0, where arccos
+    cannot resolve angles below ~3e-8. Works on (..., 4) arrays.
     """
     q1 = np.asarray(q1, dtype=np.float64)
     q2 = np.asarray(q2, dtype=np.float64)
-    dot = np.sum(q1 * q2, axis=-1)
-    # 2 arccos|dot| equals arccos(2 dot^2 - 1) and is far better conditioned near 0.
-    return 2.0 * np.arccos(np.clip(np.abs(dot), 0.0, 1.0))
+    q1 = q1 / np.linalg.norm(q1, axis=-1, keepdims=True)
+    q2 = q2 / np.linalg.norm(q2, axis=-1, keepdims=True)
+    s = np.where(np.sum(q1 * q2, axis=-1, keepdims=True) < 0, -1.0, 1.0)
+    diff = np.linalg.norm(q1 - s * q2, axis=-1)
+    summ = np.linalg.norm(q1 + s * q2, axis=-1)
+    return 4.0 * np.arctan2(diff, summ)
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -30,6 +30,13 @@ from typing import Any, Literal
 import gymnasium
 import mujoco
 import numpy as np
+
+try:  # gymnasium-robotics prints a notice about its Adroit envs at import; we use none
+    import farama_notifications
+
+    farama_notifications.notifications.pop("gymnasium_robotics", None)
+except ImportError:  # pragma: no cover
+    pass
 from gymnasium_robotics.envs.shadow_dexterous_hand.manipulate_block import MujocoHandBlockEnv
 
 from trainer.rotations import SUCCESS_THRESHOLD, angle_between, quat_from_axis_angle, quat_mul
@@ -163,7 +170,7 @@ class HandRotateEnv(MujocoHandBlockEnv):
         theta = angle_between(achieved_goal[..., 3:], desired_goal[..., 3:])
         return (theta < SUCCESS_THRESHOLD).astype(np.float32)
 
-    def compute_reward(self, achieved_goal, goal, info) -> np.ndarray:  # noqa: ANN001
+    def compute_reward(self, achieved_goal, goal, info) -> np.ndarray:
         """Sparse reward, 0 on success else -1, vectorised over leading axes (HER uses it)."""
         return self._is_success(achieved_goal, goal) - 1.0
 

@@ -119,7 +119,8 @@ class Trainer:
             self._load_state()
         elif self.progress_csv.exists():
             raise FileExistsError(
-                f"{self.out} already holds a run; pass --resume to continue it or pick another --out"
+                f"{self.out} already holds a run; pass --resume to continue it "
+                "or pick another --out"
             )
 
     # ------------------------------------------------------------------- the loop
@@ -288,8 +289,10 @@ class Trainer:
         rows = [r for r in _read_progress(self.progress_csv) if r["epoch"] <= self.epoch]
         if self.progress_csv.exists():
             self.progress_csv.unlink()
+            ints = ("epoch", "env_steps", "buffer_episodes")
             for r in rows:
-                self._append_progress({k: (int(r[k]) if k in ("epoch", "env_steps", "buffer_episodes") else r[k]) for k in PROGRESS_FIELDS})
+                self._append_progress(
+                    {k: int(r[k]) if k in ints else r[k] for k in PROGRESS_FIELDS})
 
 
 def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False,

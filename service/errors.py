@@ -1,0 +1,130 @@
+"""One error body for every failure: ``{"error": {"code", "message", "field"}}``.
+
+Clients (and ``service.client``) read the same three keys whatever went
+wrong, and no traceback ever leaves the process: unexpected exceptions are
+logged here and answered with a bare 500.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger("service")
+
+
+class ErrorDetail(BaseModel):
+    code: str = Field(description="Stable machine-readable reason, e.g. 'invalid_field'.")
+    message: str = Field(description="What was wrong and, where it helps, what to do.")
+    field: str | None = Field(None, description="Dotted path of the offending request field.")
+
+
+class ErrorBody(BaseModel):
+    error: ErrorDetail
+
+
+class ApiError(Exception):
+    """Raised by handlers and the pool; turned into an ``ErrorBody`` response."""
+
+    def __init__(self, status: int, code: str, message: str, field: str | None = None,
+                 headers: dict[str, str] | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+        self.code = code
+        self.message = message
+        self.field = field
+        self.headers = headers
+
+
+def error_response(status: int, code: str, message: str, field: str | None = None,
+                   headers: dict[str, str] | None = None) -> JSONResponse:
+    body = ErrorBody(error=ErrorDetail(code=code, message=message, field=field))
+    return JSONResponse(body.model_dump(), status_code=status, headers=headers)
+
+
+def _field_path(loc: tuple[Any, ...] | list[Any]) -> str | None:
+    """('body', 'target', 'quaternion', 2) -> 'target.quaternion[2]'; union tags dropped."""
+    parts: list[str] = []
+    for item in loc:
+        if item in ("body", "query", "path", "header"):
+            continue
+        if isinstance(item, int):
+            if parts:
+                parts[-1] += f"[{item}]"
+            continue
+        text = str(item)
+        if text.startswith(("function-", "list[", "tagged-union[")) or "[" in text:
+            continue  # pydantic's names for union members, not request fields
+        parts.append(text)
+    return ".".join(parts) or None
+
+
+def _validation_message(err: dict[str, Any]) -> tuple[int, str, str]:
+    kind = err.get("type", "")
+    if kind == "json_invalid":
+        detail = err.get("ctx", {}).get("error", "JSON decode error")
+        return 400, "malformed_json", f"request body is not valid JSON: {detail}"
+    msg = str(err.get("msg", "invalid value"))
+    msg = msg.removeprefix("Value error, ")
+    if kind == "missing":
+        return 422, "missing_field", "field required"
+    if kind == "extra_forbidden":
+        return 422, "unknown_field", "unknown field (not part of the request schema)"
+    return 422, "invalid_field", msg
+
+
+async def _on_validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
+    errors = list(exc.errors())
+    if not errors:
+        return error_response(422, "invalid_request", "invalid request")
+    first = errors[0]
+    status, code, msg = _validation_message(first)
+    field = None if code == "malformed_json" else _field_path(first.get("loc", ()))
+    if len(errors) > 1:
+        msg += f" (and {len(errors) - 1} more problem{'s' if len(errors) > 2 else ''})"
+    if field and code != "malformed_json":
+        msg = f"{field}: {msg}"
+    return error_response(status, code, msg, field)
+
+
+async def _on_api_error(_: Request, exc: ApiError) -> JSONResponse:
+    return error_response(exc.status, exc.code, exc.message, exc.field, exc.headers)
+
+
+async def _on_http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+    codes = {404: "not_found", 405: "method_not_allowed", 401: "unauthorized"}
+    code = codes.get(exc.status_code, "http_error")
+    message = exc.detail if isinstance(exc.detail, str) else "request refused"
+    return error_response(exc.status_code, code, message, None, getattr(exc, "headers", None))
+
+
+async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
+    log.exception("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+    return error_response(500, "internal_error", "internal server error; the log has details")
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    app.add_exception_handler(RequestValidationError, _on_validation_error)  # type: ignore[arg-type]
+    app.add_exception_handler(ApiError, _on_api_error)  # type: ignore[arg-type]
+    app.add_exception_handler(StarletteHTTPException, _on_http_error)  # type: ignore[arg-type]
+    app.add_exception_handler(Exception, _on_unexpected)
+
+
+def responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses=`` entries: these statuses carry an ``ErrorBody``."""
+    text = {
+        400: "Malformed JSON.",
+        401: "Missing or wrong API key (when API_KEY is set).",
+        413: "Request body over MAX_BODY_BYTES.",
+        415: "Content type is not application/json.",
+        422: "A field is invalid; `field` names it.",
+        503: "Queue full or not ready; retry after `Retry-After` seconds.",
+        504: "The job ran past REQUEST_DEADLINE_S.",
+    }
+    return {s: {"model": ErrorBody, "description": text.get(s, "Error.")} for s in statuses}

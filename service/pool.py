@@ -1,0 +1,108 @@
+"""A bounded work pool that keeps simulation and inference off the event loop.
+
+Threads, not processes: MuJoCo's ``mj_step`` and torch's kernels release the
+GIL, and models are loaded once and shared read-only. Admission is counted on
+the event loop: at most ``threads + queue_size`` jobs may be running or
+waiting, and one more is refused at once with 503 + ``Retry-After`` rather
+than piling up behind the others.
+
+A thread cannot be killed, so the deadline is cooperative: a job's deadline
+is kept thread-locally and ``check_deadline()`` (called by every policy call,
+see ``service.worker``) raises once it has passed. The request is answered 504
+at the deadline; its thread stops at its next step and only then frees its
+slot, so admission never counts a still-running job as free.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, TypeVar
+
+from service.errors import ApiError
+from service.metrics import Metrics
+
+T = TypeVar("T")
+
+_local = threading.local()
+
+
+class DeadlineExceeded(Exception):
+    """Raised inside a job whose request deadline has passed."""
+
+
+def check_deadline() -> None:
+    """Raise ``DeadlineExceeded`` if the current job is past its deadline (no-op outside jobs)."""
+    deadline = getattr(_local, "deadline", None)
+    if deadline is not None and time.monotonic() > deadline:
+        raise DeadlineExceeded
+
+
+def _call(deadline: float, fn: Callable[..., T], args: tuple[Any, ...]) -> T:
+    _local.deadline = deadline
+    try:
+        check_deadline()  # it may have waited in the queue past its deadline
+        return fn(*args)
+    finally:
+        _local.deadline = None
+
+
+class WorkPool:
+    """``await pool.run(fn, *args)``: run ``fn`` on a worker thread, bounded and with a deadline."""
+
+    def __init__(self, threads: int, queue_size: int, deadline_s: float, retry_after_s: int,
+                 metrics: Metrics) -> None:
+        self.threads = threads
+        self.queue_size = queue_size
+        self.deadline_s = deadline_s
+        self.retry_after_s = retry_after_s
+        self.metrics = metrics
+        self._executor = ThreadPoolExecutor(threads, thread_name_prefix="service-work")
+        self._pending = 0
+
+    @property
+    def pending(self) -> int:
+        """Jobs running or queued now."""
+        return self._pending
+
+    def _release(self) -> None:
+        self._pending -= 1
+        self.metrics.add("jobs_in_pool", -1)
+
+    async def run(self, fn: Callable[..., T], *args: Any) -> T:
+        if self._pending >= self.threads + self.queue_size:
+            self.metrics.add("rejected", 1)
+            raise ApiError(
+                503, "busy",
+                f"the service is busy ({self.threads} jobs running, {self.queue_size} queued); "
+                f"retry after {self.retry_after_s} s",
+                headers={"Retry-After": str(self.retry_after_s)},
+            )
+        loop = asyncio.get_running_loop()
+        deadline = time.monotonic() + self.deadline_s
+        self._pending += 1
+        self.metrics.add("jobs_in_pool", 1)
+
+        def done(_: Future[T]) -> None:
+            # The loop may have closed during shutdown; then nothing is left to count.
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(self._release)
+
+        future = self._executor.submit(_call, deadline, fn, args)
+        future.add_done_callback(done)
+        try:
+            return await asyncio.wait_for(asyncio.wrap_future(future), timeout=self.deadline_s)
+        except (TimeoutError, DeadlineExceeded):
+            self.metrics.add("deadline_exceeded", 1)
+            raise ApiError(
+                504, "deadline_exceeded",
+                f"the job ran past the request deadline ({self.deadline_s:g} s) and was cut off; "
+                "ask for fewer steps or raise REQUEST_DEADLINE_S",
+            ) from None
+
+    def shutdown(self) -> None:
+        self._executor.shutdown(wait=False, cancel_futures=True)

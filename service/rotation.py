@@ -1,0 +1,130 @@
+"""The request's rotation object: exactly one of quaternion, euler, rotvec or matrix.
+
+Every form is checked here, in the schema, so a bad value is refused with the
+name of its field before any work is queued; the conversion to a (w, x, y, z)
+unit quaternion is scipy's, the convention the API documents.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Self
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, field_validator, model_validator
+from scipy.spatial.transform import Rotation as ScipyRotation
+
+MATRIX_TOL = 1e-6
+"""Largest |M^T M - I| entry (and |det M - 1|) accepted as a rotation matrix."""
+MAX_ANGLE = 1e6
+"""Largest |angle| accepted (rad; degrees for Euler in degrees): beyond, floats lose the turn."""
+
+Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
+Vec4 = Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)]
+Matrix3 = Annotated[list[Vec3], Field(min_length=3, max_length=3)]
+
+
+def unit_quaternion(values: list[float], name: str = "quaternion") -> np.ndarray:
+    """Normalise a non-zero 4-vector; scaled first so tiny or huge entries do not under/overflow."""
+    q = np.asarray(values, dtype=np.float64)
+    scale = float(np.max(np.abs(q)))
+    if scale == 0.0:
+        raise ValueError(f"{name} is zero; a rotation quaternion needs a non-zero norm")
+    q = q / scale
+    return q / np.linalg.norm(q)
+
+
+class Euler(BaseModel):
+    """Three angles about the axes of ``sequence`` (scipy's convention)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    sequence: str = Field(
+        pattern=r"^([xyz]{3}|[XYZ]{3})$",
+        description="Lower case: extrinsic (world) axes; upper case: intrinsic (body) axes.",
+        examples=["zxz", "XYZ"],
+    )
+    angles: Vec3
+    degrees: bool = False
+
+    @field_validator("sequence")
+    @classmethod
+    def _distinct_neighbours(cls, value: str) -> str:
+        if value[0] == value[1] or value[1] == value[2]:
+            raise ValueError(f"consecutive axes must differ (scipy refuses {value!r})")
+        return value
+
+    @field_validator("angles")
+    @classmethod
+    def _bounded(cls, value: list[float]) -> list[float]:
+        if max(abs(a) for a in value) > MAX_ANGLE:
+            raise ValueError(f"angles must be within +-{MAX_ANGLE:g}")
+        return value
+
+
+class Rotation(BaseModel):
+    """An orientation or rotation; give exactly one of the four forms."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        strict=True,
+        json_schema_extra={"examples": [{"quaternion": [1.0, 0.0, 0.0, 0.0]},
+                                        {"euler": {"sequence": "zxz", "angles": [0.5, 1.0, 0.0]}}]},
+    )
+
+    quaternion: Vec4 | None = Field(None, description="[w, x, y, z], any non-zero norm.")
+    euler: Euler | None = None
+    rotvec: Vec3 | None = Field(None, description="Axis times angle, radians.")
+    matrix: Matrix3 | None = Field(None, description="Row-major 3x3, orthonormal, det +1.")
+
+    @field_validator("quaternion")
+    @classmethod
+    def _nonzero(cls, value: list[float] | None) -> list[float] | None:
+        if value is not None:
+            unit_quaternion(value)
+        return value
+
+    @field_validator("rotvec")
+    @classmethod
+    def _rotvec_bounded(cls, value: list[float] | None) -> list[float] | None:
+        if value is not None and max(abs(a) for a in value) > MAX_ANGLE:
+            raise ValueError(f"rotvec entries must be within +-{MAX_ANGLE:g} rad")
+        return value
+
+    @field_validator("matrix")
+    @classmethod
+    def _orthonormal(cls, value: list[list[float]] | None) -> list[list[float]] | None:
+        if value is None:
+            return value
+        m = np.asarray(value, dtype=np.float64)
+        with np.errstate(all="ignore"):
+            off = np.abs(m.T @ m - np.eye(3))
+            det = float(np.linalg.det(m)) if np.all(np.isfinite(off)) else float("nan")
+        if not np.all(off <= MATRIX_TOL):
+            worst = float(np.nanmax(off)) if np.any(np.isfinite(off)) else float("inf")
+            raise ValueError(f"matrix is not orthonormal: max |M^T M - I| = {worst:.3g} "
+                             f"> {MATRIX_TOL:g}")
+        if not abs(det - 1.0) <= MATRIX_TOL:
+            raise ValueError(f"matrix has determinant {det:.6g}; a rotation needs +1")
+        return value
+
+    @model_validator(mode="after")
+    def _exactly_one(self) -> Self:
+        forms = ("quaternion", "euler", "rotvec", "matrix")
+        given = [k for k in forms if getattr(self, k) is not None]
+        if len(given) != 1:
+            what = ", ".join(given) if given else "none"
+            raise ValueError(f"give exactly one of quaternion, euler, rotvec, matrix (got {what})")
+        return self
+
+    def to_quaternion(self) -> np.ndarray:
+        """Unit quaternion (w, x, y, z), sign as given (q and -q are one orientation)."""
+        if self.quaternion is not None:
+            return unit_quaternion(self.quaternion)
+        if self.euler is not None:
+            rot = ScipyRotation.from_euler(self.euler.sequence, self.euler.angles,
+                                           degrees=self.euler.degrees)
+        elif self.rotvec is not None:
+            rot = ScipyRotation.from_rotvec(self.rotvec)
+        else:
+            rot = ScipyRotation.from_matrix(self.matrix)
+        return unit_quaternion(rot.as_quat(scalar_first=True).tolist())

@@ -1,0 +1,107 @@
+"""``POST /episode`` and ``POST /episode/video``: a whole chained (or end-to-end) episode.
+
+The body is checked against the settings' caps and the loaded models on the
+event loop (cheap), so a bad request never takes a pool slot; only then is
+the episode queued. The same body and seed give the same record bit for bit:
+the executor resets its env with the seed and nothing else is random.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Query
+from fastapi.responses import Response
+
+from service.deps import ServiceDep, ServiceState
+from service.errors import ApiError, responses
+from service.render import RenderUnavailable
+from service.routers.common import invalid
+from service.schemas import EpisodeBody, EpisodeResponse, axis_vectors
+from trainer.executor import CHAIN_LENGTH, EpisodeRequest
+
+router = APIRouter(tags=["episode"])
+
+
+def to_request(body: EpisodeBody, state: ServiceState, record: str | None = None
+               ) -> EpisodeRequest:
+    """The trainer's request for a body, or a 422 naming the field that breaks a cap."""
+    cap = state.settings.max_steps_per_stage
+    if body.steps_per_stage > cap:
+        raise ApiError(422, "steps_too_large", f"steps_per_stage={body.steps_per_stage} exceeds "
+                       f"MAX_STEPS_PER_STAGE={cap}", "steps_per_stage")
+    if body.budget is not None and body.budget > CHAIN_LENGTH * cap:
+        raise ApiError(422, "steps_too_large", f"budget={body.budget} exceeds {CHAIN_LENGTH} x "
+                       f"MAX_STEPS_PER_STAGE={CHAIN_LENGTH * cap}", "budget")
+
+    def quat(rot: Any) -> list[float] | None:
+        return None if rot is None else rot.to_quaternion().tolist()
+
+    request = EpisodeRequest(
+        target=quat(body.target), rotation=quat(body.rotation), initial=quat(body.initial),
+        sequence=body.sequence, axes=axis_vectors(body.axes) if body.axes is not None else None,
+        policy=body.policy, mode=body.mode, split_large=body.split_large,
+        steps_per_stage=body.steps_per_stage, seed=body.seed,
+        record=record or body.record, budget=body.budget,
+    )
+    try:
+        state.workers.check(request)
+    except ValueError as exc:
+        raise invalid(exc) from None
+    return request
+
+
+async def _run(state: ServiceState, fn: Any, *args: Any) -> Any:
+    try:
+        return await state.pool.run(fn, *args)
+    except ValueError as exc:  # what check() cannot see before the run; none known
+        raise invalid(exc) from None
+
+
+@router.post("/episode", response_model=EpisodeResponse,
+             responses=responses(400, 401, 413, 415, 422, 503, 504))
+async def episode(body: EpisodeBody, state: ServiceDep) -> EpisodeResponse:
+    """Decompose the target, run every stage with its primitive, report how it went."""
+    start = time.perf_counter()
+    request = to_request(body, state)
+    record = await _run(state, state.workers.episode, request)
+    state.metrics.observe_episode(body.policy, body.mode, bool(record["success"]))
+    record["trajectory"] = record["trajectory"] or None
+    return EpisodeResponse(**record, elapsed_s=time.perf_counter() - start)
+
+
+@router.post(
+    "/episode/video",
+    response_class=Response,
+    responses={200: {"content": {"image/gif": {"schema": {"type": "string",
+                                                          "format": "binary"}}},
+                     "description": "Looping GIF of the rollout, captioned by stage."},
+               **responses(400, 401, 413, 415, 422, 503, 504)},
+)
+async def episode_video(
+    body: EpisodeBody,
+    state: ServiceDep,
+    size: Annotated[int, Query(ge=32, le=1024, description="Frame side (px); capped by "
+                                                           "VIDEO_MAX_SIZE.")] = 240,
+    max_frames: Annotated[int, Query(ge=2, le=2000, description="Frames at most; capped by "
+                                                                "VIDEO_MAX_FRAMES.")] = 100,
+) -> Response:
+    """The same episode as ``/episode`` for this body, rendered with cube and goal marker."""
+    settings = state.settings
+    if size > settings.video_max_size:
+        raise ApiError(422, "invalid_field", f"size={size} exceeds VIDEO_MAX_SIZE="
+                       f"{settings.video_max_size}", "size")
+    if max_frames > settings.video_max_frames:
+        raise ApiError(422, "invalid_field", f"max_frames={max_frames} exceeds VIDEO_MAX_FRAMES="
+                       f"{settings.video_max_frames}", "max_frames")
+    request = to_request(body, state, record="full")
+    try:
+        gif, record = await _run(state, state.workers.video, request, size, max_frames)
+    except RenderUnavailable as exc:
+        raise ApiError(503, "rendering_unavailable", str(exc)) from None
+    state.metrics.observe_episode(body.policy, body.mode, bool(record["success"]))
+    headers = {"X-Episode-Success": str(record["success"]).lower(),
+               "X-Episode-Angle-Error": repr(record["angle_error"]),
+               "X-Episode-Steps": str(record["steps"])}
+    return Response(gif, media_type="image/gif", headers=headers)

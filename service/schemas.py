@@ -1,0 +1,234 @@
+"""Request and response bodies, split by endpoint; the OpenAPI schema is generated from these.
+
+Limits that depend on settings (batch size, steps per stage) are checked in
+the handlers, so the committed ``openapi.yaml`` does not change with them.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal, Self
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, field_validator, model_validator
+
+from service.rotation import Rotation, Vec3, Vec4
+from trainer.decompose import ORTHO_TOL, SEQUENCES
+from trainer.networks import ACTION_DIM, GOAL_DIM, OBS_DIM
+
+SequenceName = Literal[(*SEQUENCES, "auto", "davenport")]  # type: ignore[valid-type]
+AxisName = Literal["x", "y", "z"]
+Axis = AxisName | Vec3
+AxesTriple = Annotated[list[Axis], Field(min_length=3, max_length=3)]
+BASIS = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
+
+
+class Strict(BaseModel):
+    """Unknown fields are refused (a typo such as 'seeed' must not silently use a default),
+    and values are not coerced ("yes" is no bool, 3.0 no step count)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+def axis_vectors(axes: list[Any]) -> list[list[float]]:
+    """Axis names to unit-less vectors (the decomposition normalises them)."""
+    return [list(BASIS[a]) if isinstance(a, str) else list(a) for a in axes]
+
+
+def _check_axes(axes: list[Any] | None) -> list[Any] | None:
+    """Non-zero axes with a2 orthogonal to a1 and a3: what a Davenport triple needs."""
+    if axes is None:
+        return axes
+    vecs = []
+    for i, v in enumerate(axis_vectors(axes)):
+        arr = np.asarray(v, dtype=np.float64)
+        scale = float(np.max(np.abs(arr)))
+        if scale == 0.0:
+            raise ValueError(f"axes[{i}] is the zero vector")
+        arr = arr / scale
+        vecs.append(arr / np.linalg.norm(arr))
+    for i in (0, 2):
+        dot = abs(float(vecs[i] @ vecs[1]))
+        if dot > ORTHO_TOL:
+            raise ValueError(f"Davenport axes need a2 orthogonal to a{i + 1}: "
+                             f"|a{i + 1} . a2| = {dot:.3g} > {ORTHO_TOL:g}")
+    return axes
+
+
+# --------------------------------------------------------------------------- /decompose
+class DecomposeRequest(Strict):
+    target: Rotation = Field(description="Goal orientation (world frame).")
+    initial: Rotation | None = Field(None, description="Start orientation; default identity.")
+    sequence: SequenceName = Field(
+        "zxz", description="Extrinsic axis sequence, 'auto' (fewest stages), or 'davenport' "
+                           "(with axes).")
+    axes: AxesTriple | None = Field(
+        None, description="Davenport triple (names or vectors); a2 orthogonal to a1 and a3.")
+    split_large: bool = Field(False, description="Run |angle| > pi/2 as a pi/2 step + the rest.")
+
+    @field_validator("axes")
+    @classmethod
+    def _axes_orthogonal(cls, value: list[Any] | None) -> list[Any] | None:
+        return _check_axes(value)
+
+    @model_validator(mode="after")
+    def _sequence_matches_axes(self) -> Self:
+        if self.axes is not None and self.sequence not in ("davenport",) \
+                and "sequence" in self.model_fields_set:
+            raise ValueError(f"give either sequence={self.sequence!r} or axes, not both")
+        if self.axes is None and self.sequence == "davenport":
+            raise ValueError("sequence 'davenport' needs axes: three axes a1, a2, a3")
+        return self
+
+
+class StageOut(BaseModel):
+    axis: str = Field(description="'x', 'y', 'z', or the axis coordinates for other axes.")
+    axis_vector: list[float]
+    angle: float = Field(description="Radians, extrinsic (about the world axis).")
+    goal: list[float] = Field(description="Absolute orientation after the stage, [w, x, y, z].")
+
+
+class DecomposeResponse(BaseModel):
+    sequence: str = Field(description="The sequence used ('auto' resolved).")
+    axes: list[list[float]]
+    angles: list[float] = Field(description="The three angles, first applied first.")
+    initial: list[float]
+    target: list[float]
+    relative: list[float] = Field(description="target * initial^-1, [w, x, y, z].")
+    n_rotations: int
+    stages: list[StageOut]
+    recomposition_error: float = Field(description="Angle (rad) from the last goal to target.")
+    elapsed_s: float
+
+
+# --------------------------------------------------------------------------- /act
+Row = list[FiniteFloat]
+
+
+def _rows(value: list[Any], width: int, name: str) -> list[Any]:
+    rows = value if value and isinstance(value[0], list) else [value]
+    for i, row in enumerate(rows):
+        if len(row) != width:
+            where = f"row {i} has" if rows is value else "has"
+            raise ValueError(f"{name} {where} {len(row)} values; expected {width}")
+    return value
+
+
+class ActRequest(Strict):
+    model: str = Field(min_length=1, max_length=200, description="A name from GET /models.")
+    observation: Row | list[Row] = Field(description=f"[{OBS_DIM}] or [B][{OBS_DIM}].")
+    desired_goal: Row | list[Row] = Field(description=f"[{GOAL_DIM}] or [B][{GOAL_DIM}].")
+
+    @field_validator("observation")
+    @classmethod
+    def _obs_width(cls, value: list[Any]) -> list[Any]:
+        return _rows(value, OBS_DIM, "observation")
+
+    @field_validator("desired_goal")
+    @classmethod
+    def _goal_width(cls, value: list[Any]) -> list[Any]:
+        return _rows(value, GOAL_DIM, "desired_goal")
+
+
+class ActResponse(BaseModel):
+    model: str
+    sha256: str
+    action: list[float] | list[list[float]] = Field(
+        description=f"[{ACTION_DIM}] or [B][{ACTION_DIM}].")
+    elapsed_s: float
+
+
+# --------------------------------------------------------------------------- /episode
+class EpisodeBody(Strict):
+    target: Rotation | None = Field(None, description="Absolute world-frame goal.")
+    rotation: Rotation | None = Field(
+        None, description="Or a rotation relative to the settled start: target = rotation * start.")
+    initial: Rotation | None = Field(
+        None, description="Start orientation; default the RotateZ task's seeded random start.")
+    sequence: SequenceName = "auto"
+    axes: AxesTriple | None = None
+    policy: str = Field("chained", min_length=1, max_length=200,
+                        description="'chained' or the name of an end-to-end model.")
+    mode: Literal["open_loop", "closed_loop"] = "open_loop"
+    split_large: bool = False
+    steps_per_stage: int = Field(100, ge=1, description="Capped by MAX_STEPS_PER_STAGE.")
+    budget: int | None = Field(
+        None, ge=1, description="Total steps for closed loop and end-to-end; default 3 stages.")
+    seed: int = Field(0, ge=0, le=2**63 - 1)
+    record: Literal["summary", "trajectory", "full"] = "trajectory"
+
+    @field_validator("axes")
+    @classmethod
+    def _axes_orthogonal(cls, value: list[Any] | None) -> list[Any] | None:
+        return _check_axes(value)
+
+    @model_validator(mode="after")
+    def _one_goal(self) -> Self:
+        if (self.target is None) == (self.rotation is None):
+            raise ValueError("give exactly one of target (absolute) and rotation (relative)")
+        return self
+
+
+class EpisodeStage(BaseModel):
+    axis: str | None = Field(description="None for an end-to-end model's single stage.")
+    angle: float
+    goal: list[float]
+    model: str
+    steps: int
+    success: bool
+    angle_error: float
+    attempt: int = Field(description="Closed-loop pass (0 in open loop).")
+
+
+class Trajectory(BaseModel):
+    quaternion: list[list[float]] = Field(description="[T][4] cube orientation, T = steps + 1.")
+    position: list[list[float]] = Field(description="[T][3] cube position.")
+    action: list[list[float]] | None = Field(None, description="[T-1][20] when record='full'.")
+    observation: list[list[float]] | None = Field(None, description="[T][61] when record='full'.")
+
+
+class EpisodeResponse(BaseModel):
+    success: bool
+    angle_error: float = Field(description="Final sign-invariant angle to target (rad).")
+    steps: int
+    dropped: bool
+    seed: int
+    sequence: str
+    target: list[float]
+    initial: list[float] = Field(description="The settled start orientation.")
+    stages: list[EpisodeStage]
+    trajectory: Trajectory | None = Field(description="None when record='summary'.")
+    models: dict[str, str] = Field(description="Model name -> sha256 of the weights used.")
+    elapsed_s: float
+
+
+# --------------------------------------------------------------------------- /models, health
+class ModelInfo(BaseModel):
+    name: str
+    task: str
+    axis: str | None
+    env_steps: int | None
+    success: float | None = Field(description="Measured success on its own task; null if none.")
+    evaluated_episodes: int | None
+    untrained: bool
+    sha256: str
+    versions: dict[str, str]
+
+
+class ModelsResponse(BaseModel):
+    models: list[ModelInfo]
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class Ready(BaseModel):
+    status: Literal["ready"] = "ready"
+    models: int
+    pool_threads: int
+
+
+__all__ = [
+    "ActRequest", "ActResponse", "DecomposeRequest", "DecomposeResponse", "EpisodeBody",
+    "EpisodeResponse", "Health", "ModelInfo", "ModelsResponse", "Ready", "Rotation", "Vec4",
+]

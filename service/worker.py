@@ -1,0 +1,85 @@
+"""What runs on the pool threads: decomposition, inference, episodes and videos.
+
+Each thread gets its own ``Executor`` (and so its own envs, reused episode
+after episode: MuJoCo data is allocated once per thread, never per request)
+and its own render envs. The policies themselves are shared; every call goes
+through ``DeadlinePolicy`` so a job past its deadline stops at its next step.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import numpy as np
+
+from service.pool import check_deadline
+from service.render import Renderer
+from trainer.checkpoint import Policy
+from trainer.decompose import decompose
+from trainer.executor import EpisodeRequest, Executor
+
+
+class DeadlinePolicy:
+    """A ``Policy`` whose ``act`` first checks the current job's deadline.
+
+    The executor calls ``act`` once per env step, which makes it the natural
+    place to cut a long episode off; everything else is the wrapped policy's.
+    """
+
+    def __init__(self, policy: Policy) -> None:
+        self._policy = policy
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._policy, name)
+
+    def act(self, observation: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
+        check_deadline()
+        return self._policy.act(observation, desired_goal)
+
+
+class Workers:
+    """The jobs, over one set of loaded models; safe to call from many threads at once."""
+
+    def __init__(self, models: dict[str, Policy]) -> None:
+        self.policies = dict(models)
+        self._wrapped: dict[str, Any] = {k: DeadlinePolicy(p) for k, p in models.items()}
+        self._local = threading.local()
+        self.renderer = Renderer()
+        # An executor holds no env until it runs, so one for validation costs nothing;
+        # it also fails start-up loudly if two primitives claim one axis.
+        self.checker = Executor(self._wrapped, max_batch=1)
+
+    def executor(self) -> Executor:
+        """This thread's executor (built on first use)."""
+        ex = getattr(self._local, "executor", None)
+        if ex is None:
+            ex = self._local.executor = Executor(self._wrapped, max_batch=1)
+        return ex
+
+    def check(self, request: EpisodeRequest) -> None:
+        """Validate against the loaded models without running: cheap, so done on the loop."""
+        self.checker.check(request)
+
+    @staticmethod
+    def decompose(target: np.ndarray, initial: np.ndarray | None, sequence: str,
+                  axes: list[list[float]] | None, split_large: bool) -> dict[str, Any]:
+        dec = decompose(target, initial, sequence, axes=axes, split_large=split_large)
+        return dec.to_dict()
+
+    def act(self, model: str, observation: list[Any], desired_goal: list[Any]) -> list[Any]:
+        action = self._wrapped[model].act(np.asarray(observation, dtype=np.float64),
+                                          np.asarray(desired_goal, dtype=np.float64))
+        return action.tolist()
+
+    def episode(self, request: EpisodeRequest) -> dict[str, Any]:
+        return self.executor().run(request).to_dict()
+
+    def video(self, request: EpisodeRequest, size: int, max_frames: int
+              ) -> tuple[bytes, dict[str, Any]]:
+        """The GIF and the episode's record without its trajectory (for headers and metrics)."""
+        record = self.executor().run(request).to_dict()
+        check_deadline()
+        gif = self.renderer.gif(record, size, max_frames)
+        record.pop("trajectory")
+        return gif, record

@@ -1,0 +1,22 @@
+"""Shared fixtures: small but real checkpoints, made through the project's own save path."""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+warnings.filterwarnings("ignore", message=".*AdroitHand.*")
+
+
+@pytest.fixture(scope="session")
+def tiny_models(tmp_path_factory):
+    """models/ with untrained rotate-x/y/z checkpoints (hidden 32) for executor/service tests."""
+    from trainer.checkpoint import save_untrained
+
+    root = tmp_path_factory.mktemp("models")
+    for i, task in enumerate(("rotate-x", "rotate-y", "rotate-z")):
+        save_untrained(root / task, task, hidden=32, seed=i)
+    return root

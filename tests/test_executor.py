@@ -1,0 +1,275 @@
+"""The chained executor on real MuJoCo with real (small, untrained) checkpoints."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from trainer.checkpoint import Policy, read_manifest, save_policy, save_untrained
+from trainer.decompose import decompose
+from trainer.executor import (
+    MAX_ATTEMPTS,
+    MIN_STAGE_ANGLE,
+    EpisodeRecord,
+    EpisodeRequest,
+    Executor,
+)
+from trainer.rotations import SUCCESS_THRESHOLD, angle_between, quat_from_axis_angle, quat_mul
+from trainer.tasks import make_env
+
+SPS = 12  # steps per stage: small, the tests check bookkeeping, not skill
+ZXZ = quat_mul(quat_from_axis_angle("z", 0.7),
+               quat_mul(quat_from_axis_angle("x", 1.2), quat_from_axis_angle("z", -0.5)))
+
+
+def _dropper(path, task="rotate-z"):
+    """A real checkpoint whose actor saturates every actuator at -1: that drops the cube.
+
+    (Measured: a constant -1 action drops the cube off the palm within 9-42
+    steps for seeds 0-2; the tests use seed 1, 9 steps.)
+    """
+    save_untrained(path, task, hidden=32)
+    policy = Policy.load(path)
+    weights = {k: v.detach().numpy().copy() for k, v in policy.actor.state_dict().items()}
+    last = max(k for k in weights if k.endswith(".weight"))
+    weights[last][:] = 0.0
+    weights[last.replace("weight", "bias")][:] = -10.0
+    manifest = {k: v for k, v in read_manifest(path).items()
+                if k not in ("sha256", "shapes", "weights", "format_version")}
+    save_policy(path, weights, policy.stats, {**manifest, "name": "dropper"})
+    return Policy.load(path)
+
+
+@pytest.fixture(scope="module")
+def models(tiny_models, tmp_path_factory):
+    out = {d.name: Policy.load(d) for d in sorted(tiny_models.iterdir())}
+    root = tmp_path_factory.mktemp("e2e")
+    save_untrained(root / "rotate-xyz", "rotate-xyz", hidden=32, seed=7)
+    out["rotate-xyz"] = Policy.load(root / "rotate-xyz")
+    return out
+
+
+@pytest.fixture(scope="module")
+def executor(models):
+    return Executor(models)
+
+
+def _same(a: EpisodeRecord, b: EpisodeRecord) -> bool:
+    """Bitwise: JSON of floats is exact (repr round-trips), arrays compared as arrays."""
+    return (json.dumps(a.to_dict()) == json.dumps(b.to_dict())
+            and a.trajectory.keys() == b.trajectory.keys()
+            and all(np.array_equal(a.trajectory[k], b.trajectory[k]) for k in a.trajectory))
+
+
+def test_open_loop_stage_records_are_consistent(executor):
+    req = EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS, seed=3)
+    rec = executor.run(req)
+    start = np.array(rec.initial)
+    plan = decompose(rec.target, start, "zxz")
+    assert [s.axis for s in rec.stages] == ["z", "x", "z"]
+    assert [s.goal for s in rec.stages] == [s.goal for s in plan.stages]
+    assert [s.angle for s in rec.stages] == pytest.approx([-0.5, 1.2, 0.7])
+    assert all(s.steps == SPS and s.attempt == 0 for s in rec.stages)  # full budget each
+    assert rec.steps == sum(s.steps for s in rec.stages) == 3 * SPS
+    assert rec.success == (rec.angle_error < SUCCESS_THRESHOLD) and not rec.dropped
+    # the target is the rotation applied to the settled start
+    assert angle_between(quat_mul(ZXZ, start), rec.target) < 1e-12
+    quat = rec.trajectory["quaternion"]
+    assert quat.shape == (rec.steps + 1, 4)
+    assert rec.trajectory["position"].shape == (rec.steps + 1, 3)
+    assert np.array_equal(quat[0], start)
+    for k, stage in enumerate(rec.stages):
+        at_end = quat[(k + 1) * SPS]
+        assert stage.angle_error == pytest.approx(float(angle_between(at_end, stage.goal)), abs=0)
+        assert stage.success == (stage.angle_error < SUCCESS_THRESHOLD)
+    assert rec.angle_error == float(angle_between(quat[-1], rec.target))
+    assert set(rec.models) == {"rotate-x", "rotate-z"}
+    json.dumps(rec.to_dict())  # JSON-ready
+    # the settled start is the RotateZ task's start for the seed
+    env = make_env("rotate-z")
+    env.reset(seed=3)
+    assert np.array_equal(env.cube_pose()[3:], start)
+
+
+def test_same_request_same_record_bit_for_bit(executor):
+    req = EpisodeRequest(rotation=ZXZ, sequence="auto", steps_per_stage=SPS, seed=5, record="full")
+    first = executor.run(req)
+    executor.run(EpisodeRequest(rotation=ZXZ, sequence="xyx", steps_per_stage=SPS, seed=9))
+    again = executor.run(req)
+    assert _same(first, again)
+    assert first.sequence in ("zxz", "zyz", "xyx", "xzx", "yxy", "yzy")
+    traj = first.trajectory
+    assert traj["action"].shape == (first.steps, 20)
+    assert traj["observation"].shape == (first.steps + 1, 61)
+    assert np.array_equal(traj["observation"][:, 57:61], traj["quaternion"])
+    other = executor.run(EpisodeRequest(rotation=ZXZ, sequence="auto", steps_per_stage=SPS, seed=6))
+    assert other.initial != first.initial
+
+
+def test_run_batch_equals_run_one_by_one(models, executor):
+    requests = [
+        EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS, seed=1),
+        EpisodeRequest(rotation=ZXZ, sequence="yzy", steps_per_stage=SPS, seed=2, record="full"),
+        EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS, seed=3,
+                       mode="closed_loop"),
+        EpisodeRequest(target=(0.0, 1.0, 0.0, 0.0), sequence="zyz", steps_per_stage=SPS, seed=4,
+                       split_large=True, record="summary"),
+        EpisodeRequest(rotation=ZXZ, policy="rotate-xyz", steps_per_stage=SPS, seed=5),
+        EpisodeRequest(rotation=ZXZ, axes=("z", "x", "z"), steps_per_stage=SPS, seed=6,
+                       initial=(0.9, 0.0, 0.0, 0.3)),
+    ] + [EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS, seed=s)
+         for s in range(10, 30)]  # 26 episodes: more than one inference block of 16
+    one_by_one = [executor.run(r) for r in requests]
+    calls = []
+    batched_executor = Executor(models)
+    for policy in batched_executor.primitives.values():
+        original = policy.act
+
+        def counted(o, g, _orig=original, _name=policy.name):
+            calls.append((_name, len(o)))
+            return _orig(o, g)
+
+        policy.act = counted
+    try:
+        batched = batched_executor.run_batch(requests)
+    finally:
+        for policy in batched_executor.primitives.values():
+            del policy.act
+    assert all(_same(a, b) for a, b in zip(batched, one_by_one, strict=True))
+    # lockstep: per step one call per policy, not one per episode
+    z_rows = [n for name, n in calls if name == "rotate-z"]
+    assert max(z_rows) >= 21 and len(calls) < sum(r.steps for r in one_by_one) / 4
+    # and in smaller batches too (other neighbours, other block positions)
+    small = Executor(models, max_batch=5).run_batch(requests[::-1])[::-1]
+    assert all(_same(a, b) for a, b in zip(small, one_by_one, strict=True))
+
+
+def test_policy_rows_do_not_depend_on_their_batch(models):
+    """What run_batch's bitwise claim rests on: Policy.act pads to fixed blocks."""
+    policy = models["rotate-z"]
+    rng = np.random.default_rng(0)
+    o, g = rng.normal(size=(40, 61)) * 3, rng.normal(size=(40, 7))
+    alone = np.stack([policy.act(o[i], g[i]) for i in range(40)])
+    for n in (2, 15, 16, 17, 40):
+        idx = rng.permutation(40)[:n]
+        assert np.array_equal(policy.act(o[idx], g[idx]), alone[idx])
+
+
+def test_drop_ends_the_episode_as_a_failure(models, tmp_path):
+    dropper = _dropper(tmp_path / "rotate-z")
+    executor = Executor({**models, "rotate-z": dropper})
+    rec = executor.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=100, seed=1))
+    assert rec.dropped and not rec.success
+    assert len(rec.stages) == 1 and rec.stages[0].model == "dropper"
+    assert rec.steps == rec.stages[0].steps < 100
+    assert rec.trajectory["position"][-1, 2] < 0.1  # the cube's centre is off the palm
+    assert rec.trajectory["quaternion"].shape == (rec.steps + 1, 4)
+    closed = executor.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=100,
+                                         seed=1, mode="closed_loop"))
+    assert closed.dropped and closed.steps == rec.steps and len(closed.stages) == 1
+
+
+def test_end_to_end_runs_through_the_same_executor(executor):
+    rec = executor.run(EpisodeRequest(rotation=ZXZ, policy="rotate-xyz", steps_per_stage=SPS,
+                                      seed=3))
+    chained = executor.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS,
+                                          seed=3))
+    assert rec.initial == chained.initial and rec.target == chained.target  # same episode
+    assert rec.sequence == "end-to-end" and len(rec.stages) == 1
+    stage = rec.stages[0]
+    assert stage.axis is None and stage.model == "rotate-xyz" and stage.goal == rec.target
+    assert rec.steps == stage.steps == 3 * SPS  # the chain's total budget
+    assert stage.angle == pytest.approx(float(angle_between(rec.initial, rec.target)))
+    assert rec.models == {"rotate-xyz": executor.models["rotate-xyz"].sha256}
+    short = executor.run(EpisodeRequest(rotation=ZXZ, policy="rotate-xyz", steps_per_stage=SPS,
+                                        seed=3, budget=SPS))
+    assert short.steps == SPS
+    assert np.array_equal(short.trajectory["quaternion"], rec.trajectory["quaternion"][:SPS + 1])
+
+
+def test_closed_loop_re_decomposes_from_the_actual_pose(executor):
+    req = EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS, seed=3,
+                         mode="closed_loop")
+    rec = executor.run(req)
+    quat = rec.trajectory["quaternion"]
+    assert rec.steps == sum(s.steps for s in rec.stages) <= 3 * SPS
+    if not rec.success:
+        assert rec.steps == 3 * SPS  # retries while budget is left
+    assert rec.stages[0].goal == decompose(rec.target, rec.initial, "zxz").stages[0].goal
+    t = 0
+    for prev, stage in zip(rec.stages, rec.stages[1:], strict=False):
+        t += prev.steps
+        plan = [s for s in decompose(rec.target, quat[t], "zxz").stages
+                if abs(s.angle) > MIN_STAGE_ANGLE]
+        assert stage.goal == plan[0].goal and stage.axis == plan[0].axis
+    open_loop = executor.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS,
+                                            seed=3))
+    assert [s.goal for s in rec.stages[1:]] != [s.goal for s in open_loop.stages[1:]]
+    attempts = [s.attempt for s in rec.stages]
+    assert attempts == sorted(attempts) and attempts[-1] < MAX_ATTEMPTS
+    # a budget of nine stages makes the pass counter advance
+    long = executor.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=4, seed=3,
+                                       mode="closed_loop", budget=36))
+    if not (long.success or long.dropped):
+        assert long.stages[-1].attempt >= 1
+        assert long.steps == 36 or long.stages[-1].attempt == MAX_ATTEMPTS - 1
+
+
+def test_split_large_runs_quarter_turns(executor):
+    rot = quat_from_axis_angle("y", 2.6)
+    rec = executor.run(EpisodeRequest(rotation=rot, sequence="zyz", split_large=True,
+                                      steps_per_stage=SPS, seed=2, record="summary"))
+    assert [s.axis for s in rec.stages] == ["y", "y"]
+    assert [s.angle for s in rec.stages] == pytest.approx([np.pi / 2, 2.6 - np.pi / 2])
+    assert rec.trajectory == {} and rec.to_dict()["trajectory"] == {}
+
+
+def test_initial_pose_is_settled_then_used(executor):
+    initial = quat_from_axis_angle("z", 1.0)
+    target = quat_mul(quat_from_axis_angle("x", np.pi / 2), initial)
+    rec = executor.run(EpisodeRequest(target=target, initial=initial, sequence="zxz",
+                                      steps_per_stage=SPS, seed=0))
+    assert angle_between(rec.initial, initial) < 0.3  # settled near the requested pose
+    assert rec.target == tuple(target)
+    assert angle_between(rec.stages[-1].goal, target) < 1e-9
+
+
+@pytest.mark.parametrize(("fields", "match"), [
+    ({}, "exactly one of target and rotation"),
+    ({"rotation": ZXZ, "target": ZXZ}, "exactly one"),
+    ({"rotation": (0, 0, 0, 0)}, "rotation"),
+    ({"rotation": (1, 0, 0)}, "rotation"),
+    ({"rotation": ZXZ, "initial": (1, float("nan"), 0, 0)}, "initial"),
+    ({"rotation": ZXZ, "steps_per_stage": 0}, "steps_per_stage"),
+    ({"rotation": ZXZ, "steps_per_stage": 1001}, "steps_per_stage"),
+    ({"rotation": ZXZ, "steps_per_stage": 2.5}, "steps_per_stage"),
+    ({"rotation": ZXZ, "budget": 0}, "budget"),
+    ({"rotation": ZXZ, "budget": 10**6}, "budget"),
+    ({"rotation": ZXZ, "sequence": "zzz"}, "sequence"),
+    ({"rotation": ZXZ, "axes": ("z", "x", "z"), "sequence": "zxz"}, "sequence"),
+    ({"rotation": ZXZ, "axes": ("z", "x")}, "axes"),
+    ({"rotation": ZXZ, "axes": ("z", "w", "z")}, "axes"),
+    ({"rotation": ZXZ, "axes": ((1, 1, 0), (0, 0, 1), (1, 1, 0))}, "axes: no primitive"),
+    ({"rotation": ZXZ, "axes": ("x", (1, 1, 0), "x")}, "axes: Davenport axes must"),
+    ({"rotation": ZXZ, "mode": "loop"}, "mode"),
+    ({"rotation": ZXZ, "record": "all"}, "record"),
+    ({"rotation": ZXZ, "seed": -1}, "seed"),
+    ({"rotation": ZXZ, "policy": "rotate-w"}, "policy"),
+])
+def test_bad_requests_name_the_field(executor, fields, match):
+    with pytest.raises(ValueError, match=match):
+        executor.run_batch([EpisodeRequest(rotation=ZXZ, steps_per_stage=SPS),
+                            EpisodeRequest(**fields)])
+
+
+def test_missing_primitive_is_refused_before_running(models):
+    only_z = Executor({"rotate-z": models["rotate-z"]})
+    with pytest.raises(ValueError, match="sequence: no primitive for axis x"):
+        only_z.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS))
+    with pytest.raises(ValueError, match="auto"):
+        only_z.run(EpisodeRequest(rotation=ZXZ, steps_per_stage=SPS))
+    xz = Executor({k: models[k] for k in ("rotate-x", "rotate-z")})
+    assert xz.candidates == ("zxz", "xzx")
+    assert xz.run(EpisodeRequest(rotation=ZXZ, steps_per_stage=2)).sequence in xz.candidates

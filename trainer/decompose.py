@@ -1,0 +1,448 @@
+"""Davenport decomposition of a goal orientation into one-axis rotation stages.
+
+The hand can only execute rotations about one fixed (world) axis at a time, so a
+3D goal is split into three *extrinsic* elementary rotations (the paper's
+Davenport chained rotations): ``R_rel = R_a3(c) R_a2(b) R_a1(a)``, first angle
+applied first, where ``R_rel = R_target R_initial^-1``. Each non-zero angle
+becomes a :class:`Stage` whose ``goal`` is the absolute orientation the cube
+should have after it; the executor hands those goals to the primitives.
+
+One solver serves every axis triple. With ``a2`` orthogonal to ``a1`` and
+``a3``, ``a3 = R_a2(lam) a1`` for some ``lam`` (0 for proper Euler sequences,
+-+pi/2 for Tait-Bryan ones), so ``R_a3(c) = R_a2(lam) R_a1(c) R_a2(-lam)`` and
+``R_a2(-lam) R_rel = R_a1(c) R_a2(b - lam) R_a1(a)``: a proper sequence about
+``a1, a2, a1``. Expressed in the frame (a1, a2, a1 x a2) that is the x-y-x
+sequence, whose angles come straight from the quaternion with ``atan2`` only
+(no ``arccos``/``arcsin``), which keeps full float64 precision up to and at
+gimbal lock. scipy's ``as_euler``/``as_davenport`` are not used: they warn and
+pick their own convention at gimbal lock, and we need the choice between the
+two equivalent angle triples to follow our stage-count rule.
+
+Quaternions are (w, x, y, z), as in :mod:`trainer.rotations`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from trainer.rotations import AXES, canonical, quat_from_axis_angle, quat_mul
+
+PROPER_SEQUENCES: tuple[str, ...] = ("zxz", "zyz", "xyx", "xzx", "yxy", "yzy")
+TAIT_BRYAN_SEQUENCES: tuple[str, ...] = ("xyz", "xzy", "yxz", "yzx", "zxy", "zyx")
+SEQUENCES: tuple[str, ...] = PROPER_SEQUENCES + TAIT_BRYAN_SEQUENCES
+
+ANGLE_TOL = 1e-6
+"""Angles (rad) with ``|a| < ANGLE_TOL`` are not turned into stages.
+
+Such a stage is far below what a primitive can resolve (success is 0.1 rad) and
+would only cost 100 env steps. Dropping one is the only source of
+recomposition error beyond float rounding: ``recomposition_error`` is then at
+most the sum of the dropped angles, counting an outer pair that merged (middle
+dropped) into a stage under ANGLE_TOL, so < 3 * ANGLE_TOL; otherwise < 1e-9.
+The ``angles`` field keeps the exact values, so it always recomposes exactly.
+"""
+
+ORTHO_TOL = 1e-9
+"""Largest ``|a1 . a2|`` / ``|a2 . a3|`` (unit axes) accepted as orthogonal.
+
+The solver relies on exact orthogonality; any skew shows up one-to-one as
+recomposition error, so it is kept at the precision we promise.
+"""
+
+_NOISE = 1e-12
+"""Angles this close to 0 or +-pi are float noise and snapped (error <= 1e-12)."""
+
+_GIMBAL = 1e-12
+"""|sin(b/2)| or |cos(b/2)| under this is treated as exact gimbal lock."""
+
+_PARALLEL = 1e-13
+"""|u x v| under this makes two stage axes one axis, so their stages can merge."""
+
+_TIE = 1e-12
+"""Total rotations closer than this count as equal (then the first option wins)."""
+
+Quaternion = np.ndarray
+Vec3 = tuple[float, float, float]
+Quat4 = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One primitive rotation: ``angle`` rad about ``axis``, ending at ``goal``."""
+
+    axis: str
+    axis_vector: Vec3
+    angle: float
+    goal: Quat4
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "axis": self.axis,
+            "axis_vector": list(self.axis_vector),
+            "angle": self.angle,
+            "goal": list(self.goal),
+        }
+
+
+@dataclass(frozen=True)
+class Decomposition:
+    """A goal split into extrinsic elementary rotations, and the stages to run."""
+
+    sequence: str
+    axes: tuple[Vec3, ...]
+    angles: tuple[float, float, float]
+    initial: Quat4
+    target: Quat4
+    relative: Quat4
+    stages: tuple[Stage, ...]
+    recomposition_error: float
+
+    @property
+    def n_rotations(self) -> int:
+        return len(self.stages)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: plain lists and Python floats only."""
+        return {
+            "sequence": self.sequence,
+            "axes": [list(a) for a in self.axes],
+            "angles": list(self.angles),
+            "initial": list(self.initial),
+            "target": list(self.target),
+            "relative": list(self.relative),
+            "stages": [s.to_dict() for s in self.stages],
+            "n_rotations": self.n_rotations,
+            "recomposition_error": self.recomposition_error,
+        }
+
+
+# ---------------------------------------------------------------- validation
+
+
+def _as_quat(q: Any, name: str) -> Quaternion:
+    """A canonical unit quaternion, or ValueError saying what is wrong with ``q``."""
+    arr = np.asarray(q, dtype=np.float64)
+    if arr.shape != (4,):
+        raise ValueError(f"{name} quaternion must have shape (4,) (w, x, y, z), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} quaternion has non-finite values: {arr.tolist()}")
+    if np.linalg.norm(arr) < 1e-12:
+        raise ValueError(f"{name} quaternion has zero norm: {arr.tolist()}")
+    return canonical(arr)
+
+
+def _as_axis(v: Any, name: str) -> np.ndarray:
+    arr = np.asarray(v, dtype=np.float64)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be a finite 3-vector, got {v!r}")
+    norm = np.linalg.norm(arr)
+    if norm < 1e-12:
+        raise ValueError(f"{name} has zero length")
+    return arr / norm
+
+
+def _davenport_axes(axes: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit axes (a1, a2, a3); ValueError unless a2 is orthogonal to a1 and a3.
+
+    Orthogonality is what makes three extrinsic rotations reach every
+    orientation (and what the solver's reduction needs).
+    """
+    if axes is None or len(axes) != 3:
+        raise ValueError("sequence='davenport' needs axes=(a1, a2, a3), three 3-vectors")
+    a1, a2, a3 = (_as_axis(v, f"Davenport axis a{i + 1}") for i, v in enumerate(axes))
+    for name, other in (("a1", a1), ("a3", a3)):
+        dot = float(np.dot(other, a2))
+        if abs(dot) > ORTHO_TOL:
+            raise ValueError(
+                f"Davenport axes must have the middle axis a2 orthogonal to {name}: "
+                f"|{name} . a2| = {abs(dot):.3g} > {ORTHO_TOL:g}"
+            )
+    return a1, a2, a3
+
+
+def _resolve_axes(sequence: str, axes: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    if sequence == "davenport":
+        return _davenport_axes(axes)
+    if axes is not None:
+        raise ValueError(f"axes are only used with sequence='davenport', not {sequence!r}")
+    if sequence not in SEQUENCES:
+        upper = sequence.isupper()
+        hint = " (upper case is intrinsic; only extrinsic is supported)" if upper else ""
+        raise ValueError(
+            f"unknown sequence {sequence!r}{hint}; expected one of {', '.join(SEQUENCES)}, "
+            "'auto' or 'davenport'"
+        )
+    return AXES[sequence[0]], AXES[sequence[1]], AXES[sequence[2]]
+
+
+# ---------------------------------------------------------------- angles
+
+
+def _wrap(angle: float) -> float:
+    """Angle in (-pi, pi]; noise around 0 and +-pi snapped to 0 and +pi.
+
+    pi and -pi are one rotation; always reporting +pi makes equal rotations give
+    equal angle triples.
+    """
+    wrapped = float(np.pi - (np.pi - angle) % (2.0 * np.pi))
+    if abs(wrapped) < _NOISE:
+        return 0.0
+    if wrapped > np.pi - _NOISE or wrapped <= -np.pi:
+        return float(np.pi)
+    return wrapped
+
+
+def _solve_xyx(q: Quaternion) -> tuple[float, float, float]:
+    """Extrinsic x-y-x angles (a, b, c), b in [0, pi], of the unit quaternion ``q``.
+
+    q_x(c) q_y(b) q_x(a) = (cos(b/2) cos s, cos(b/2) sin s, sin(b/2) cos d,
+    sin(b/2) sin d) with s = (a + c)/2, d = (c - a)/2. At gimbal lock only s (b = 0)
+    or d (b = pi) is defined; we then set c = 0 so the whole turn is in the first
+    angle, which is deterministic and exact.
+    """
+    w, x, y, z = q
+    cos_half, sin_half = np.hypot(w, x), np.hypot(y, z)
+    b = 2.0 * np.arctan2(sin_half, cos_half)
+    if sin_half <= _GIMBAL:
+        s = np.arctan2(x, w)
+        return _wrap(2.0 * s), _wrap(b), 0.0
+    if cos_half <= _GIMBAL:
+        d = np.arctan2(z, y)
+        return _wrap(-2.0 * d), _wrap(b), 0.0
+    s, d = np.arctan2(x, w), np.arctan2(z, y)
+    return _wrap(s - d), _wrap(b), _wrap(s + d)
+
+
+def _angle_triples(
+    relative: Quaternion, a1: np.ndarray, a2: np.ndarray, a3: np.ndarray
+) -> list[tuple[float, float, float]]:
+    """Both angle triples (a, b, c) with R_a3(c) R_a2(b) R_a1(a) = relative.
+
+    See the module docstring for the reduction to x-y-x. The second triple is
+    (a + pi, 2 lam - b, c + pi): for proper sequences (a+pi, -b, c+pi), for
+    Tait-Bryan (a+pi, pi-b, c+pi), all mod 2 pi.
+    """
+    n = np.cross(a1, a2)
+    n /= np.linalg.norm(n)
+    lam = float(np.arctan2(-np.dot(n, a3), np.dot(a1, a3)))
+    m = quat_mul(quat_from_axis_angle(a2, -lam), relative)
+    core = np.array([m[0], a1 @ m[1:], a2 @ m[1:], n @ m[1:]])
+    a, b, c = _solve_xyx(core / np.linalg.norm(core))
+    first = (a, _wrap(b + lam), c)
+    second = (_wrap(a + np.pi), _wrap(lam - b), _wrap(c + np.pi))
+    return [first, second]
+
+
+# ---------------------------------------------------------------- stages
+
+
+def stage_goals(
+    initial: Any, axes_vectors: Sequence[Any], angles: Sequence[float]
+) -> list[Quaternion]:
+    """Absolute goals after each stage: goal_k = R(axis_k, angle_k) goal_{k-1}.
+
+    Left multiplication because the primitives rotate about *world* axes;
+    goal_{-1} is ``initial``. Each goal is canonical (w >= 0).
+    """
+    goal = _as_quat(initial, "initial")
+    goals = []
+    for axis, angle in zip(axes_vectors, angles, strict=True):
+        goal = canonical(quat_mul(quat_from_axis_angle(np.asarray(axis, float), angle), goal))
+        goals.append(goal)
+    return goals
+
+
+def _axis_name(v: np.ndarray) -> str:
+    """'x'/'y'/'z' for a basis axis (so the executor can pick the primitive)."""
+    for name, basis in AXES.items():
+        if np.allclose(v, basis, rtol=0.0, atol=1e-12):
+            return name
+    return "[" + ", ".join(repr(round(float(c), 6)) for c in v) + "]"
+
+
+def _plan(axes: Sequence[np.ndarray], angles: Sequence[float]) -> list[tuple[np.ndarray, float]]:
+    """(axis, angle) stages: drop |angle| < ANGLE_TOL, merge neighbours on one axis.
+
+    Merging only happens once a stage between them was dropped (e.g. the middle
+    of a-b-a near gimbal lock); R_u(c) R_u(a) = R_u(a + c) exactly, so it costs
+    no precision and saves a stage.
+    """
+    plan: list[tuple[np.ndarray, float]] = []
+    for axis, angle in zip(axes, angles, strict=True):
+        if abs(angle) < ANGLE_TOL:
+            continue
+        if plan and np.linalg.norm(np.cross(plan[-1][0], axis)) < _PARALLEL:
+            prev_axis, prev_angle = plan.pop()
+            angle = _wrap(prev_angle + np.sign(np.dot(prev_axis, axis)) * angle)
+            axis = prev_axis
+            if abs(angle) < ANGLE_TOL:
+                continue
+        plan.append((axis, angle))
+    return plan
+
+
+def _stages(initial: Quaternion, plan: Sequence[tuple[np.ndarray, float]]) -> tuple[Stage, ...]:
+    goals = stage_goals(initial, [a for a, _ in plan], [t for _, t in plan])
+    return tuple(
+        Stage(
+            axis=_axis_name(axis),
+            axis_vector=_vec(axis),
+            angle=float(angle),
+            goal=_vec(goal),
+        )
+        for (axis, angle), goal in zip(plan, goals, strict=True)
+    )
+
+
+def _vec(v: np.ndarray) -> tuple[float, ...]:
+    return tuple(float(c) for c in v)
+
+
+def _error(q1: Quaternion, q2: Quaternion) -> float:
+    """Sign-invariant angle between two unit quaternions, accurate near 0.
+
+    ``rotations.angle_between`` goes through arccos, whose resolution near 0 is
+    about 1e-8 rad: too coarse to check 1e-9. atan2 of the relative
+    quaternion's vector and scalar parts is exact to rounding.
+    """
+    rel = quat_mul(np.asarray(q1, float) * np.array([1.0, -1.0, -1.0, -1.0]), q2)
+    return float(2.0 * np.arctan2(np.linalg.norm(rel[1:]), abs(rel[0])))
+
+
+def _total(plan: Sequence[tuple[np.ndarray, float]]) -> float:
+    return sum(abs(t) for _, t in plan)
+
+
+def _better(plan: Sequence[Any], best: Sequence[Any]) -> bool:
+    """Fewer stages first, then the smaller total rotation; ties keep ``best``."""
+    if len(plan) != len(best):
+        return len(plan) < len(best)
+    return _total(plan) < _total(best) - _TIE
+
+
+# ---------------------------------------------------------------- public API
+
+
+def decompose(
+    target: Any,
+    initial: Any = None,
+    sequence: str = "zxz",
+    *,
+    axes: Any = None,
+    split_large: bool = False,
+    candidates: Sequence[str] = PROPER_SEQUENCES,
+    rule: Callable[[Any, Any, Sequence[str]], str] | None = None,
+) -> Decomposition:
+    """Split ``target`` (reached from ``initial``) into extrinsic one-axis stages.
+
+    ``sequence`` is one of :data:`SEQUENCES`, ``"auto"`` (the sequence picked by
+    :func:`choose_sequence` among ``candidates`` with ``rule``; the result names
+    the chosen one), or ``"davenport"`` with ``axes=(a1, a2, a3)``.
+
+    Of the two angle triples that give the rotation, the one with fewer stages
+    wins, then the one with the smaller total rotation, so a target built from n
+    elementary rotations of the sequence comes back as n stages whatever their
+    signs. ``split_large`` applies :func:`split_large_stages` (the paper's
+    +-pi/2 trick) after that choice.
+    """
+    q_target = _as_quat(target, "target")
+    q_initial = _as_quat([1.0, 0.0, 0.0, 0.0] if initial is None else initial, "initial")
+    if sequence == "auto":
+        sequence = choose_sequence(q_target, q_initial, candidates, rule)
+    a1, a2, a3 = _resolve_axes(sequence, axes)
+    relative = canonical(quat_mul(q_target, q_initial * np.array([1.0, -1.0, -1.0, -1.0])))
+    best_angles, best_plan = None, None
+    for angles in _angle_triples(relative, a1, a2, a3):
+        plan = _plan((a1, a2, a3), angles)
+        if best_plan is None or _better(plan, best_plan):
+            best_angles, best_plan = angles, plan
+    stages = _stages(q_initial, best_plan)
+    reached = np.asarray(stages[-1].goal) if stages else q_initial
+    dec = Decomposition(
+        sequence=sequence,
+        axes=(_vec(a1), _vec(a2), _vec(a3)),
+        angles=tuple(float(t) for t in best_angles),
+        initial=_vec(q_initial),
+        target=_vec(q_target),
+        relative=_vec(relative),
+        stages=stages,
+        recomposition_error=_error(reached, q_target),
+    )
+    return split_large_stages(dec) if split_large else dec
+
+
+def split_large_stages(dec: Decomposition) -> Decomposition:
+    """Run every stage with |angle| > pi/2 as a sign(angle) pi/2 stage, then the rest.
+
+    The paper's "large rotation" trick: the primitives are reliable over quarter
+    turns, where the cube ends face down. A remainder under ANGLE_TOL is dropped
+    like any other tiny stage. Goals and the error are recomputed; ``angles``
+    stays the triple. Idempotent.
+    """
+    plan: list[tuple[np.ndarray, float]] = []
+    for stage in dec.stages:
+        axis = np.asarray(stage.axis_vector)
+        if abs(stage.angle) <= np.pi / 2:
+            plan.append((axis, stage.angle))
+            continue
+        quarter = float(np.copysign(np.pi / 2, stage.angle))
+        plan.append((axis, quarter))
+        rest = stage.angle - quarter
+        if abs(rest) >= ANGLE_TOL:
+            plan.append((axis, rest))
+    initial = np.asarray(dec.initial)
+    stages = _stages(initial, plan)
+    reached = np.asarray(stages[-1].goal) if stages else initial
+    return replace(dec, stages=stages, recomposition_error=_error(reached, np.asarray(dec.target)))
+
+
+def fewest_stages_rule(target: Any, initial: Any, candidates: Sequence[str]) -> str:
+    """The default "auto" rule: fewest stages, then smallest total |angle|, then order.
+
+    Fewer stages first because every hand-over between primitives loses
+    accuracy (the paper's 1 -> 2 -> 3 rotation drop); then the least rotation,
+    since time and drop risk grow with it. Ties (within 1e-12 rad) go to the
+    earlier candidate, so the choice is deterministic.
+    """
+    best_name, best_plan = None, None
+    for name in candidates:
+        dec = decompose(target, initial, name)
+        plan = [(None, s.angle) for s in dec.stages]
+        if best_plan is None or _better(plan, best_plan):
+            best_name, best_plan = name, plan
+    if best_name is None:
+        raise ValueError("choose_sequence needs at least one candidate sequence")
+    return best_name
+
+
+DEFAULT_RULE: Callable[[Any, Any, Sequence[str]], str] = fewest_stages_rule
+"""Rule behind ``sequence="auto"``; replace it (e.g. by one learned from
+evaluation results) by assigning this name or passing ``rule=``."""
+
+
+def choose_sequence(
+    target: Any,
+    initial: Any = None,
+    candidates: Sequence[str] = PROPER_SEQUENCES,
+    rule: Callable[[Any, Any, Sequence[str]], str] | None = None,
+) -> str:
+    """The sequence ``sequence="auto"`` uses: ``rule`` (default DEFAULT_RULE) over candidates.
+
+    DEFAULT_RULE is looked up at call time, so reassigning it changes "auto".
+    """
+    candidates = tuple(candidates)
+    for name in candidates:
+        if name not in SEQUENCES:
+            raise ValueError(f"unknown candidate sequence {name!r}; expected some of {SEQUENCES}")
+    if not candidates:
+        raise ValueError("choose_sequence needs at least one candidate sequence")
+    q_target = _as_quat(target, "target")
+    q_initial = _as_quat([1.0, 0.0, 0.0, 0.0] if initial is None else initial, "initial")
+    chosen = (rule or DEFAULT_RULE)(q_target, q_initial, candidates)
+    if chosen not in candidates:
+        raise ValueError(f"sequence rule returned {chosen!r}, not one of {candidates}")
+    return chosen

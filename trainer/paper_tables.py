@@ -1,0 +1,366 @@
+"""``python -m trainer paper-tables``: Tables II and III of the paper, measured on our models.
+
+Runs the chained method (open loop, each of the six proper sequences on its own
+cases; optionally the large-rotation split and closed loop) and the end-to-end
+baselines (the rotate-xyz model on the xyz suite, rotate-parallel on the
+parallel suite, with the chain's budget of 3 stages and with one stage's) on
+the stored test set (``trainer.testset``), then writes into ``--out``:
+
+- ``paper_tables.md``: Tables II and III, our success beside the paper's;
+- ``paper_tables.json``: the tables, run metadata and every per-case record;
+- ``paper_tables.png``: a grouped bar plot of the same.
+
+The core, ``evaluate``, takes an *episode runner* (``backends.Runner``: a
+callable ``list[EpisodeRequest] -> list[dict]``) and calls it on chunks of
+requests from a few threads, so worker processes, Ray actors or an HTTP client
+(on the service side; ``trainer`` imports nothing from ``service``) all plug
+in. Per-case records are keyed by (variant, case_id) and sorted, and every
+episode is bitwise the same whichever worker ran it, so the outputs do not
+depend on the backend or the number of workers.
+
+Cost: the full set is 58,800 cases; the chained open loop alone is about 15M
+env steps and each end-to-end variant 6-18M, so use ``--limit`` (the first N
+cases of each cell) for anything short of the real run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import logging
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from trainer.backends import BACKENDS, Runner, available_models, default_workers, make_runner
+from trainer.executor import CHAINED, EpisodeRequest
+from trainer.testset import DEFAULT_PATH, PROPER, Case, load_testset
+
+log = logging.getLogger(__name__)
+
+PAPER: dict[str, dict[str, tuple[float, float, float]]] = {
+    # Table II: comparable to RotateXYZ
+    "xyz": {"end-to-end": (57.5, 47.25, 43.85),
+            "zxz": (96.16, 82.21, 51.68), "zyz": (96.16, 88.89, 51.80),
+            "xyx": (93.0, 71.13, 48.75), "xzx": (93.0, 80.35, 49.07),
+            "yxy": (90.50, 73.10, 45.65), "yzy": (90.50, 79.65, 49.42)},
+    # Table III: comparable to RotateParallel
+    "parallel": {"end-to-end": (69.0, 63.4, 47.15),
+                 "zxz": (97.5, 88.40, 66.05), "zyz": (97.5, 89.30, 68.20),
+                 "xyx": (92.0, 80.10, 62.65), "xzx": (92.0, 83.60, 62.90),
+                 "yxy": (94.0, 82.90, 60.65), "yzy": (94.0, 85.20, 62.30)},
+}
+"""Success (%) per 1/2/3 rotations, copied from the paper's Tables II and III."""
+TABLE_TITLE = {"xyz": "Table II: comparable to RotateXYZ",
+               "parallel": "Table III: comparable to RotateParallel"}
+SUITE_E2E_TASK = {"xyz": "rotate-xyz", "parallel": "rotate-parallel"}
+PRIMITIVE_AXIS = {"rotate-x": "x", "rotate-y": "y", "rotate-z": "z"}
+DEFAULT_CHUNK = 32
+"""Episodes per runner call: stepped side by side, one batched actor call per step."""
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One row family: how every case is run (chained rows split by the case's sequence)."""
+
+    name: str
+    policy: str = CHAINED
+    """"chained", or "e2e": then the suite's end-to-end model."""
+    mode: str = "open_loop"
+    split_large: bool = False
+    stages: int = 3
+    """End-to-end budget in stage budgets (3 = the chain's total, 1 = one stage's)."""
+
+    def label(self, sequence: str, steps_per_stage: int) -> str:
+        if self.policy != CHAINED:
+            return f"End-to-end HER ({self.stages * steps_per_stage} steps)"
+        extras = [t for t, on in (("closed loop", self.mode == "closed_loop"),
+                                  ("split large", self.split_large)) if on]
+        name = "-".join(sequence)
+        return f"{name} ({', '.join(extras)})" if extras else name
+
+
+OPEN = Variant("open")
+SPLIT = Variant("split", split_large=True)
+CLOSED = Variant("closed", mode="closed_loop")
+CLOSED_SPLIT = Variant("closed+split", mode="closed_loop", split_large=True)
+E2E_FULL = Variant("e2e-3", policy="e2e", stages=3)
+E2E_ONE = Variant("e2e-1", policy="e2e", stages=1)
+
+
+def choose_variants(split_large: bool = False, closed_loop: bool = False,
+                    all_variants: bool = False) -> list[Variant]:
+    """Open loop and both end-to-end budgets always; the rest when flagged."""
+    out = [OPEN]
+    if split_large or all_variants:
+        out.append(SPLIT)
+    if closed_loop or all_variants:
+        out.append(CLOSED)
+    if all_variants:
+        out.append(CLOSED_SPLIT)
+    return [*out, E2E_FULL, E2E_ONE]
+
+
+@dataclass(frozen=True)
+class Job:
+    variant: Variant
+    case: Case
+    request: EpisodeRequest
+
+    @property
+    def key(self) -> tuple[str, str]:
+        return self.variant.name, self.case.case_id
+
+
+def _e2e_model(models: dict[str, dict[str, Any]], suite: str) -> str | None:
+    task = SUITE_E2E_TASK[suite]
+    names = sorted(n for n, m in models.items() if m["task"] == task)
+    return task if task in names else (names[0] if names else None)
+
+
+def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dict[str, Any]],
+               steps_per_stage: int = 100) -> tuple[list[Job], list[str]]:
+    """Every (variant, case) the loaded models can run, and notes on what they cannot."""
+    axes = {PRIMITIVE_AXIS[m["task"]] for m in models.values() if m["task"] in PRIMITIVE_AXIS}
+    jobs, notes = [], []
+    for variant in variants:
+        for suite in sorted({c.suite for c in cases}):
+            e2e = _e2e_model(models, suite) if variant.policy != CHAINED else None
+            if variant.policy != CHAINED and e2e is None:
+                note = f"no {SUITE_E2E_TASK[suite]} model: end-to-end rows of {suite} skipped"
+                if note not in notes:
+                    notes.append(note)
+                continue
+            for case in (c for c in cases if c.suite == suite):
+                if variant.policy == CHAINED and not set(case.sequence) <= axes:
+                    note = (f"no primitive for {', '.join(sorted(set(case.sequence) - axes))}: "
+                            f"{case.sequence} skipped")
+                    if note not in notes:
+                        notes.append(note)
+                    continue
+                request = EpisodeRequest(
+                    rotation=case.rotation, seed=case.seed, sequence=case.sequence,
+                    policy=e2e or CHAINED, mode=variant.mode, split_large=variant.split_large,
+                    steps_per_stage=steps_per_stage, record="summary",
+                    budget=variant.stages * steps_per_stage if e2e else None)
+                request.validate()  # here, not in a worker halfway through the run
+                jobs.append(Job(variant, case, request))
+    return jobs, notes
+
+
+def _row(job: Job, record: dict[str, Any]) -> dict[str, Any]:
+    """The per-case record kept in the JSON (stage goals left out: they follow from the case)."""
+    stages = [{k: s[k] for k in ("axis", "angle", "steps", "success", "angle_error", "attempt")}
+              for s in record["stages"]]
+    return {"variant": job.variant.name, "case_id": job.case.case_id, "suite": job.case.suite,
+            "sequence": job.case.sequence, "n_rotations": job.case.n_rotations,
+            "seed": job.case.seed, "success": record["success"],
+            "angle_error": record["angle_error"], "steps": record["steps"],
+            "dropped": record["dropped"], "stages": stages}
+
+
+def evaluate(jobs: list[Job], runner: Runner, parallel: int = 1, chunk: int = DEFAULT_CHUNK,
+             progress: bool = True) -> list[dict[str, Any]]:
+    """Run every job through ``runner``, ``parallel`` chunks at a time; rows sorted by key."""
+    from tqdm import tqdm
+
+    chunks = [jobs[i:i + chunk] for i in range(0, len(jobs), chunk)]
+    rows: list[dict[str, Any]] = []
+    bar = tqdm(total=len(jobs), unit="ep", disable=not progress, desc="paper-tables")
+    with ThreadPoolExecutor(max(1, parallel)) as pool:
+        futures = {pool.submit(runner, [j.request for j in c]): c for c in chunks}
+        try:
+            for future in as_completed(futures):
+                part = futures[future]
+                records = future.result()
+                if len(records) != len(part):
+                    raise RuntimeError(f"runner returned {len(records)} records "
+                                       f"for {len(part)} requests")
+                rows += [_row(j, r) for j, r in zip(part, records, strict=True)]
+                bar.update(len(part))
+        finally:
+            for f in futures:
+                f.cancel()
+            bar.close()
+    return sorted(rows, key=lambda r: (r["variant"], r["case_id"]))
+
+
+def summarize(rows: list[dict[str, Any]], variants: list[Variant],
+              steps_per_stage: int) -> dict[str, list[dict[str, Any]]]:
+    """Per suite, one table row per (variant, sequence) with success, episodes and drops by n."""
+    tables: dict[str, list[dict[str, Any]]] = {}
+    e2e = [(v, "end-to-end") for v in variants if v.policy != CHAINED]
+    chained = [(v, seq) for seq in PROPER for v in variants if v.policy == CHAINED]
+    for suite in ("xyz", "parallel"):
+        out = []
+        for variant, seq in e2e + chained:
+            mine = [r for r in rows if r["suite"] == suite and r["variant"] == variant.name
+                    and (seq == "end-to-end" or r["sequence"] == seq)]
+            if not mine:
+                continue
+            cells = {}
+            for n in (1, 2, 3):
+                at_n = [r for r in mine if r["n_rotations"] == n]
+                cells[str(n)] = {
+                    "episodes": len(at_n),
+                    "success": (sum(r["success"] for r in at_n) / len(at_n)) if at_n else None,
+                    "dropped": sum(r["dropped"] for r in at_n),
+                }
+            out.append({"label": variant.label(seq, steps_per_stage), "variant": variant.name,
+                        "sequence": seq, "cells": cells, "paper": list(PAPER[suite][seq])})
+        if out:
+            tables[suite] = out
+    return tables
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f}%"
+
+
+def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any]) -> str:
+    lines = ["# Paper tables, measured", ""]
+    lines.append(f"Test set `{meta['testset']}` ({meta['cases']} cases"
+                 + (f", first {meta['limit']} per cell" if meta["limit"] else "") + "), "
+                 f"{meta['steps_per_stage']} steps per stage; success = theta < 0.1 rad at the "
+                 "end of the last stage, a dropped cube counts as a failure. "
+                 "Cells: ours / paper.")
+    untrained = sorted(n for n, m in meta["models"].items() if m.get("untrained"))
+    if untrained:
+        lines += ["", f"**Untrained models: {', '.join(untrained)}** (a smoke run, not results)."]
+    for note in meta["notes"]:
+        lines += ["", f"Note: {note}."]
+    for suite, rows in tables.items():
+        lines += ["", f"## {TABLE_TITLE[suite]}", "",
+                  "| Method | 1 rotation | 2 rotations | 3 rotations | episodes | drops |",
+                  "|---|---|---|---|---|---|"]
+        for row in rows:
+            cells = [f"{_pct(row['cells'][str(n)]['success'])} / {row['paper'][n - 1]:.2f}%"
+                     for n in (1, 2, 3)]
+            eps = sum(c["episodes"] for c in row["cells"].values())
+            drops = sum(c["dropped"] for c in row["cells"].values())
+            lines.append(f"| {row['label']} | {' | '.join(cells)} | {eps} | {drops} |")
+    lines += ["", "Paper notes: its z-y-z 2-rotation 88.89% (Table II) is with the large-rotation "
+              "split (67.05% without); the paper does not state the end-to-end step budget, "
+              "so its number stands beside both of ours.", ""]
+    return "\n".join(lines)
+
+
+def plot(tables: dict[str, list[dict[str, Any]]], path: Path) -> None:
+    """Grouped bars: one group per table row, one bar per rotation count; paper as markers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(tables), 1, figsize=(12, 4.5 * len(tables)), squeeze=False)
+    width = 0.27
+    for ax, (suite, rows) in zip(axes[:, 0], tables.items(), strict=True):
+        for n in (1, 2, 3):
+            xs = [i + (n - 2) * width for i in range(len(rows))]
+            ours = [100 * (r["cells"][str(n)]["success"] or 0.0) for r in rows]
+            ax.bar(xs, ours, width, label=f"{n} rotation{'s' if n > 1 else ''} (ours)",
+                   color=f"C{n - 1}")
+            ax.scatter(xs, [r["paper"][n - 1] for r in rows], marker="_", s=200, color="k",
+                       zorder=3, label="paper" if n == 1 else None)
+        ax.set_xticks(range(len(rows)))
+        ax.set_xticklabels([r["label"] for r in rows], rotation=25, ha="right", fontsize=8)
+        ax.set_ylim(0, 100)
+        ax.set_ylabel("success (%)")
+        ax.set_title(TABLE_TITLE[suite])
+        ax.legend(fontsize=8, ncol=4)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir: str | Path, *,
+                     parallel: int = 1, testset: str | Path | None = None,
+                     limit: int | None = None, variants: list[Variant] | None = None,
+                     steps_per_stage: int = 100, chunk: int = DEFAULT_CHUNK,
+                     progress: bool = True, extra_meta: dict[str, Any] | None = None
+                     ) -> dict[str, Any]:
+    """Plan, evaluate through ``runner``, write the three outputs; returns the JSON document.
+
+    ``models`` is name -> {task, sha256} of what the runner can run (from the
+    manifests here, or from a server's model list for a remote runner).
+    """
+    variants = variants or choose_variants()
+    path = Path(testset) if testset is not None else DEFAULT_PATH
+    cases = load_testset(path, limit)
+    jobs, notes = build_jobs(cases, variants, models, steps_per_stage)
+    for note in notes:
+        log.warning(note)
+    t0 = time.monotonic()
+    rows = evaluate(jobs, runner, parallel, chunk, progress)
+    tables = summarize(rows, variants, steps_per_stage)
+    meta = {"testset": path.name, "testset_sha256": _sha256(path), "cases": len(cases),
+            "limit": limit, "steps_per_stage": steps_per_stage,
+            "variants": [v.name for v in variants], "models": models, "notes": notes,
+            "episodes": len(rows), "env_steps": sum(r["steps"] for r in rows),
+            "wall_s": round(time.monotonic() - t0, 1), **(extra_meta or {})}
+    doc = {"meta": meta, "tables": tables, "cases": rows}
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "paper_tables.json").write_text(json.dumps(doc, indent=1) + "\n")
+    (out / "paper_tables.md").write_text(markdown(tables, meta))
+    if tables:
+        plot(tables, out / "paper_tables.png")
+    return doc
+
+
+def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any] | None = None
+                     ) -> int:
+    """The CLI entry; ``runner_factory`` (same signature as ``make_runner``) swaps the backend."""
+    from trainer.checkpoint import versions
+
+    if args.limit is not None and args.limit < 1:
+        raise ValueError("--limit must be positive")
+    if args.workers < 1:
+        raise ValueError("--workers must be positive")
+    if args.chunk < 1:
+        raise ValueError("--chunk must be positive")
+    models = available_models(args.models)
+    variants = choose_variants(args.split_large, args.closed_loop, args.all_variants)
+    factory = runner_factory or make_runner
+    with factory(args.backend, args.models, args.workers, args.address) as (runner, parallel):
+        doc = run_paper_tables(
+            models, runner, args.out, parallel=parallel, testset=args.testset, limit=args.limit,
+            variants=variants, steps_per_stage=args.steps_per_stage, chunk=args.chunk,
+            progress=not args.no_progress,
+            extra_meta={"backend": args.backend, "workers": args.workers, "versions": versions()})
+    meta = doc["meta"]
+    print(f"{meta['episodes']} episodes, {meta['env_steps']} env steps in {meta['wall_s']} s; "
+          f"wrote {Path(args.out) / 'paper_tables.md'}, .json, .png")
+    return 0
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``paper-tables`` (``trainer.cli`` calls this when the module exists)."""
+    p = subparsers.add_parser("paper-tables", help="reproduce the paper's Tables II and III",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--models", default="models", help="directory of model directories")
+    p.add_argument("--limit", type=int, default=None,
+                   help="first N cases of every (suite, sequence, n) cell")
+    p.add_argument("--workers", type=int, default=default_workers(),
+                   help="worker processes / Ray actors")
+    p.add_argument("--split-large", action="store_true", help="add the +-pi/2 split rows")
+    p.add_argument("--closed-loop", action="store_true", help="add the closed-loop rows")
+    p.add_argument("--all-variants", action="store_true",
+                   help="split, closed loop and both together")
+    p.add_argument("--out", default="results", help="output directory")
+    p.add_argument("--backend", choices=BACKENDS, default="local")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: start one)")
+    p.add_argument("--steps-per-stage", type=int, default=100)
+    p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="episodes per runner call")
+    p.add_argument("--testset", default=None, help=f"test set file (default {DEFAULT_PATH.name})")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_paper_tables)
+    return p
