@@ -66,6 +66,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
       security:
+      - {}
       - HTTPBearer: []
   /decompose:
     post:
@@ -118,6 +119,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
       security:
+      - {}
       - HTTPBearer: []
   /act:
     post:
@@ -182,6 +184,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
       security:
+      - {}
       - HTTPBearer: []
   /episode:
     post:
@@ -246,6 +249,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
       security:
+      - {}
       - HTTPBearer: []
   /episode/video:
     post:
@@ -255,30 +259,33 @@ paths:
       description: The same episode as ``/episode`` for this body, rendered with cube and goal marker.
       operationId: episode_video
       security:
+      - {}
       - HTTPBearer: []
       parameters:
       - name: size
         in: query
         required: false
         schema:
-          type: integer
-          maximum: 1024
-          minimum: 32
-          description: Frame side (px); capped by VIDEO_MAX_SIZE.
-          default: 240
+          anyOf:
+          - type: integer
+            maximum: 1024
+            minimum: 32
+          - type: 'null'
+          description: Frame side (px), at most VIDEO_MAX_SIZE; default 240 or that cap.
           title: Size
-        description: Frame side (px); capped by VIDEO_MAX_SIZE.
+        description: Frame side (px), at most VIDEO_MAX_SIZE; default 240 or that cap.
       - name: max_frames
         in: query
         required: false
         schema:
-          type: integer
-          maximum: 2000
-          minimum: 2
-          description: Frames at most; capped by VIDEO_MAX_FRAMES.
-          default: 100
+          anyOf:
+          - type: integer
+            maximum: 2000
+            minimum: 2
+          - type: 'null'
+          description: Frames at most, at most VIDEO_MAX_FRAMES; default 100 or that cap.
           title: Max Frames
-        description: Frames at most; capped by VIDEO_MAX_FRAMES.
+        description: Frames at most, at most VIDEO_MAX_FRAMES; default 100 or that cap.
       requestBody:
         required: true
         content:
@@ -355,6 +362,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
       security:
+      - {}
       - HTTPBearer: []
 components:
   schemas:

@@ -70,11 +70,34 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     protected = [Depends(documents_bearer)]
     for module in (models, decompose, act, episode, metrics):
         app.include_router(module.router, dependencies=protected)
+    _document_optional_auth(app)
     app.add_middleware(RequestGuard, settings=lambda: app.state.settings or get_settings(),
                        json_paths=JSON_PATHS)
     paths = [getattr(route, "path", "") for route in app.routes]
     app.add_middleware(RequestMetrics, metrics=app.state.metrics, paths=paths)
     return app
+
+
+def _document_optional_auth(app: FastAPI) -> None:
+    """Mark the bearer scheme optional in the schema (``security: [{}, {HTTPBearer: []}]``).
+
+    Whether a key is needed is a deployment setting (API_KEY), not part of the
+    API, so the schema must accept requests both with and without one.
+    """
+    build = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = build()
+            for path in schema.get("paths", {}).values():
+                for operation in path.values():
+                    security = operation.get("security")
+                    if security and {} not in security:
+                        operation["security"] = [{}, *security]
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 app = create_app()

@@ -262,10 +262,13 @@ class Client:
         """``POST /episode`` with a ready body (see ``episode_body``)."""
         return self._json("POST", "/episode", body, timeout)
 
-    def episode_video(self, body: Json, *, size: int = 240, max_frames: int = 100,
-                      timeout: float | None = None) -> bytes:
-        """The rendered rollout of ``body`` (as for ``post_episode``) as GIF bytes."""
-        params = {"size": size, "max_frames": max_frames}
+    def episode_video(self, body: Json, *, size: int | None = None,
+                      max_frames: int | None = None, timeout: float | None = None) -> bytes:
+        """The rendered rollout of ``body`` (as for ``post_episode``) as GIF bytes.
+
+        ``size`` and ``max_frames`` default to the server's (240 px, 100 frames, or its caps).
+        """
+        params = {k: v for k, v in (("size", size), ("max_frames", max_frames)) if v is not None}
         return self.request("POST", "/episode/video", json=body, params=params,
                             timeout=timeout).content
 

@@ -57,7 +57,7 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(
         2_000_000, ge=1024, le=1_000_000_000, description="Larger request bodies get 413."
     )
-    video_max_size: int = Field(480, ge=64, le=1024, description="Largest GIF side in pixels.")
+    video_max_size: int = Field(480, ge=32, le=1024, description="Largest GIF side in pixels.")
     video_max_frames: int = Field(150, ge=2, le=2000, description="Most GIF frames.")
     torch_threads: int = Field(
         1, ge=1, le=64,

@@ -23,14 +23,24 @@ Vec4 = Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)]
 Matrix3 = Annotated[list[Vec3], Field(min_length=3, max_length=3)]
 
 
-def unit_quaternion(values: list[float], name: str = "quaternion") -> np.ndarray:
-    """Normalise a non-zero 4-vector; scaled first so tiny or huge entries do not under/overflow."""
+PASS_THROUGH = (1e-3, 1e3)
+"""Quaternions whose largest entry lies in this range reach the trainer as sent."""
+
+
+def scaled_quaternion(values: list[float], name: str = "quaternion") -> np.ndarray:
+    """A non-zero 4-vector that the trainer can normalise without under- or overflow.
+
+    A quaternion of ordinary size is passed on bit for bit, so the trainer
+    normalises it exactly as it does in process (``service.remote_eval``
+    relies on that); only extreme ones are first divided by their largest entry.
+    """
     q = np.asarray(values, dtype=np.float64)
     scale = float(np.max(np.abs(q)))
     if scale == 0.0:
         raise ValueError(f"{name} is zero; a rotation quaternion needs a non-zero norm")
-    q = q / scale
-    return q / np.linalg.norm(q)
+    if PASS_THROUGH[0] <= scale <= PASS_THROUGH[1]:
+        return q
+    return q / scale
 
 
 class Euler(BaseModel):
@@ -80,7 +90,7 @@ class Rotation(BaseModel):
     @classmethod
     def _nonzero(cls, value: list[float] | None) -> list[float] | None:
         if value is not None:
-            unit_quaternion(value)
+            scaled_quaternion(value)
         return value
 
     @field_validator("rotvec")
@@ -117,9 +127,9 @@ class Rotation(BaseModel):
         return self
 
     def to_quaternion(self) -> np.ndarray:
-        """Unit quaternion (w, x, y, z), sign as given (q and -q are one orientation)."""
+        """Quaternion (w, x, y, z), sign as given; the trainer normalises it (see above)."""
         if self.quaternion is not None:
-            return unit_quaternion(self.quaternion)
+            return scaled_quaternion(self.quaternion)
         if self.euler is not None:
             rot = ScipyRotation.from_euler(self.euler.sequence, self.euler.angles,
                                            degrees=self.euler.degrees)
@@ -127,4 +137,4 @@ class Rotation(BaseModel):
             rot = ScipyRotation.from_rotvec(self.rotvec)
         else:
             rot = ScipyRotation.from_matrix(self.matrix)
-        return unit_quaternion(rot.as_quat(scalar_first=True).tolist())
+        return np.asarray(rot.as_quat(scalar_first=True), dtype=np.float64)

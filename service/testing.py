@@ -76,33 +76,36 @@ def serve(env: Mapping[str, str], python: str = sys.executable, startup_s: float
     port = free_port()
     full_env = {**os.environ, "HOST": "127.0.0.1", "PORT": str(port), "MUJOCO_GL": "egl",
                 **env}
-    log_file = tempfile.NamedTemporaryFile(prefix="service-", suffix=".log", delete=False)
     cmd = [python, "-m", "service", "serve"]
     if nice:
         cmd = ["nice", "-n", str(nice), *cmd]
-    proc = subprocess.Popen(cmd, env=full_env, stdout=log_file, stderr=subprocess.STDOUT,
-                            cwd=cwd)
-    server = RunningServer(f"http://127.0.0.1:{port}", proc, Path(log_file.name))
-    try:
-        deadline = time.monotonic() + startup_s
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"server exited with {proc.returncode}:\n{server.log()}")
-            try:
-                if httpx.get(server.url + "/healthz", timeout=1.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"server did not answer /healthz in {startup_s} s:\n"
-                                   f"{server.log()}")
-            time.sleep(0.2)
-        yield server
-    finally:
-        proc.terminate()
+    with tempfile.NamedTemporaryFile(prefix="service-", suffix=".log") as log_file:
+        proc = subprocess.Popen(cmd, env=full_env, stdout=log_file, stderr=subprocess.STDOUT,
+                                cwd=cwd)
+        server = RunningServer(f"http://127.0.0.1:{port}", proc, Path(log_file.name))
         try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
-        log_file.close()
+            _wait_healthy(server, startup_s)
+            yield server
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+
+
+def _wait_healthy(server: RunningServer, startup_s: float) -> None:
+    deadline = time.monotonic() + startup_s
+    while True:
+        if server.process.poll() is not None:
+            raise RuntimeError(f"server exited with {server.process.returncode}:\n{server.log()}")
+        try:
+            response = httpx.get(server.url + "/healthz", timeout=1.0, trust_env=False)
+            if response.status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"server did not answer /healthz in {startup_s} s:\n{server.log()}")
+        time.sleep(0.2)

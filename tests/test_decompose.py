@@ -202,7 +202,10 @@ def test_split_large_keeps_quarter_turns(seq, target, initial):
     dec = decompose(target, initial, seq, split_large=True)
     assert dec == split_large_stages(plain)
     assert all(abs(s.angle) <= PI / 2 + 1e-12 for s in dec.stages)
-    assert dec.n_rotations == plain.n_rotations + sum(abs(s.angle) > PI / 2 for s in plain.stages)
+    # a stage within ANGLE_TOL of pi/2 leaves a remainder that is dropped, not a new stage
+    big = sum(abs(s.angle) > PI / 2 + ANGLE_TOL for s in plain.stages)
+    edge = sum(PI / 2 < abs(s.angle) <= PI / 2 + ANGLE_TOL for s in plain.stages)
+    assert plain.n_rotations + big <= dec.n_rotations <= plain.n_rotations + big + edge
     assert dec.recomposition_error <= tol_for(plain)
     check_chain(dec)
     assert split_large_stages(dec) == dec

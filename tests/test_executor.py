@@ -273,3 +273,15 @@ def test_missing_primitive_is_refused_before_running(models):
     xz = Executor({k: models[k] for k in ("rotate-x", "rotate-z")})
     assert xz.candidates == ("zxz", "xzx")
     assert xz.run(EpisodeRequest(rotation=ZXZ, steps_per_stage=2)).sequence in xz.candidates
+
+
+def test_one_executor_serves_concurrent_threads(executor):
+    """The service calls one executor from a thread pool: each call gets its own envs."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    reqs = [EpisodeRequest(rotation=ZXZ, sequence=s, steps_per_stage=SPS, seed=k)
+            for k, s in enumerate(("zxz", "xzx", "yxy", "zyz"))]
+    alone = [executor.run(r) for r in reqs]
+    with ThreadPoolExecutor(4) as pool:
+        together = list(pool.map(executor.run, reqs))
+    assert all(_same(a, b) for a, b in zip(alone, together, strict=True))

@@ -145,30 +145,46 @@ class _RayWorker:
         return [r.to_dict() for r in self.executor.run_batch(requests)]
 
 
+def init_ray(address: str | None = None, num_cpus: int = RAY_LOCAL_CPUS) -> bool:
+    """Join ``address``, or start a local instance of ``num_cpus``; True if one was started.
+
+    The ``trainer`` package travels to the workers as a py_module, so neither a
+    remote cluster nor a local worker needs it installed or on its path.
+    """
+    import ray
+
+    package = str(Path(__file__).resolve().parent)
+    kwargs: dict[str, Any] = {
+        "include_dashboard": False, "log_to_driver": False,
+        "runtime_env": {"py_modules": [package], "env_vars": {"OMP_NUM_THREADS": "1"}},
+    }
+    if address is None:
+        kwargs["num_cpus"] = num_cpus
+    ray.init(address=address, **kwargs)
+    return address is None
+
+
 class RayRunner:
     """``workers`` Ray actors; each call takes an idle actor, so calls run side by side.
 
-    With ``address`` None a local instance is started (``num_cpus=2``, no dashboard)
-    and shut down by ``close``; otherwise the runner joins that cluster and leaves it up.
+    Unless Ray is already initialised, ``address`` None starts a local instance
+    (``num_cpus=2``, no dashboard) that ``close`` shuts down; an address joins that
+    cluster and leaves it up. Each actor asks for one CPU.
     """
 
     def __init__(self, models_dir: str | Path, workers: int, address: str | None = None) -> None:
         try:
             import ray
         except ImportError as exc:
-            raise RuntimeError("the ray backend needs Ray: pip install '.[ray]' "
-                               "(ray[default]==2.60.0)") from exc
+            raise ValueError("the ray backend needs Ray: pip install '.[ray]' "
+                             "(ray[default]==2.60.0)") from exc
         self.ray = ray
-        self.started = False
-        package = str(Path(__file__).resolve().parent)
-        runtime_env = {"py_modules": [package], "env_vars": {"OMP_NUM_THREADS": "1"}}
-        if not ray.is_initialized():
-            kwargs: dict[str, Any] = {"include_dashboard": False, "runtime_env": runtime_env,
-                                      "log_to_driver": False}
-            if address is None:
-                kwargs["num_cpus"] = RAY_LOCAL_CPUS
-            ray.init(address=address, **kwargs)
-            self.started = address is None
+        self.started = not ray.is_initialized() and init_ray(address)
+        cpus = ray.cluster_resources().get("CPU", 0)
+        if workers > cpus:  # the extra actors would wait for a CPU forever
+            if self.started:
+                ray.shutdown()
+            raise ValueError(f"workers ({workers}) exceed the Ray cluster's {cpus:g} CPUs")
         files = ray.put(model_files(models_dir))
         actor = ray.remote(num_cpus=1)(_RayWorker)
         self.actors = [actor.remote(files) for _ in range(workers)]

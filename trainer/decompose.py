@@ -256,7 +256,7 @@ def stage_goals(
     return goals
 
 
-def _axis_name(v: np.ndarray) -> str:
+def axis_name(v: np.ndarray) -> str:
     """'x'/'y'/'z' for a basis axis (so the executor can pick the primitive)."""
     for name, basis in AXES.items():
         if np.allclose(v, basis, rtol=0.0, atol=1e-12):
@@ -289,7 +289,7 @@ def _stages(initial: Quaternion, plan: Sequence[tuple[np.ndarray, float]]) -> tu
     goals = stage_goals(initial, [a for a, _ in plan], [t for _, t in plan])
     return tuple(
         Stage(
-            axis=_axis_name(axis),
+            axis=axis_name(axis),
             axis_vector=_vec(axis),
             angle=float(angle),
             goal=_vec(goal),

@@ -19,11 +19,14 @@ Why it looks like this:
   skipped (not worth a stage: the palm's own settling tilt is larger). The
   episode stops early once the target is reached at a stage's end. A pass
   (``attempt``) ends after as many stages as its plan had; an unsuccessful pass
-  starts another while budget is left, at most ``MAX_ATTEMPTS`` passes.
+  starts another while budget is left, at most ``MAX_ATTEMPTS`` passes. With
+  ``sequence="auto"`` every re-plan chooses again (the record names the first).
 - Closed loop and end-to-end policies get ``CHAIN_LENGTH * steps_per_stage``
-  steps (300 by default, a full 3-stage chain's budget) unless ``budget`` says
-  otherwise, so the comparison with the open-loop chain is fair. An end-to-end
-  model runs through this same code as one stage aimed at the final target.
+  steps (300 by default, a full 3-stage chain's budget) unless the request's
+  ``budget`` says otherwise (the paper tables also run end-to-end at one
+  stage's budget, 100), so the comparison with the open-loop chain is fair. An
+  end-to-end model runs through this same code as one stage aimed at the
+  final target.
 - A drop (``env.cube_dropped()``) ends the episode as a failure and is recorded:
   upstream never checks, so a cube on the floor at the right orientation would
   otherwise count as a success.
@@ -33,10 +36,13 @@ Why it looks like this:
   ``Policy.act``. ``Policy.act`` pads to fixed blocks, so an episode's actions
   do not depend on which other episodes share its batch: ``run_batch`` gives
   exactly what ``run`` gives one by one (``tests/test_executor.py`` checks it).
+- Envs are pooled and reused (a reset restores all a trajectory depends on);
+  each call takes its own, so one executor may serve several threads.
 """
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Generator, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
@@ -44,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from trainer.checkpoint import Policy
-from trainer.decompose import PROPER_SEQUENCES, SEQUENCES, Stage, decompose
+from trainer.decompose import PROPER_SEQUENCES, SEQUENCES, Stage, axis_name, decompose
 from trainer.rotations import AXES, SUCCESS_THRESHOLD, angle_between, quat_mul
 from trainer.tasks import HandRotateEnv, make_env
 
@@ -103,14 +109,6 @@ def _axis_vectors(axes: Sequence[Any]) -> tuple[np.ndarray, ...]:
             raise ValueError(f"axes[{i}] must be a finite non-zero 3-vector, got {a!r}")
         out.append(v / np.linalg.norm(v))
     return tuple(out)
-
-
-def _axis_name(v: np.ndarray) -> str:
-    """The primitive axis a Davenport axis vector is, or its coordinates (no primitive)."""
-    for name, basis in AXES.items():
-        if np.allclose(v, basis, rtol=0.0, atol=1e-12):
-            return name
-    return str([round(float(c), 6) for c in v])
 
 
 def _tuple(q: np.ndarray) -> Quat:
@@ -271,6 +269,24 @@ class _Trace:
         return out
 
 
+@dataclass
+class _Run:
+    """One episode's env and what it has recorded so far."""
+
+    env: HandRotateEnv
+    trace: _Trace
+    records: list[StageRecord] = field(default_factory=list)
+    used: dict[str, str] = field(default_factory=dict)
+
+    def finish(self, policy: Policy, axis: str | None, angle: float, goal: np.ndarray,
+               steps: int, attempt: int) -> None:
+        """Record a stage that just ended: its error to its own goal, read now."""
+        err = float(angle_between(self.env.cube_pose()[3:], goal))
+        self.used[policy.name] = policy.sha256
+        self.records.append(StageRecord(axis, float(angle), _tuple(goal), policy.name, steps,
+                                        bool(err < SUCCESS_THRESHOLD), err, attempt))
+
+
 class Executor:
     """Runs episode requests with the primitives and end-to-end models it was given.
 
@@ -295,7 +311,8 @@ class Executor:
                                  f"name the one to use {policy.task!r}")
             if other is None or name == policy.task:
                 self.primitives[axis] = policy
-        self._envs: list[HandRotateEnv] = []
+        self._free_envs: list[HandRotateEnv] = []
+        self._lock = threading.Lock()
 
     # ------------------------------------------------------------------ public
     def run(self, request: EpisodeRequest) -> EpisodeRecord:
@@ -311,7 +328,13 @@ class Executor:
             self.check(req)
         out: list[EpisodeRecord] = []
         for i in range(0, len(requests), self.max_batch):
-            out += self._drive(requests[i:i + self.max_batch])
+            chunk = requests[i:i + self.max_batch]
+            envs = self._take_envs(len(chunk))
+            try:
+                out += self._drive(envs, chunk)
+            finally:
+                with self._lock:
+                    self._free_envs += envs
         return out
 
     def check(self, request: EpisodeRequest) -> None:
@@ -321,7 +344,7 @@ class Executor:
             self._end_to_end(request.policy)
             return
         if request.axes is not None:
-            needed = {_axis_name(v) for v in _axis_vectors(request.axes)}
+            needed = {axis_name(v) for v in _axis_vectors(request.axes)}
         elif request.sequence == "auto":
             if not self.candidates:
                 raise ValueError("sequence: 'auto' needs primitives for at least two axes of a "
@@ -347,7 +370,7 @@ class Executor:
     def _end_to_end(self, name: str) -> Policy:
         policy = self.models.get(name)
         if policy is None:
-            hits = [p for p in self.models.values() if p.task == name]
+            hits = [p for p in self.models.values() if name in (p.task, p.name)]
             policy = hits[0] if len(hits) == 1 else None
         if policy is None:
             known = sorted(n for n, p in self.models.items() if p.task not in PRIMITIVE_TASKS)
@@ -361,12 +384,19 @@ class Executor:
             raise ValueError(f"axes: no primitive for axis {stage.axis}; loaded: {self._loaded()}")
         return policy
 
-    def _env(self, i: int) -> HandRotateEnv:
-        while len(self._envs) <= i:
-            self._envs.append(make_env(ENV_TASK))
-        return self._envs[i]
+    def _take_envs(self, n: int) -> list[HandRotateEnv]:
+        """Envs for one batch, reused across calls; concurrent calls (threads) get their own.
 
-    def _drive(self, requests: list[EpisodeRequest]) -> list[EpisodeRecord]:
+        Reuse is safe: a reset restores everything a trajectory depends on
+        (``tests/test_executor.py`` runs a request before and after another).
+        """
+        with self._lock:
+            k = min(n, len(self._free_envs))
+            envs = [self._free_envs.pop() for _ in range(k)]
+        return envs + [make_env(ENV_TASK) for _ in range(n - k)]
+
+    def _drive(self, envs: list[HandRotateEnv], requests: list[EpisodeRequest]
+               ) -> list[EpisodeRecord]:
         """Advance every episode one step per round; batch the actor calls by policy."""
         results: list[EpisodeRecord | None] = [None] * len(requests)
         gens: dict[int, EpisodeGen] = {}
@@ -380,8 +410,8 @@ class Executor:
                 waiting.pop(i, None)
                 del gens[i]
 
-        for i, req in enumerate(requests):
-            gens[i] = self._episode(self._env(i), req)
+        for i, (env, req) in enumerate(zip(envs, requests, strict=True)):
+            gens[i] = self._episode(env, req)
             advance(i, None)
         while waiting:
             groups: dict[int, list[int]] = {}
@@ -411,16 +441,17 @@ class Executor:
             stages = [max(dec.stages, key=lambda s: abs(s.angle))]
         return dec.sequence, stages
 
-    def _run_stage(self, env: HandRotateEnv, policy: Policy, goal: np.ndarray, steps: int,
-                   obs: np.ndarray, trace: _Trace
+    def _run_stage(self, run: _Run, policy: Policy, goal: np.ndarray, steps: int,
+                   obs: np.ndarray
                    ) -> Generator[StepRequest, np.ndarray, tuple[int, bool, np.ndarray]]:
         """Up to ``steps`` env steps towards ``goal``; returns (steps used, dropped, obs)."""
+        env = run.env
         env.set_goal(goal)
         for t in range(steps):
             action = yield policy, obs, env.goal.copy()
-            trace.action(action)
+            run.trace.action(action)
             obs = env.step(action)[0]["observation"]
-            trace.observe(env, obs)
+            run.trace.observe(env, obs)
             if env.cube_dropped():
                 return t + 1, True, obs
         return steps, False, obs
@@ -430,55 +461,43 @@ class Executor:
         obs = env.reset(seed=int(req.seed))[0]["observation"]
         if req.initial is not None:
             env.set_cube_orientation(_quat(req.initial, "initial"))
-            obs = env._get_obs()["observation"]
+            obs = env.observation()["observation"]
         start = env.cube_pose()[3:]
         if req.target is not None:
             target = _quat(req.target, "target")
         else:
             target = quat_mul(_quat(req.rotation, "rotation"), start)
             target /= np.linalg.norm(target)
-        trace = _Trace(req.record)
-        trace.observe(env, obs)
-        records: list[StageRecord] = []
-        used: dict[str, str] = {}
+        run = _Run(env, _Trace(req.record))
+        run.trace.observe(env, obs)
         dropped = False
-
-        def finish(policy: Policy, stage_axis: str | None, angle: float, goal: np.ndarray,
-                   steps: int, attempt: int) -> float:
-            err = float(angle_between(env.cube_pose()[3:], goal))
-            used[policy.name] = policy.sha256
-            records.append(StageRecord(stage_axis, float(angle), _tuple(goal), policy.name,
-                                       steps, bool(err < SUCCESS_THRESHOLD), err, attempt))
-            return err
-
         if req.policy != CHAINED:
             policy = self._end_to_end(req.policy)
             sequence = END_TO_END
-            steps, dropped, obs = yield from self._run_stage(env, policy, target,
-                                                             req.total_budget, obs, trace)
-            finish(policy, None, float(angle_between(start, target)), target, steps, 0)
+            steps, dropped, obs = yield from self._run_stage(run, policy, target,
+                                                             req.total_budget, obs)
+            run.finish(policy, None, float(angle_between(start, target)), target, steps, 0)
         elif req.mode == "open_loop":
             sequence, stages = self._plan(target, start, req)
             for stage in stages:
                 policy = self._primitive(stage)
                 goal = np.asarray(stage.goal, np.float64)
-                steps, dropped, obs = yield from self._run_stage(
-                    env, policy, goal, req.steps_per_stage, obs, trace)
-                finish(policy, stage.axis, stage.angle, goal, steps, 0)
+                steps, dropped, obs = yield from self._run_stage(run, policy, goal,
+                                                                 req.steps_per_stage, obs)
+                run.finish(policy, stage.axis, stage.angle, goal, steps, 0)
                 if dropped:
                     break
         else:
-            sequence, dropped = yield from self._closed_loop(env, req, target, start, obs,
-                                                             trace, finish)
+            sequence, dropped = yield from self._closed_loop(run, req, target, start, obs)
         final = float(angle_between(env.cube_pose()[3:], target))
         return EpisodeRecord(
             success=bool(final < SUCCESS_THRESHOLD and not dropped), angle_error=final,
-            steps=sum(r.steps for r in records), dropped=bool(dropped), seed=int(req.seed),
-            sequence=sequence, target=_tuple(target), initial=_tuple(start), stages=records,
-            trajectory=trace.arrays(), models=used)
+            steps=sum(r.steps for r in run.records), dropped=bool(dropped), seed=int(req.seed),
+            sequence=sequence, target=_tuple(target), initial=_tuple(start),
+            stages=run.records, trajectory=run.trace.arrays(), models=run.used)
 
-    def _closed_loop(self, env: HandRotateEnv, req: EpisodeRequest, target: np.ndarray,
-                     start: np.ndarray, obs: np.ndarray, trace: _Trace, finish: Any
+    def _closed_loop(self, run: _Run, req: EpisodeRequest, target: np.ndarray,
+                     start: np.ndarray, obs: np.ndarray
                      ) -> Generator[StepRequest, np.ndarray, tuple[str, bool]]:
         """Re-plan from the actual orientation after every stage; retry passes on budget."""
         sequence, plan = self._plan(target, start, req, MIN_STAGE_ANGLE)
@@ -489,12 +508,12 @@ class Executor:
             policy = self._primitive(stage)
             goal = np.asarray(stage.goal, np.float64)
             steps, dropped, obs = yield from self._run_stage(
-                env, policy, goal, min(req.steps_per_stage, budget), obs, trace)
-            finish(policy, stage.axis, stage.angle, goal, steps, attempt)
+                run, policy, goal, min(req.steps_per_stage, budget), obs)
+            run.finish(policy, stage.axis, stage.angle, goal, steps, attempt)
             budget -= steps
             if dropped:
                 return sequence, True
-            current = env.cube_pose()[3:]
+            current = run.env.cube_pose()[3:]
             if angle_between(current, target) < SUCCESS_THRESHOLD:
                 break
             in_pass += 1

@@ -256,7 +256,9 @@ def plot(tables: dict[str, list[dict[str, Any]]], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(len(tables), 1, figsize=(12, 4.5 * len(tables)), squeeze=False)
+    widest = max(len(rows) for rows in tables.values())
+    fig, axes = plt.subplots(len(tables), 1, figsize=(max(8.0, 3 + 0.45 * widest),
+                                                      4.5 * len(tables)), squeeze=False)
     width = 0.27
     for ax, (suite, rows) in zip(axes[:, 0], tables.items(), strict=True):
         for n in (1, 2, 3):

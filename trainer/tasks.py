@@ -215,6 +215,10 @@ class HandRotateEnv(MujocoHandBlockEnv):
         q = np.asarray(goal_quat, dtype=np.float64)
         self.goal = np.concatenate([self.data.qpos[self._obj_qpos][:3], q / np.linalg.norm(q)])
 
+    def observation(self) -> dict[str, np.ndarray]:
+        """The current observation dict, as ``step`` would return it."""
+        return self._get_obs()
+
     def cube_pose(self) -> np.ndarray:
         """Cube position (3) and quaternion (4) as MuJoCo holds them."""
         return self.data.qpos[self._obj_qpos].copy()

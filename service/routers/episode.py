@@ -23,6 +23,9 @@ from trainer.executor import CHAIN_LENGTH, EpisodeRequest
 
 router = APIRouter(tags=["episode"])
 
+DEFAULT_SIZE = 240
+DEFAULT_FRAMES = 100
+
 
 def to_request(body: EpisodeBody, state: ServiceState, record: str | None = None
                ) -> EpisodeRequest:
@@ -82,13 +85,18 @@ async def episode(body: EpisodeBody, state: ServiceDep) -> EpisodeResponse:
 async def episode_video(
     body: EpisodeBody,
     state: ServiceDep,
-    size: Annotated[int, Query(ge=32, le=1024, description="Frame side (px); capped by "
-                                                           "VIDEO_MAX_SIZE.")] = 240,
-    max_frames: Annotated[int, Query(ge=2, le=2000, description="Frames at most; capped by "
-                                                                "VIDEO_MAX_FRAMES.")] = 100,
+    size: Annotated[int | None, Query(
+        ge=32, le=1024, description=f"Frame side (px), at most VIDEO_MAX_SIZE; default "
+                                    f"{DEFAULT_SIZE} or that cap.")] = None,
+    max_frames: Annotated[int | None, Query(
+        ge=2, le=2000, description=f"Frames at most, at most VIDEO_MAX_FRAMES; default "
+                                   f"{DEFAULT_FRAMES} or that cap.")] = None,
 ) -> Response:
     """The same episode as ``/episode`` for this body, rendered with cube and goal marker."""
     settings = state.settings
+    size = min(DEFAULT_SIZE, settings.video_max_size) if size is None else size
+    if max_frames is None:
+        max_frames = min(DEFAULT_FRAMES, settings.video_max_frames)
     if size > settings.video_max_size:
         raise ApiError(422, "invalid_field", f"size={size} exceeds VIDEO_MAX_SIZE="
                        f"{settings.video_max_size}", "size")

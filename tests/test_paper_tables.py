@@ -1,0 +1,60 @@
+"""paper-tables end to end on a tiny subset with untrained models: outputs, and invariance."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from trainer.backends import InProcessRunner, ProcessRunner, available_models
+from trainer.checkpoint import save_untrained
+from trainer.cli import main
+from trainer.paper_tables import CLOSED, E2E_FULL, OPEN, run_paper_tables
+from trainer.testset import load_testset
+
+SPS = 4
+
+
+@pytest.fixture(scope="module")
+def models_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("models")
+    for i, task in enumerate(("rotate-x", "rotate-y", "rotate-z", "rotate-xyz")):
+        save_untrained(root / task, task, hidden=32, seed=i)
+    return root
+
+
+def test_cli_writes_markdown_json_and_png(models_dir, tmp_path):
+    out = tmp_path / "results"
+    rc = main(["paper-tables", "--models", str(models_dir), "--limit", "1", "--workers", "1",
+               "--steps-per-stage", str(SPS), "--out", str(out), "--no-progress"])
+    assert rc == 0
+    md = (out / "paper_tables.md").read_text()
+    assert "Table II" in md and "Table III" in md and "96.16%" in md and "z-y-z" in md
+    assert "no rotate-parallel model" in md  # what could not run is said, not hidden
+    doc = json.loads((out / "paper_tables.json").read_text())
+    n_cases = len(load_testset(limit=1))
+    n_xyz = sum(c.suite == "xyz" for c in load_testset(limit=1))
+    assert len(doc["cases"]) == n_cases + 2 * n_xyz  # chained on all, both e2e on xyz
+    keys = [(r["variant"], r["case_id"]) for r in doc["cases"]]
+    assert keys == sorted(keys) and len(set(keys)) == len(keys)
+    assert {r["variant"] for r in doc["cases"]} == {"open", "e2e-3", "e2e-1"}
+    e2e = [r for r in doc["cases"] if r["variant"] == "e2e-3"]
+    assert all(r["steps"] == 3 * SPS or r["dropped"] for r in e2e)
+    assert doc["tables"]["xyz"][0]["label"] == f"End-to-end HER ({3 * SPS} steps)"
+    assert doc["meta"]["models"]["rotate-z"]["sha256"]
+    assert (out / "paper_tables.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_results_do_not_depend_on_workers(models_dir, tmp_path):
+    models = available_models(models_dir)
+    kwargs = {"limit": 1, "variants": [OPEN, CLOSED, E2E_FULL], "steps_per_stage": SPS,
+              "progress": False}
+    one = run_paper_tables(models, InProcessRunner(models_dir), tmp_path / "one", **kwargs)
+    runner = ProcessRunner(models_dir, 2)
+    try:
+        two = run_paper_tables(models, runner, tmp_path / "two", parallel=2, chunk=5, **kwargs)
+    finally:
+        runner.close()
+    assert one["cases"] == two["cases"] and one["tables"] == two["tables"]
+    assert (tmp_path / "one" / "paper_tables.md").read_text() == \
+        (tmp_path / "two" / "paper_tables.md").read_text()

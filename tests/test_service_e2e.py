@@ -1,0 +1,140 @@
+"""The service as deployed: ``python -m service`` in its own process on 127.0.0.1.
+
+One server for the module (start-up imports torch and MuJoCo: seconds), with a
+small pool (2 threads, 1 queued job) so saturation and 503s are easy to reach.
+"""
+
+from __future__ import annotations
+
+import statistics
+import threading
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from service.client import Client, ServiceError, quaternion
+from service.remote_eval import HttpEpisodeRunner, local_record
+from service.testing import serve, write_models
+from trainer.checkpoint import Policy
+from trainer.executor import EpisodeRequest, Executor
+
+ROT = {"euler": {"sequence": "zxz", "angles": [0.4, 0.6, -0.3]}}
+Q = [0.8, 0.1, -0.3, 0.5]
+NAMES = ("rotate-x", "rotate-y", "rotate-z", "rotate-xyz")
+
+
+@pytest.fixture(scope="module")
+def models_dir(tmp_path_factory):
+    return write_models(tmp_path_factory.mktemp("e2e-models"), broken=True)
+
+
+@pytest.fixture(scope="module")
+def server(models_dir):
+    env = {"MODELS_DIR": str(models_dir), "POOL_THREADS": "2", "QUEUE_SIZE": "1",
+           "RETRY_AFTER_S": "1", "LOG_LEVEL": "info"}
+    with serve(env) as srv:
+        yield srv
+
+
+@pytest.fixture(scope="module")
+def executor(models_dir):
+    return Executor({n: Policy.load(models_dir / n) for n in NAMES})
+
+
+def http(server) -> httpx.Client:
+    return httpx.Client(base_url=server.url, timeout=60, trust_env=False)
+
+
+def test_decompose_act_episode_over_http(server):
+    with http(server) as c:
+        assert c.get("/readyz").json()["models"] == 4
+        dec = c.post("/decompose", json={"target": ROT}).json()
+        assert dec["n_rotations"] == 3 and dec["recomposition_error"] < 1e-9
+        act = c.post("/act", json={"model": "rotate-y", "observation": [[0.0] * 61] * 2,
+                                   "desired_goal": [[0, 0, 0, 1, 0, 0, 0]] * 2}).json()
+        assert np.shape(act["action"]) == (2, 20)
+        body = {"rotation": ROT, "steps_per_stage": 6, "seed": 11}
+        first = c.post("/episode", json=body).json()
+        again = c.post("/episode", json=body).json()
+        first.pop("elapsed_s"), again.pop("elapsed_s")
+        assert first == again and len(first["trajectory"]["quaternion"]) == first["steps"] + 1
+        bad = c.post("/episode", json={**body, "policy": "nope"})
+        assert bad.status_code == 422 and bad.json()["error"]["field"] == "policy"
+
+
+def test_tampered_model_refused_with_a_log_line(server):
+    with http(server) as c:
+        names = [m["name"] for m in c.get("/models").json()["models"]]
+    assert "tampered" not in names and len(names) == 4
+    assert "refusing model tampered" in server.log()
+
+
+def test_client_episode_equals_in_process_executor(server, executor):
+    with Client(server.url) as client:
+        served = client.episode(rotation=quaternion(*Q), seed=5, steps_per_stage=8,
+                                record="full", sequence="zyz")
+        with pytest.raises(ServiceError) as info:
+            client.episode(rotation=Q, steps_per_stage=10_000)
+    assert info.value.status == 422 and info.value.field == "steps_per_stage"
+    local = executor.run(EpisodeRequest(rotation=Q, seed=5, steps_per_stage=8, record="full",
+                                        sequence="zyz"))
+    assert local_record(dict(served)) == local.to_dict()
+
+
+def test_remote_runner_retries_through_503_and_matches_run_batch(server, executor):
+    requests = [EpisodeRequest(rotation=Q, seed=s, steps_per_stage=15, record="summary")
+                for s in range(6)]
+    before = _metric(server, "service_rejected_total")
+    runner = HttpEpisodeRunner(server.url, concurrency=6, retry_deadline=120)
+    try:
+        remote = runner(requests)
+    finally:
+        runner.close()
+    assert _metric(server, "service_rejected_total") > before, "no 503 was provoked"
+    assert remote == [r.to_dict() for r in executor.run_batch(requests)]
+
+
+def test_healthz_is_fast_while_the_pool_is_saturated(server):
+    body = {"rotation": ROT, "steps_per_stage": 150, "record": "summary"}
+    codes: list[int] = []
+
+    def run(seed: int) -> None:
+        with http(server) as c:
+            codes.append(c.post("/episode", json={**body, "seed": seed}).status_code)
+
+    workers = [threading.Thread(target=run, args=(s,)) for s in range(3)]
+    for w in workers:
+        w.start()
+    latencies, busy = [], []
+    with http(server) as c:
+        c.get("/healthz")  # connection set up outside the measurement
+        while any(w.is_alive() for w in workers):
+            if len(latencies) % 5 == 0:
+                busy.append(_metric(server, "service_pool_jobs"))
+            start = time.perf_counter()
+            assert c.get("/healthz").status_code == 200
+            latencies.append(time.perf_counter() - start)
+            time.sleep(0.02)
+    for w in workers:
+        w.join()
+    assert codes == [200, 200, 200]
+    assert max(busy) >= 2, "the pool was never saturated during the measurement"
+    latencies.sort()
+    p90 = latencies[int(0.9 * (len(latencies) - 1))]
+    assert len(latencies) >= 10
+    summary = (f"/healthz while saturated: median {statistics.median(latencies) * 1e3:.1f} ms, "
+               f"p90 {p90 * 1e3:.1f} ms, max {latencies[-1] * 1e3:.1f} ms")
+    # p90, not max: on a shared 2-core box the OS may preempt the server for a slice;
+    # an episode on the event loop instead would hold /healthz for whole seconds.
+    assert p90 < 0.05, summary
+    assert latencies[-1] < 0.25, summary
+
+
+def _metric(server, name: str) -> float:
+    text = httpx.get(server.url + "/metrics", trust_env=False, timeout=10).text
+    for line in text.splitlines():
+        if line.startswith(name + " "):
+            return float(line.split()[1])
+    raise AssertionError(f"{name} not in /metrics")
