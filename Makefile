@@ -23,6 +23,9 @@ serve: setup
 	MUJOCO_GL=egl $(BIN)/python -m service
 
 test: setup
+	$(BIN)/ruff check .
+	$(BIN)/hadolint Dockerfile
+	$(BIN)/python -m service openapi --check
 	MUJOCO_GL=egl $(BIN)/python -m pytest -q
 
 lint: setup

@@ -374,28 +374,40 @@ components:
           minLength: 1
           title: Model
           description: A name from GET /models.
+          examples:
+          - rotate-z
         observation:
           anyOf:
           - items:
               type: number
             type: array
+            maxItems: 61
+            minItems: 61
           - items:
               items:
                 type: number
               type: array
+              maxItems: 61
+              minItems: 61
             type: array
+            minItems: 1
           title: Observation
-          description: '[61] or [B][61].'
+          description: '[61] or [B][61], B up to MAX_BATCH.'
         desired_goal:
           anyOf:
           - items:
               type: number
             type: array
+            maxItems: 7
+            minItems: 7
           - items:
               items:
                 type: number
               type: array
+              maxItems: 7
+              minItems: 7
             type: array
+            minItems: 1
           title: Desired Goal
           description: '[7] or [B][7].'
       additionalProperties: false
@@ -441,9 +453,8 @@ components:
           $ref: '#/components/schemas/Rotation'
           description: Goal orientation (world frame).
         initial:
-          anyOf:
-          - $ref: '#/components/schemas/Rotation'
-          - type: 'null'
+          $ref: '#/components/schemas/Rotation'
+          title: Initial
           description: Start orientation; default identity.
         sequence:
           type: string
@@ -466,23 +477,21 @@ components:
           description: Extrinsic axis sequence, 'auto' (fewest stages), or 'davenport' (with axes).
           default: zxz
         axes:
-          anyOf:
-          - items:
-              anyOf:
-              - type: string
-                enum:
-                - x
-                - y
-                - z
-              - items:
-                  type: number
-                type: array
-                maxItems: 3
-                minItems: 3
-            type: array
-            maxItems: 3
-            minItems: 3
-          - type: 'null'
+          items:
+            anyOf:
+            - type: string
+              enum:
+              - x
+              - y
+              - z
+            - items:
+                type: number
+              type: array
+              maxItems: 3
+              minItems: 3
+          type: array
+          maxItems: 3
+          minItems: 3
           title: Axes
           description: Davenport triple (names or vectors); a2 orthogonal to a1 and a3.
         split_large:
@@ -559,21 +568,22 @@ components:
       - elapsed_s
       title: DecomposeResponse
     EpisodeBody:
+      oneOf:
+      - required:
+        - target
+      - required:
+        - rotation
       properties:
         target:
-          anyOf:
-          - $ref: '#/components/schemas/Rotation'
-          - type: 'null'
+          $ref: '#/components/schemas/Rotation'
+          title: Target
           description: Absolute world-frame goal.
         rotation:
-          anyOf:
-          - $ref: '#/components/schemas/Rotation'
-          - type: 'null'
+          $ref: '#/components/schemas/Rotation'
           description: 'Or a rotation relative to the settled start: target = rotation * start.'
         initial:
-          anyOf:
-          - $ref: '#/components/schemas/Rotation'
-          - type: 'null'
+          $ref: '#/components/schemas/Rotation'
+          title: Initial
           description: Start orientation; default the RotateZ task's seeded random start.
         sequence:
           type: string
@@ -595,23 +605,21 @@ components:
           title: Sequence
           default: auto
         axes:
-          anyOf:
-          - items:
-              anyOf:
-              - type: string
-                enum:
-                - x
-                - y
-                - z
-              - items:
-                  type: number
-                type: array
-                maxItems: 3
-                minItems: 3
-            type: array
-            maxItems: 3
-            minItems: 3
-          - type: 'null'
+          items:
+            anyOf:
+            - type: string
+              enum:
+              - x
+              - y
+              - z
+            - items:
+                type: number
+              type: array
+              maxItems: 3
+              minItems: 3
+          type: array
+          maxItems: 3
+          minItems: 3
           title: Axes
         policy:
           type: string
@@ -620,6 +628,9 @@ components:
           title: Policy
           description: '''chained'' or the name of an end-to-end model.'
           default: chained
+          examples:
+          - chained
+          - rotate-xyz
         mode:
           type: string
           enum:
@@ -638,10 +649,8 @@ components:
           description: Capped by MAX_STEPS_PER_STAGE.
           default: 100
         budget:
-          anyOf:
-          - type: integer
-            minimum: 1.0
-          - type: 'null'
+          type: integer
+          minimum: 1.0
           title: Budget
           description: Total steps for closed loop and end-to-end; default 3 stages.
         seed:
@@ -803,15 +812,42 @@ components:
       properties:
         sequence:
           type: string
-          pattern: ^([xyz]{3}|[XYZ]{3})$
+          enum:
+          - xyx
+          - xyz
+          - xzx
+          - xzy
+          - yxy
+          - yxz
+          - yzx
+          - yzy
+          - zxy
+          - zxz
+          - zyx
+          - zyz
+          - XYX
+          - XYZ
+          - XZX
+          - XZY
+          - YXY
+          - YXZ
+          - YZX
+          - YZY
+          - ZXY
+          - ZXZ
+          - ZYX
+          - ZYZ
           title: Sequence
-          description: 'Lower case: extrinsic (world) axes; upper case: intrinsic (body) axes.'
+          description: 'Lower case: extrinsic (world) axes; upper case: intrinsic (body) axes. Neighbouring
+            axes differ.'
           examples:
           - zxz
           - XYZ
         angles:
           items:
             type: number
+            maximum: 1000000.0
+            minimum: -1000000.0
           type: array
           maxItems: 3
           minItems: 3
@@ -920,45 +956,41 @@ components:
     Rotation:
       properties:
         quaternion:
-          anyOf:
-          - items:
-              type: number
-            type: array
-            maxItems: 4
-            minItems: 4
-          - type: 'null'
+          items:
+            type: number
+          type: array
+          maxItems: 4
+          minItems: 4
           title: Quaternion
           description: '[w, x, y, z], any non-zero norm.'
         euler:
-          anyOf:
-          - $ref: '#/components/schemas/Euler'
-          - type: 'null'
+          $ref: '#/components/schemas/Euler'
         rotvec:
-          anyOf:
-          - items:
+          items:
+            type: number
+            maximum: 1000000.0
+            minimum: -1000000.0
+          type: array
+          maxItems: 3
+          minItems: 3
+          title: Rotvec
+          description: Axis times angle, radians.
+        matrix:
+          items:
+            items:
               type: number
             type: array
             maxItems: 3
             minItems: 3
-          - type: 'null'
-          title: Rotvec
-          description: Axis times angle, radians.
-        matrix:
-          anyOf:
-          - items:
-              items:
-                type: number
-              type: array
-              maxItems: 3
-              minItems: 3
-            type: array
-            maxItems: 3
-            minItems: 3
-          - type: 'null'
+          type: array
+          maxItems: 3
+          minItems: 3
           title: Matrix
           description: Row-major 3x3, orthonormal, det +1.
       additionalProperties: false
       type: object
+      maxProperties: 1
+      minProperties: 1
       title: Rotation
       description: An orientation or rotation; give exactly one of the four forms.
       examples:

@@ -11,9 +11,29 @@
 from __future__ import annotations
 
 import argparse
+import copy
 import logging
 import sys
 from pathlib import Path
+from typing import Any
+
+
+def log_config(level: str) -> dict[str, Any]:
+    """uvicorn's logging plus the service's loggers.
+
+    uvicorn applies this in every worker process it spawns, so the service's
+    own lines (a refused model, the pool size) reach the log with WORKERS > 1 too.
+    """
+    from uvicorn.config import LOGGING_CONFIG
+
+    config = copy.deepcopy(LOGGING_CONFIG)
+    config["formatters"]["service"] = {"format": "%(asctime)s %(levelname)s %(name)s %(message)s"}
+    config["handlers"]["service"] = {"class": "logging.StreamHandler", "formatter": "service",
+                                     "stream": "ext://sys.stderr"}
+    config["loggers"]["service"] = {"handlers": ["service"], "level": level.upper(),
+                                    "propagate": False}
+    config["loggers"]["OpenGL"] = {"level": "WARNING"}  # PyOpenGL's import-time notice
+    return config
 
 
 def serve(_: argparse.Namespace) -> int:
@@ -22,11 +42,10 @@ def serve(_: argparse.Namespace) -> int:
     from service.config import get_settings
 
     settings = get_settings()  # fail here, before forking workers, on a bad setting
-    logging.basicConfig(level=settings.log_level.upper(),
-                        format="%(asctime)s %(levelname)s %(name)s %(message)s")
     uvicorn.run("service.app:app", host=settings.host, port=settings.port,
                 workers=settings.workers, log_level=settings.log_level.lower(),
-                proxy_headers=True, timeout_graceful_shutdown=30)
+                log_config=log_config(settings.log_level), proxy_headers=True,
+                timeout_graceful_shutdown=30)
     return 0
 
 
@@ -46,22 +65,6 @@ def openapi(args: argparse.Namespace) -> int:
     return 0
 
 
-def paper_tables(args: argparse.Namespace, extra: list[str]) -> int:
-    from service.remote_eval import HttpEpisodeRunner
-
-    try:
-        from trainer import paper_tables as tables
-    except ImportError:
-        print("error: trainer.paper_tables is not available in this installation",
-              file=sys.stderr)
-        return 2
-    runner = HttpEpisodeRunner(args.url, api_key=args.api_key, concurrency=args.concurrency)
-    try:
-        return int(tables.main(extra, runner=runner))
-    finally:
-        runner.close()
-
-
 def main(argv: list[str] | None = None) -> int:
     from service.openapi import DEFAULT_PATH
 
@@ -72,16 +75,17 @@ def main(argv: list[str] | None = None) -> int:
     o = sub.add_parser("openapi", help="regenerate openapi.yaml from the app")
     o.add_argument("--out", default=str(DEFAULT_PATH))
     o.add_argument("--check", action="store_true", help="exit 1 if the file is out of date")
-    t = sub.add_parser("paper-tables", help="paper tables with episodes run by a service; "
-                                            "other options go to the trainer's command")
-    t.add_argument("--url", required=True, help="service base URL, e.g. http://127.0.0.1:8000")
-    t.add_argument("--api-key", default=None)
-    t.add_argument("--concurrency", type=int, default=2, help="episodes in flight at once")
-    args, extra = parser.parse_known_args(argv)
-    if args.command == "paper-tables":
-        return paper_tables(args, extra)
-    if extra:
-        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    sub.add_parser("paper-tables", add_help=False,
+                   help="the trainer's paper tables, episodes run by the service at --url "
+                        "(`python -m service paper-tables -h`)")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["paper-tables"]:
+        from service.remote_eval import paper_tables_main
+
+        logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+        logging.getLogger("OpenGL").setLevel(logging.WARNING)
+        return paper_tables_main(argv[1:])
+    args = parser.parse_args(argv)
     if args.command == "openapi":
         return openapi(args)
     return serve(args)

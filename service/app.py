@@ -1,8 +1,9 @@
 """The ASGI app: ``create_app(settings)`` builds it; ``app`` is the one uvicorn serves.
 
 Models are loaded and the pool started in the lifespan, not at import, so
-importing this module is cheap and a test's ``create_app(Settings(...))`` owns
-all its state (``with TestClient(app)`` runs the lifespan).
+importing this module reads no settings and loads no model, and a test's
+``create_app(Settings(...))`` owns all its state (``with TestClient(app)`` runs
+the lifespan).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import torch
 from fastapi import Depends, FastAPI
 
 from service.config import Settings, get_settings
-from service.deps import ServiceState, documents_bearer
+from service.deps import ServiceState, documents_bearer, settings_of
 from service.errors import install_error_handlers
 from service.metrics import Metrics
 from service.middleware import RequestGuard, RequestMetrics
@@ -37,6 +38,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         cfg: Settings = app.state.settings or get_settings()
         app.state.settings = cfg
+        torch_threads = torch.get_num_threads()
         torch.set_num_threads(cfg.torch_threads)
         registry = load_models(cfg.models_dir)
         metrics_ = app.state.metrics
@@ -52,6 +54,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             app.state.service = None
             pool.shutdown()
+            torch.set_num_threads(torch_threads)  # process-wide: give back what we found
 
     app = FastAPI(
         title="Davenport chained rotations",
@@ -71,8 +74,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (models, decompose, act, episode, metrics):
         app.include_router(module.router, dependencies=protected)
     _document_optional_auth(app)
-    app.add_middleware(RequestGuard, settings=lambda: app.state.settings or get_settings(),
-                       json_paths=JSON_PATHS)
+    app.add_middleware(RequestGuard, settings=lambda: settings_of(app), json_paths=JSON_PATHS)
     paths = [getattr(route, "path", "") for route in app.routes]
     app.add_middleware(RequestMetrics, metrics=app.state.metrics, paths=paths)
     return app

@@ -1,10 +1,10 @@
 """A small client for the service that needs only httpx (no numpy, torch or MuJoCo).
 
 A robot or an evaluation box can ``pip install httpx`` and call the service;
-the training stack stays on the server. Every call has a timeout; a 503 (queue
-full, still starting) is retried after the server's ``Retry-After``, until the
-call's retry deadline; anything else that is not a 2xx raises ``ServiceError``
-with the server's error code, message and field.
+the training stack stays on the server. Every call has a timeout; a 503 with
+``Retry-After`` (queue full, still starting) is retried after that many seconds
+until the call's retry deadline, as are refused connections; anything else that
+is not a 2xx raises ``ServiceError`` with the server's code, message and field.
 
     with Client("http://127.0.0.1:8000") as c:
         rec = c.episode(rotation=euler("zxz", [0.5, 1.0, 0.0]), seed=3, steps_per_stage=100)
@@ -153,10 +153,11 @@ def _error(response: httpx.Response) -> ServiceError:
 
 
 def _retry_after(response: httpx.Response, default: float) -> float:
+    """Seconds the server asked us to wait; our own backoff for an HTTP date."""
     value = response.headers.get("retry-after", "")
     try:
         return max(0.0, float(value))
-    except ValueError:  # an HTTP date, or missing: back off by our own schedule
+    except ValueError:
         return default
 
 
@@ -201,7 +202,9 @@ class Client:
                 continue
             if response.is_success:
                 return response
-            if response.status_code == 503:
+            # Only a 503 with Retry-After is transient (busy, starting); one without it
+            # (e.g. rendering unavailable) will not change by waiting.
+            if response.status_code == 503 and "retry-after" in response.headers:
                 wait = min(_retry_after(response, backoff), MAX_RETRY_SLEEP)
                 if time.monotonic() + wait <= give_up:
                     time.sleep(wait)

@@ -10,8 +10,9 @@ from __future__ import annotations
 import os
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 PLACEHOLDER_KEYS = frozenset({"changethis", "changeme", "secret", "password", "apikey", "api_key"})
@@ -39,8 +40,9 @@ class Settings(BaseSettings):
         None, description="When set, every endpoint but /healthz and /readyz needs Bearer auth."
     )
     pool_threads: int = Field(
-        default_factory=_cores, ge=1, le=64,
-        description="Threads that run simulation and inference (one env set each).",
+        1, ge=1, le=64,
+        description="Threads per worker process that run simulation and inference (one env "
+                    "set each); default: the cores this process may use, divided by WORKERS.",
     )
     queue_size: int = Field(
         8, ge=0, le=10_000,
@@ -64,6 +66,18 @@ class Settings(BaseSettings):
         description="Intra-op threads per inference call; the pool gives the parallelism.",
     )
     log_level: str = Field("info", description="Python logging level name.")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _share_cores(cls, data: Any) -> Any:
+        """Default POOL_THREADS so that WORKERS x POOL_THREADS fills the cores, no more."""
+        if isinstance(data, dict) and data.get("pool_threads") is None:
+            try:
+                workers = max(1, int(data.get("workers") or 1))
+            except (TypeError, ValueError):
+                return data  # the field's own validation reports the bad WORKERS
+            data = {**data, "pool_threads": max(1, _cores() // workers)}
+        return data
 
     @field_validator("api_key")
     @classmethod

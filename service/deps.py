@@ -8,7 +8,7 @@ is fully independent.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -30,9 +30,13 @@ class ServiceState:
     metrics: Metrics
 
 
-def app_settings(request: Request) -> Settings:
+def settings_of(app: Any) -> Settings:
     """The app's settings: the ones given to ``create_app``, else the environment's."""
-    return getattr(request.app.state, "settings", None) or get_settings()
+    return getattr(app.state, "settings", None) or get_settings()
+
+
+def app_settings(request: Request) -> Settings:
+    return settings_of(request.app)
 
 
 def service_state(request: Request) -> ServiceState:

@@ -59,8 +59,8 @@ def _field_path(loc: tuple[Any, ...] | list[Any]) -> str | None:
                 parts[-1] += f"[{item}]"
             continue
         text = str(item)
-        if text.startswith(("function-", "list[", "tagged-union[")) or "[" in text:
-            continue  # pydantic's names for union members, not request fields
+        if "[" in text or text.startswith("function-") or text[:1].isupper():
+            continue  # pydantic's tags for union members ('list[float]', 'Euler'): no field
         parts.append(text)
     return ".".join(parts) or None
 

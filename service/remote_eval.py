@@ -66,3 +66,61 @@ class HttpEpisodeRunner:
 
     def close(self) -> None:
         self.client.close()
+
+
+# ------------------------------------------------------------------ python -m service paper-tables
+def remote_models(client: Client) -> dict[str, dict[str, Any]]:
+    """What the server can run, in the form ``trainer.paper_tables`` plans with."""
+    return {m["name"]: {"task": m["task"], "sha256": m["sha256"], "untrained": m["untrained"]}
+            for m in client.models()}
+
+
+def paper_tables_main(argv: Sequence[str]) -> int:
+    """``python -m service paper-tables --url URL [the trainer's paper-tables options]``.
+
+    The trainer's own parser and evaluation core are reused; only the runner
+    (HTTP, one request in flight per ``--workers``) and the model list (the
+    server's ``/models``, not a local directory) differ. ``--backend``,
+    ``--address`` and ``--models`` do not apply and are refused.
+    """
+    import argparse
+    import os
+
+    from trainer.paper_tables import add_parser, choose_variants, run_paper_tables
+
+    holder = argparse.ArgumentParser(prog="python -m service")
+    parser = add_parser(holder.add_subparsers())
+    parser.prog = "python -m service paper-tables"
+    parser.description = ("The paper's Tables II and III with every episode run by the "
+                          "service at --url (see `python -m trainer paper-tables`).")
+    parser.add_argument("--url", required=True, help="service base URL, e.g. http://host:8000")
+    parser.add_argument("--api-key", default=os.environ.get("API_KEY") or None,
+                        help="bearer key (default: $API_KEY)")
+    parser.add_argument("--timeout", type=float, default=600.0, help="seconds per request")
+    args = parser.parse_args(list(argv))
+    for flag, value, default in (("--backend", args.backend, "local"),
+                                 ("--address", args.address, None),
+                                 ("--models", args.models, "models")):
+        if value != default:
+            parser.error(f"{flag} does not apply with --url (the server runs the episodes)")
+    if args.limit is not None and args.limit < 1:
+        parser.error("--limit must be positive")
+    if args.workers < 1 or args.chunk < 1:
+        parser.error("--workers and --chunk must be positive")
+    runner = HttpEpisodeRunner(args.url, api_key=args.api_key, concurrency=1,
+                               timeout=args.timeout, retry_deadline=args.timeout)
+    try:
+        models = remote_models(runner.client)
+        doc = run_paper_tables(
+            models, runner, args.out, parallel=args.workers, testset=args.testset,
+            limit=args.limit, variants=choose_variants(args.split_large, args.closed_loop,
+                                                       args.all_variants),
+            steps_per_stage=args.steps_per_stage, chunk=args.chunk,
+            progress=not args.no_progress,
+            extra_meta={"backend": "http", "url": args.url, "workers": args.workers})
+    finally:
+        runner.close()
+    meta = doc["meta"]
+    print(f"{meta['episodes']} episodes, {meta['env_steps']} env steps in {meta['wall_s']} s "
+          f"on {args.url}; wrote {args.out}/paper_tables.md, .json, .png")
+    return 0

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from service.pool import check_deadline
 from trainer.tasks import HandRotateEnv, make_env
 
 log = logging.getLogger("service.render")
@@ -92,6 +93,7 @@ class Renderer:
         font = _fit_font(max(captions, key=len), size)
         images = []
         for t in frames_at:
+            check_deadline()  # ~20 ms a frame: a long video stops at its deadline too
             k = stage_of[t]
             stage = record["stages"][k] if record["stages"] else None
             goal = np.asarray(stage["goal"] if stage else record["target"], dtype=np.float64)

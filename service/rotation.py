@@ -7,10 +7,11 @@ unit quaternion is scipy's, the convention the API documents.
 
 from __future__ import annotations
 
-from typing import Annotated, Self
+from typing import Annotated, Literal, Self
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, field_validator, model_validator
+from pydantic.json_schema import SkipJsonSchema
 from scipy.spatial.transform import Rotation as ScipyRotation
 
 MATRIX_TOL = 1e-6
@@ -21,6 +22,10 @@ MAX_ANGLE = 1e6
 Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
 Vec4 = Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)]
 Matrix3 = Annotated[list[Vec3], Field(min_length=3, max_length=3)]
+Angle = Annotated[FiniteFloat, Field(ge=-MAX_ANGLE, le=MAX_ANGLE)]
+Angles3 = Annotated[list[Angle], Field(min_length=3, max_length=3)]
+_AXIS_TRIPLES = tuple(a + b + c for a in "xyz" for b in "xyz" for c in "xyz" if a != b != c)
+EulerSequence = Literal[(*_AXIS_TRIPLES, *(t.upper() for t in _AXIS_TRIPLES))]  # type: ignore[valid-type]
 
 
 PASS_THROUGH = (1e-3, 1e3)
@@ -48,27 +53,13 @@ class Euler(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
-    sequence: str = Field(
-        pattern=r"^([xyz]{3}|[XYZ]{3})$",
-        description="Lower case: extrinsic (world) axes; upper case: intrinsic (body) axes.",
+    sequence: EulerSequence = Field(
+        description="Lower case: extrinsic (world) axes; upper case: intrinsic (body) axes. "
+                    "Neighbouring axes differ.",
         examples=["zxz", "XYZ"],
     )
-    angles: Vec3
+    angles: Angles3
     degrees: bool = False
-
-    @field_validator("sequence")
-    @classmethod
-    def _distinct_neighbours(cls, value: str) -> str:
-        if value[0] == value[1] or value[1] == value[2]:
-            raise ValueError(f"consecutive axes must differ (scipy refuses {value!r})")
-        return value
-
-    @field_validator("angles")
-    @classmethod
-    def _bounded(cls, value: list[float]) -> list[float]:
-        if max(abs(a) for a in value) > MAX_ANGLE:
-            raise ValueError(f"angles must be within +-{MAX_ANGLE:g}")
-        return value
 
 
 class Rotation(BaseModel):
@@ -77,27 +68,25 @@ class Rotation(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
         strict=True,
-        json_schema_extra={"examples": [{"quaternion": [1.0, 0.0, 0.0, 0.0]},
+        # Exactly one form, said in the schema too (so generated clients and fuzzers know).
+        json_schema_extra={"minProperties": 1, "maxProperties": 1,
+                           "examples": [{"quaternion": [1.0, 0.0, 0.0, 0.0]},
                                         {"euler": {"sequence": "zxz", "angles": [0.5, 1.0, 0.0]}}]},
     )
 
-    quaternion: Vec4 | None = Field(None, description="[w, x, y, z], any non-zero norm.")
-    euler: Euler | None = None
-    rotvec: Vec3 | None = Field(None, description="Axis times angle, radians.")
-    matrix: Matrix3 | None = Field(None, description="Row-major 3x3, orthonormal, det +1.")
+    # SkipJsonSchema: null is the absent default, never a value a client should send.
+    quaternion: Vec4 | SkipJsonSchema[None] = Field(
+        None, description="[w, x, y, z], any non-zero norm.")
+    euler: Euler | SkipJsonSchema[None] = None
+    rotvec: Angles3 | SkipJsonSchema[None] = Field(None, description="Axis times angle, radians.")
+    matrix: Matrix3 | SkipJsonSchema[None] = Field(
+        None, description="Row-major 3x3, orthonormal, det +1.")
 
     @field_validator("quaternion")
     @classmethod
     def _nonzero(cls, value: list[float] | None) -> list[float] | None:
         if value is not None:
             scaled_quaternion(value)
-        return value
-
-    @field_validator("rotvec")
-    @classmethod
-    def _rotvec_bounded(cls, value: list[float] | None) -> list[float] | None:
-        if value is not None and max(abs(a) for a in value) > MAX_ANGLE:
-            raise ValueError(f"rotvec entries must be within +-{MAX_ANGLE:g} rad")
         return value
 
     @field_validator("matrix")

@@ -9,9 +9,18 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal, Self
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    FiniteFloat,
+    WithJsonSchema,
+    field_validator,
+    model_validator,
+)
+from pydantic.json_schema import SkipJsonSchema
 
-from service.rotation import Rotation, Vec3, Vec4
+from service.rotation import PASS_THROUGH, Rotation, Vec3, Vec4
 from trainer.decompose import ORTHO_TOL, SEQUENCES
 from trainer.networks import ACTION_DIM, GOAL_DIM, OBS_DIM
 
@@ -30,8 +39,20 @@ class Strict(BaseModel):
 
 
 def axis_vectors(axes: list[Any]) -> list[list[float]]:
-    """Axis names to unit-less vectors (the decomposition normalises them)."""
-    return [list(BASIS[a]) if isinstance(a, str) else list(a) for a in axes]
+    """Axis names to vectors the trainer can normalise without under- or overflow.
+
+    Like quaternions (``rotation.scaled_quaternion``), ordinary vectors pass
+    bit for bit and extreme ones are divided by their largest entry.
+    """
+    out = []
+    for a in axes:
+        if isinstance(a, str):
+            out.append(list(BASIS[a]))
+            continue
+        scale = max(abs(float(v)) for v in a)
+        inside = PASS_THROUGH[0] <= scale <= PASS_THROUGH[1] or scale == 0.0
+        out.append([float(v) for v in a] if inside else [float(v) / scale for v in a])
+    return out
 
 
 def _check_axes(axes: list[Any] | None) -> list[Any] | None:
@@ -57,11 +78,12 @@ def _check_axes(axes: list[Any] | None) -> list[Any] | None:
 # --------------------------------------------------------------------------- /decompose
 class DecomposeRequest(Strict):
     target: Rotation = Field(description="Goal orientation (world frame).")
-    initial: Rotation | None = Field(None, description="Start orientation; default identity.")
+    initial: Rotation | SkipJsonSchema[None] = Field(
+        None, description="Start orientation; default identity.")
     sequence: SequenceName = Field(
         "zxz", description="Extrinsic axis sequence, 'auto' (fewest stages), or 'davenport' "
                            "(with axes).")
-    axes: AxesTriple | None = Field(
+    axes: AxesTriple | SkipJsonSchema[None] = Field(
         None, description="Davenport triple (names or vectors); a2 orthogonal to a1 and a3.")
     split_large: bool = Field(False, description="Run |angle| > pi/2 as a pi/2 step + the rest.")
 
@@ -104,6 +126,13 @@ class DecomposeResponse(BaseModel):
 Row = list[FiniteFloat]
 
 
+def _rows_schema(width: int) -> dict[str, Any]:
+    """One row of ``width`` numbers, or a non-empty batch of such rows (validated as such)."""
+    row = {"type": "array", "items": {"type": "number"}, "minItems": width, "maxItems": width}
+    return {"anyOf": [row, {"type": "array", "items": row, "minItems": 1}]}
+
+
+
 def _rows(value: list[Any], width: int, name: str) -> list[Any]:
     rows = value if value and isinstance(value[0], list) else [value]
     for i, row in enumerate(rows):
@@ -114,9 +143,12 @@ def _rows(value: list[Any], width: int, name: str) -> list[Any]:
 
 
 class ActRequest(Strict):
-    model: str = Field(min_length=1, max_length=200, description="A name from GET /models.")
-    observation: Row | list[Row] = Field(description=f"[{OBS_DIM}] or [B][{OBS_DIM}].")
-    desired_goal: Row | list[Row] = Field(description=f"[{GOAL_DIM}] or [B][{GOAL_DIM}].")
+    model: str = Field(min_length=1, max_length=200, description="A name from GET /models.",
+                       examples=["rotate-z"])
+    observation: Annotated[Row | list[Row], WithJsonSchema(_rows_schema(OBS_DIM))] = Field(
+        description=f"[{OBS_DIM}] or [B][{OBS_DIM}], B up to MAX_BATCH.")
+    desired_goal: Annotated[Row | list[Row], WithJsonSchema(_rows_schema(GOAL_DIM))] = Field(
+        description=f"[{GOAL_DIM}] or [B][{GOAL_DIM}].")
 
     @field_validator("observation")
     @classmethod
@@ -139,20 +171,26 @@ class ActResponse(BaseModel):
 
 # --------------------------------------------------------------------------- /episode
 class EpisodeBody(Strict):
-    target: Rotation | None = Field(None, description="Absolute world-frame goal.")
-    rotation: Rotation | None = Field(
+    # Exactly one of target and rotation, said in the schema too.
+    model_config = ConfigDict(json_schema_extra={"oneOf": [{"required": ["target"]},
+                                                           {"required": ["rotation"]}]})
+
+    target: Rotation | SkipJsonSchema[None] = Field(
+        None, description="Absolute world-frame goal.")
+    rotation: Rotation | SkipJsonSchema[None] = Field(
         None, description="Or a rotation relative to the settled start: target = rotation * start.")
-    initial: Rotation | None = Field(
+    initial: Rotation | SkipJsonSchema[None] = Field(
         None, description="Start orientation; default the RotateZ task's seeded random start.")
     sequence: SequenceName = "auto"
-    axes: AxesTriple | None = None
+    axes: AxesTriple | SkipJsonSchema[None] = None
     policy: str = Field("chained", min_length=1, max_length=200,
-                        description="'chained' or the name of an end-to-end model.")
+                        description="'chained' or the name of an end-to-end model.",
+                        examples=["chained", "rotate-xyz"])
     mode: Literal["open_loop", "closed_loop"] = "open_loop"
     split_large: bool = False
     steps_per_stage: int = Field(100, ge=1, description="Capped by MAX_STEPS_PER_STAGE.")
-    budget: int | None = Field(
-        None, ge=1, description="Total steps for closed loop and end-to-end; default 3 stages.")
+    budget: Annotated[int, Field(ge=1)] | SkipJsonSchema[None] = Field(
+        None, description="Total steps for closed loop and end-to-end; default 3 stages.")
     seed: int = Field(0, ge=0, le=2**63 - 1)
     record: Literal["summary", "trajectory", "full"] = "trajectory"
 

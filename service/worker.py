@@ -1,4 +1,4 @@
-"""What runs on the pool threads: decomposition, inference, episodes and videos.
+"""What runs on the pool threads: inference, episodes and videos.
 
 Each thread gets its own ``Executor`` (and so its own envs, reused episode
 after episode: MuJoCo data is allocated once per thread, never per request)
@@ -16,7 +16,6 @@ import numpy as np
 from service.pool import check_deadline
 from service.render import Renderer
 from trainer.checkpoint import Policy
-from trainer.decompose import decompose
 from trainer.executor import EpisodeRequest, Executor
 
 
@@ -42,7 +41,6 @@ class Workers:
     """The jobs, over one set of loaded models; safe to call from many threads at once."""
 
     def __init__(self, models: dict[str, Policy]) -> None:
-        self.policies = dict(models)
         self._wrapped: dict[str, Any] = {k: DeadlinePolicy(p) for k, p in models.items()}
         self._local = threading.local()
         self.renderer = Renderer()
@@ -60,12 +58,6 @@ class Workers:
     def check(self, request: EpisodeRequest) -> None:
         """Validate against the loaded models without running: cheap, so done on the loop."""
         self.checker.check(request)
-
-    @staticmethod
-    def decompose(target: np.ndarray, initial: np.ndarray | None, sequence: str,
-                  axes: list[list[float]] | None, split_large: bool) -> dict[str, Any]:
-        dec = decompose(target, initial, sequence, axes=axes, split_large=split_large)
-        return dec.to_dict()
 
     def act(self, model: str, observation: list[Any], desired_goal: list[Any]) -> list[Any]:
         action = self._wrapped[model].act(np.asarray(observation, dtype=np.float64),

@@ -112,6 +112,19 @@ def test_gives_up_at_the_retry_deadline():
     assert len(calls) == 1  # a 1 s wait would pass the 0.5 s deadline: no sleep, no retry
 
 
+def test_permanent_503_is_not_retried():
+    calls = []
+
+    def handler(request):
+        calls.append(request)
+        return error(503, "rendering_unavailable", "no EGL")  # no Retry-After
+
+    with mock_client(handler, retry_deadline=5) as c, \
+            pytest.raises(ServiceUnavailable, match="no EGL"):
+        c.episode_video({"rotation": {"quaternion": [1, 0, 0, 0]}})
+    assert len(calls) == 1
+
+
 def test_unreachable_server():
     def handler(request):
         raise httpx.ConnectError("connection refused", request=request)

@@ -6,6 +6,7 @@ small pool (2 threads, 1 queued job) so saturation and 503s are easy to reach.
 
 from __future__ import annotations
 
+import json
 import statistics
 import threading
 import time
@@ -94,6 +95,24 @@ def test_remote_runner_retries_through_503_and_matches_run_batch(server, executo
         runner.close()
     assert _metric(server, "service_rejected_total") > before, "no 503 was provoked"
     assert remote == [r.to_dict() for r in executor.run_batch(requests)]
+
+
+def test_paper_tables_over_http_equal_the_local_run(server, executor, tmp_path):
+    from service.__main__ import main
+    from service.remote_eval import remote_models
+    from trainer.paper_tables import run_paper_tables
+
+    out = tmp_path / "remote"
+    rc = main(["paper-tables", "--url", server.url, "--limit", "1", "--steps-per-stage", "2",
+               "--workers", "3", "--chunk", "4", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    remote = json.loads((out / "paper_tables.json").read_text())
+    assert remote["meta"]["backend"] == "http" and "tampered" not in remote["meta"]["models"]
+    with Client(server.url) as client:
+        models = remote_models(client)
+    local = run_paper_tables(models, lambda reqs: [r.to_dict() for r in executor.run_batch(reqs)],
+                             tmp_path / "local", limit=1, steps_per_stage=2, progress=False)
+    assert remote["cases"] == local["cases"] and remote["tables"] == local["tables"]
 
 
 def test_healthz_is_fast_while_the_pool_is_saturated(server):

@@ -14,7 +14,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query
 from fastapi.responses import Response
 
-from service.deps import ServiceDep, ServiceState
+from service.deps import ServiceDep, ServiceState, SettingsDep
 from service.errors import ApiError, responses
 from service.render import RenderUnavailable
 from service.routers.common import invalid
@@ -85,6 +85,7 @@ async def episode(body: EpisodeBody, state: ServiceDep) -> EpisodeResponse:
 async def episode_video(
     body: EpisodeBody,
     state: ServiceDep,
+    settings: SettingsDep,
     size: Annotated[int | None, Query(
         ge=32, le=1024, description=f"Frame side (px), at most VIDEO_MAX_SIZE; default "
                                     f"{DEFAULT_SIZE} or that cap.")] = None,
@@ -93,7 +94,6 @@ async def episode_video(
                                    f"{DEFAULT_FRAMES} or that cap.")] = None,
 ) -> Response:
     """The same episode as ``/episode`` for this body, rendered with cube and goal marker."""
-    settings = state.settings
     size = min(DEFAULT_SIZE, settings.video_max_size) if size is None else size
     if max_frames is None:
         max_frames = min(DEFAULT_FRAMES, settings.video_max_frames)

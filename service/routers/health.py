@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 
+from service.deps import ServiceDep
 from service.errors import ApiError, responses
 from service.schemas import Health, Ready
 
@@ -18,12 +19,8 @@ async def healthz() -> Health:
 
 @router.get("/readyz", response_model=Ready, responses=responses(503),
             summary="Ready: at least one model loaded and the pool running")
-async def readyz(request: Request) -> Ready:
+async def readyz(state: ServiceDep) -> Ready:
     """Ready means: start-up finished and at least one model passed its checks."""
-    state = getattr(request.app.state, "service", None)
-    if state is None:
-        raise ApiError(503, "not_ready", "the service is still starting",
-                       headers={"Retry-After": "1"})
     if not state.registry.models:
         refused = len(state.registry.refused)
         raise ApiError(503, "no_models",

@@ -1,0 +1,150 @@
+"""The Dockerfile's install, performed for real in a fresh virtual environment.
+
+No container engine runs here, so this reads the Dockerfile and does what it
+says: stages the files its COPY lines copy (minus .dockerignore), runs its
+``pip install`` steps with a new venv's pip (the torch step without its
+``--index-url``: the CPU wheel of torch==2.13.0 is on this machine's disk),
+then starts ``python -m service serve`` from that venv, outside the checkout,
+with the image's environment, and runs the image's HEALTHCHECK command.
+
+Slow: a full install, about 70 s here with the wheels on local disk; set
+SKIP_DOCKER_INSTALL_TEST=1 to skip it.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import httpx
+import pytest
+
+from service.testing import serve
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCKERFILE = ROOT / "Dockerfile"
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(os.environ.get("SKIP_DOCKER_INSTALL_TEST") == "1",
+                       reason="SKIP_DOCKER_INSTALL_TEST=1"),
+]
+
+
+def instructions(text: str) -> list[tuple[str, str]]:
+    """(INSTRUCTION, arguments) with continuation lines joined and comments dropped."""
+    out, buf = [], ""
+    for raw in text.splitlines():
+        line = raw.strip()
+        if not buf and (not line or line.startswith("#")):
+            continue
+        if line.endswith("\\"):
+            buf += line[:-1] + " "
+            continue
+        buf += line
+        word, _, rest = buf.partition(" ")
+        out.append((word.upper(), rest.strip()))
+        buf = ""
+    return out
+
+
+def ignored(rel: str, patterns: list[str]) -> bool:
+    return any(fnmatch.fnmatch(rel, p) or fnmatch.fnmatch(rel, p.removeprefix("**/"))
+               or fnmatch.fnmatch(Path(rel).name, p.removeprefix("**/")) for p in patterns)
+
+
+def stage(src: Path, dest: Path, patterns: list[str]) -> None:
+    """Copy ``src`` to ``dest`` as ``COPY`` would, skipping .dockerignore'd paths."""
+    rel = src.relative_to(ROOT).as_posix()
+    if ignored(rel, patterns):
+        return
+    if src.is_file():
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src, dest)
+        return
+    for child in src.iterdir():
+        stage(child, dest / child.name, patterns)
+
+
+def pip_steps(run_args: str) -> list[list[str]]:
+    """The ``pip install`` commands of a RUN line, with any ``--index-url URL`` removed."""
+    steps = []
+    for part in run_args.split("&&"):
+        words = shlex.split(part)
+        if words[:2] != ["pip", "install"]:
+            continue
+        kept, skip = [], False
+        for w in words[2:]:
+            if skip:
+                skip = False
+            elif w == "--index-url":
+                skip = True
+            elif not w.startswith("--index-url="):
+                kept.append(w)
+        steps.append(kept)
+    return steps
+
+
+def test_dockerfile_install_serves(tmp_path):
+    patterns = [p.strip() for p in (ROOT / ".dockerignore").read_text().splitlines()
+                if p.strip() and not p.startswith("#")]
+    app = tmp_path / "app"
+    app.mkdir()
+    env_vars: dict[str, str] = {}
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    python = str(venv / "bin" / "python")
+    pip_runs = 0
+    for word, args in instructions(DOCKERFILE.read_text()):
+        if word == "COPY":
+            parts = [p for p in shlex.split(args) if not p.startswith("--")]
+            *sources, dest = parts
+            for s in sources:
+                target = app / dest
+                if dest.endswith("/") or len(sources) > 1:
+                    target = target / Path(s).name
+                stage(ROOT / s, target, patterns)
+        elif word == "ENV":
+            for item in shlex.split(args):
+                key, _, value = item.partition("=")
+                env_vars[key] = value
+        elif word == "RUN":
+            for step in pip_steps(args):
+                subprocess.run([python, "-m", "pip", "install", "--quiet", *step], cwd=app,
+                               check=True, timeout=900)
+                pip_runs += 1
+    assert pip_runs == 2, "expected the torch step and the package step"
+    assert (app / "models").is_dir() and not list(app.glob("models/*/resume"))
+
+    # Served from the venv, outside the checkout, so only the installed package is importable.
+    shutil.rmtree(app / "trainer")
+    shutil.rmtree(app / "service")
+    assert env_vars["HOST"] == "0.0.0.0" and env_vars["PORT"] == "8000"
+    env = {k: v for k, v in env_vars.items() if k not in ("HOST", "PORT")}  # a free loopback port
+    env.update(MODELS_DIR=str(app / "models"), PYTHONPATH="")
+    with serve(env, python=python, cwd=tmp_path) as server:
+        with httpx.Client(base_url=server.url, trust_env=False, timeout=60) as c:
+            ready = c.get("/readyz")
+            assert ready.status_code == 200, ready.text + server.log()
+            names = [m["name"] for m in c.get("/models").json()["models"]]
+            assert names == sorted(p.name for p in (app / "models").iterdir()
+                                   if (p / "manifest.json").is_file())
+            dec = c.post("/decompose", json={"target": {"rotvec": [0.0, 0.0, 1.0]}})
+            assert dec.status_code == 200 and dec.json()["n_rotations"] == 1
+            # one shipped model, run end to end, so this needs no full set of primitives
+            ep = c.post("/episode", json={"rotation": {"rotvec": [0.0, 0.0, 0.5]},
+                                          "policy": names[0], "budget": 3})
+            assert ep.status_code == 200 and ep.json()["steps"] <= 3, ep.text
+        port = server.url.rsplit(":", 1)[1]
+        check = subprocess.run([python, "-m", "service.healthcheck"], cwd=tmp_path,
+                               env={**os.environ, "PORT": port}, timeout=30)
+        assert check.returncode == 0
+        installed = subprocess.run(
+            [python, "-c", "import service, trainer; print(service.__file__)"],
+            cwd=tmp_path, capture_output=True, text=True, check=True)
+        assert str(venv) in installed.stdout
