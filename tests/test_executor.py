@@ -266,10 +266,17 @@ def test_bad_requests_name_the_field(executor, fields, match):
 
 def test_missing_primitive_is_refused_before_running(models):
     only_z = Executor({"rotate-z": models["rotate-z"]})
-    with pytest.raises(ValueError, match="sequence: no primitive for axis x"):
+    with pytest.raises(ValueError, match="sequence: this target needs a stage about x"):
         only_z.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS))
-    with pytest.raises(ValueError, match="auto"):
+    with pytest.raises(ValueError, match="sequence: no proper sequence reaches"):
         only_z.run(EpisodeRequest(rotation=ZXZ, steps_per_stage=SPS))
+    with pytest.raises(ValueError, match="sequence: no primitive for any of its axes"):
+        only_z.check(EpisodeRequest(rotation=ZXZ, sequence="xyx"))
+    # a goal about z alone needs only the z primitive, under a named sequence or auto
+    yaw = (float(np.cos(0.4)), 0.0, 0.0, float(np.sin(0.4)))
+    for sequence in ("zxz", "auto"):
+        rec = only_z.run(EpisodeRequest(rotation=yaw, sequence=sequence, steps_per_stage=SPS))
+        assert [s.axis for s in rec.stages] == ["z"] and rec.steps == SPS
     xz = Executor({k: models[k] for k in ("rotate-x", "rotate-z")})
     assert xz.candidates == ("zxz", "xzx")
     assert xz.run(EpisodeRequest(rotation=ZXZ, steps_per_stage=2)).sequence in xz.candidates

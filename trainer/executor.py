@@ -344,24 +344,30 @@ class Executor:
             self._end_to_end(request.policy)
             return
         if request.axes is not None:
-            needed = {axis_name(v) for v in _axis_vectors(request.axes)}
-        elif request.sequence == "auto":
-            if not self.candidates:
-                raise ValueError("sequence: 'auto' needs primitives for at least two axes of a "
-                                 f"proper sequence; loaded: {self._loaded()}")
+            missing = sorted({axis_name(v) for v in _axis_vectors(request.axes)}
+                             - set(self.primitives))
+            if missing:  # an explicit triple names its stages' axes: all must have primitives
+                raise ValueError(f"axes: no primitive for axis {', '.join(missing)}; "
+                                 f"loaded: {self._loaded()}")
             return
-        else:
-            needed = set(request.sequence)
-        missing = sorted(needed - set(self.primitives))
-        if missing:
-            field_ = "axes" if request.axes is not None else "sequence"
-            raise ValueError(f"{field_}: no primitive for axis {', '.join(missing)}; "
-                             f"loaded: {self._loaded()}")
+        named = set("xyz") if request.sequence == "auto" else set(request.sequence)
+        # Which stages a goal needs is known only once the start pose is: a goal about
+        # z alone runs under zxz with just the z primitive. Refuse here only what can
+        # never run; _plan refuses a plan whose stage lacks its primitive.
+        if not named & set(self.primitives):
+            raise ValueError("sequence: no primitive for any of its axes "
+                             f"({', '.join(sorted(named))}); loaded: {self._loaded()}")
 
     @property
     def candidates(self) -> tuple[str, ...]:
-        """The proper sequences "auto" may choose: those whose every axis has a primitive."""
+        """The proper sequences "auto" prefers: those whose every axis has a primitive."""
         return tuple(s for s in PROPER_SEQUENCES if set(s) <= set(self.primitives))
+
+    def _covered(self, target: np.ndarray, current: np.ndarray, split: bool) -> tuple[str, ...]:
+        """Proper sequences whose plan for this goal needs only loaded primitives."""
+        return tuple(s for s in PROPER_SEQUENCES
+                     if all(st.axis in self.primitives
+                            for st in decompose(target, current, s, split_large=split).stages))
 
     def _loaded(self) -> str:
         return ", ".join(f"{a} ({p.name})" for a, p in sorted(self.primitives.items())) or "none"
@@ -380,7 +386,7 @@ class Executor:
 
     def _primitive(self, stage: Stage) -> Policy:
         policy = self.primitives.get(stage.axis)
-        if policy is None:  # check() refuses such requests before any episode starts
+        if policy is None:  # _plan refuses such plans before any step
             raise ValueError(f"axes: no primitive for axis {stage.axis}; loaded: {self._loaded()}")
         return policy
 
@@ -433,9 +439,20 @@ class Executor:
         When every stage is under ``skip_below`` the largest still runs: the
         target is not reached yet (or the caller would have stopped).
         """
+        candidates = self.candidates
+        if req.resolved_sequence == "auto" and not candidates:
+            candidates = self._covered(target, current, req.split_large)
+            if not candidates:
+                raise ValueError("sequence: no proper sequence reaches this target with the "
+                                 f"loaded primitives ({self._loaded()})")
         dec = decompose(target, current, req.resolved_sequence,
                         axes=None if req.axes is None else _axis_vectors(req.axes),
-                        split_large=req.split_large, candidates=self.candidates)
+                        split_large=req.split_large, candidates=candidates)
+        missing = sorted({s.axis for s in dec.stages} - set(self.primitives))
+        if missing:
+            field_ = "axes" if req.axes is not None else "sequence"
+            raise ValueError(f"{field_}: this target needs a stage about {', '.join(missing)}, "
+                             f"which has no primitive; loaded: {self._loaded()}")
         stages = [s for s in dec.stages if abs(s.angle) >= skip_below]
         if not stages and dec.stages:
             stages = [max(dec.stages, key=lambda s: abs(s.angle))]

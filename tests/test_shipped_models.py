@@ -1,0 +1,48 @@
+"""The shipped models: every one loads with its hash checked, rotate-z still succeeds,
+and the service comes up ready on them.
+
+The success figure is measured here on 20 fixed evaluation seeds (the first 20
+of ``trainer.evaluate``'s held-out range), never read from a manifest.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.config import Settings
+from trainer.checkpoint import Policy, read_manifest
+from trainer.evaluate import evaluate_policy
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+SHIPPED = sorted(p.parent for p in MODELS.glob("*/manifest.json"))
+ROTATE_Z = MODELS / "rotate-z"
+
+
+@pytest.mark.parametrize("model_dir", SHIPPED, ids=[p.name for p in SHIPPED])
+def test_every_shipped_model_loads_with_its_hash(model_dir):
+    policy = Policy.load(model_dir)  # raises on a hash or shape mismatch
+    manifest = read_manifest(model_dir)
+    assert policy.sha256 == manifest["sha256"]
+    assert manifest["versions"]["mujoco"] == "3.11.0"
+    assert manifest["versions"]["gymnasium-robotics"] == "1.4.2"
+    assert manifest["versions"]["torch"].startswith("2.13.0")
+    assert (model_dir / "progress.csv").is_file() and (model_dir / "curve.png").is_file()
+
+
+@pytest.mark.skipif(not (ROTATE_Z / "manifest.json").is_file(), reason="no shipped rotate-z")
+def test_rotate_z_succeeds_on_20_fixed_seeds():
+    result = evaluate_policy(ROTATE_Z, episodes=20, workers=1)
+    assert result["success_rate"] >= 0.85, result
+
+
+@pytest.mark.skipif(not SHIPPED, reason="no shipped models")
+def test_service_is_ready_on_the_shipped_models():
+    app = create_app(Settings(models_dir=MODELS))
+    with TestClient(app) as client:
+        assert client.get("/readyz").status_code == 200
+        names = {m["name"] for m in client.get("/models").json()["models"]}
+        assert names == {p.name for p in SHIPPED}
