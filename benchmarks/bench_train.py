@@ -11,7 +11,7 @@ Ours runs as shipped: one learner process and one env worker, collection
 overlapped with updates. Run it on an otherwise idle machine: a second job on
 the two cores hurts the side that uses both more.
 
-    python benchmarks/bench_train.py [--steps 6000] [--rounds 3]
+    python benchmarks/bench_train.py [--steps 10000] [--rounds 3]
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ def run_sb3(steps: int, threads: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=6000)
+    ap.add_argument("--steps", type=int, default=10000)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--sb3-threads", type=int, default=1)
     args = ap.parse_args()

@@ -37,3 +37,31 @@ def test_same_seed_same_run(tmp_path):
     a = (tmp_path / "a" / "policy.safetensors").read_bytes()
     b = (tmp_path / "b" / "policy.safetensors").read_bytes()
     assert a == b
+
+
+def test_sigterm_saves_the_state_and_exits_cleanly(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "rz"
+    cmd = [sys.executable, "-m", "trainer", "train", "--out", str(out), "--steps", "1000000",
+           *FLAGS]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "progress.csv").exists():
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=120) == 0
+    finally:
+        proc.kill()
+    rows = list(csv.DictReader((out / "progress.csv").open()))
+    state = json.loads((out / "resume" / "state.json").read_text())
+    assert state["env_steps"] == int(rows[-1]["env_steps"]) < 1_000_000
+    assert main(["train", "--out", str(out), "--resume", "--steps",
+                 str(state["env_steps"] + 400), *FLAGS]) == 0

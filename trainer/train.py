@@ -15,6 +15,8 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import signal
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -58,6 +60,32 @@ class _Progress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+class _StopRequest:
+    """SIGTERM/SIGINT end the run after the current epoch, with its state saved.
+
+    A long run is stopped by a session ending or by hand; finishing the epoch
+    (under a minute) and saving beats losing up to ``checkpoint_every_s``.
+    A second signal stops at once.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old: dict[int, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self._old[sig] = signal.signal(sig, self._handle)
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        log.warning("signal %d: finishing this epoch, then saving the training state", signum)
+
+    def restore(self) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
 
 
 def _read_progress(path: Path) -> list[dict[str, float]]:
@@ -132,11 +160,12 @@ class Trainer:
         pool = WorkerPool(spec, cfg.n_workers)
         bar = _Progress(cfg.total_steps, self.env_steps, self.progress_enabled)
         last_ckpt = time.monotonic()
+        stop = _StopRequest()
         try:
             if self.worker_rng is not None:
                 pool.send("set_rng", self.worker_rng)
                 pool.gather()
-            while self.env_steps < cfg.total_steps:
+            while self.env_steps < cfg.total_steps and not stop.requested:
                 t0 = time.monotonic()
                 row = self._epoch(pool)
                 self.wall_s += time.monotonic() - t0
@@ -153,7 +182,11 @@ class Trainer:
                     self._save_state(pool)
                     last_ckpt = time.monotonic()
             self._save_state(pool)
+            if stop.requested:
+                log.info("stopped by signal at %d env steps; state saved, --resume continues",
+                         self.env_steps)
         finally:
+            stop.restore()
             bar.close()
             pool.close()
         plot_curve(self.progress_csv, self.out / "curve.png", f"{cfg.task} (HER+DDPG)")
