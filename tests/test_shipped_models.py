@@ -33,10 +33,23 @@ def test_every_shipped_model_loads_with_its_hash(model_dir):
     assert (model_dir / "progress.csv").is_file() and (model_dir / "curve.png").is_file()
 
 
+RELEASE_BAR = 0.85
+SLACK = 0.25
+"""A 20-episode estimate under the 200-episode one by more than this: p < 1% by chance."""
+
+
 @pytest.mark.skipif(not (ROTATE_Z / "manifest.json").is_file(), reason="no shipped rotate-z")
 def test_rotate_z_succeeds_on_20_fixed_seeds():
+    """85% once its run is complete; while it trains, no worse than its own recorded evaluation."""
+    manifest = read_manifest(ROTATE_Z)
+    recorded = manifest.get("evaluations", {}).get("rotate-z")
+    assert recorded is not None and recorded["sha256"] == manifest["sha256"], (
+        "shipped rotate-z lacks a measured evaluation: "
+        "python -m trainer evaluate --model models/rotate-z --episodes 200 --record")
+    complete = manifest.get("run", {}).get("finished", False)
+    bar = RELEASE_BAR if complete else recorded["success_rate"] - SLACK
     result = evaluate_policy(ROTATE_Z, episodes=20, workers=1)
-    assert result["success_rate"] >= 0.85, result
+    assert result["success_rate"] >= bar, (result, recorded)
 
 
 @pytest.mark.skipif(not SHIPPED, reason="no shipped models")

@@ -21,6 +21,8 @@ def test_two_cycles_then_resume(tmp_path):
     assert policy.act(np.zeros(61), np.zeros(7)).shape == (20,)
     state = json.loads((out / "resume" / "state.json").read_text())
     assert state["env_steps"] == 400 and state["epoch"] == 1
+    run = json.loads((out / "manifest.json").read_text())["run"]
+    assert run["finished"] and run["env_steps"] == 400
     assert (out / "curve.png").stat().st_size > 1000
     # a second run into the same directory without --resume is refused, nothing overwritten
     assert main(["train", "--out", str(out), "--steps", "400", *FLAGS]) == 2

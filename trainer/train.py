@@ -26,7 +26,7 @@ import torch
 from safetensors.torch import load_file as load_torch
 from safetensors.torch import save_file as save_torch
 
-from trainer.checkpoint import save_policy, versions, write_json
+from trainer.checkpoint import MANIFEST, save_policy, versions, write_json
 from trainer.config import TrainConfig
 from trainer.ddpg import DDPGLearner
 from trainer.networks import ACTION_DIM, GOAL_DIM, OBS_DIM
@@ -261,6 +261,7 @@ class Trainer:
             "curve": {"env_steps": [int(r["env_steps"]) for r in rows],
                       "test_success": [r["test_success"] for r in rows]},
             "versions": versions(),
+            "run": self._run_info(),
         }
 
     def _maybe_save_best(self) -> None:
@@ -294,6 +295,20 @@ class Trainer:
             "versions": versions(), "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         })
         plot_curve(self.progress_csv, self.out / "curve.png", f"{self.cfg.task} (HER+DDPG)")
+        self._mark_run()
+
+    def _mark_run(self) -> None:
+        """Tell the shipped policy's manifest how far the run that produced it has got."""
+        path = self.out / MANIFEST
+        if not path.is_file():
+            return
+        manifest = json.loads(path.read_text())
+        manifest["run"] = self._run_info()
+        write_json(path, manifest)
+
+    def _run_info(self) -> dict[str, Any]:
+        return {"env_steps": self.env_steps, "total_steps": self.cfg.total_steps,
+                "finished": self.env_steps >= self.cfg.total_steps, "wall_s": round(self.wall_s, 1)}
 
     def _load_state(self) -> None:
         path = self.state_dir / "state.json"
