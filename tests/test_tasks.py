@@ -113,3 +113,19 @@ def test_drop_is_detected():
 def test_unknown_task_names_the_known_ones():
     with pytest.raises(ValueError, match="rotate-z"):
         make_env("rotate-w")
+
+
+def test_fast_success_test_agrees_with_the_angle():
+    from trainer.rotations import SUCCESS_THRESHOLD, within_threshold
+
+    rng = np.random.default_rng(2)
+    base = rng.normal(size=(2000, 4))
+    base /= np.linalg.norm(base, axis=1, keepdims=True)
+    # angles spread around the threshold, signs of the second quaternion random
+    angles = rng.uniform(0.0, 2 * SUCCESS_THRESHOLD, size=2000)
+    axes = rng.normal(size=(2000, 3))
+    delta = np.stack([quat_from_axis_angle(ax, a) for ax, a in zip(axes, angles, strict=True)])
+    other = quat_mul(delta, base) * rng.choice([-1.0, 1.0], size=(2000, 1)) * 3.0  # not unit
+    theta = angle_between(base, other)
+    far = np.abs(theta - SUCCESS_THRESHOLD) > 1e-9
+    assert np.array_equal(within_threshold(base, other)[far], (theta < SUCCESS_THRESHOLD)[far])

@@ -38,6 +38,22 @@ def angle_between(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     return 4.0 * np.arctan2(diff, summ)
 
 
+_COS_HALF_THRESHOLD = float(np.cos(SUCCESS_THRESHOLD / 2.0))
+
+
+def within_threshold(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """angle_between(q1, q2) < SUCCESS_THRESHOLD, as |<q1, q2>| / (|q1| |q2|) > cos(thr / 2).
+
+    The same test as the angle, without the trigonometry: success is checked on
+    every env step and on every HER-relabelled sample, so it is on the hot path.
+    """
+    q1 = np.asarray(q1, dtype=np.float64)
+    q2 = np.asarray(q2, dtype=np.float64)
+    dot = np.abs(np.sum(q1 * q2, axis=-1))
+    norms = np.sqrt(np.sum(q1 * q1, axis=-1) * np.sum(q2 * q2, axis=-1))
+    return dot > _COS_HALF_THRESHOLD * norms
+
+
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b of (..., 4) quaternions: rotate by b, then by a."""
     aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)

@@ -39,7 +39,7 @@ except ImportError:  # pragma: no cover
     pass
 from gymnasium_robotics.envs.shadow_dexterous_hand.manipulate_block import MujocoHandBlockEnv
 
-from trainer.rotations import SUCCESS_THRESHOLD, angle_between, quat_from_axis_angle, quat_mul
+from trainer.rotations import quat_from_axis_angle, quat_mul, within_threshold
 
 GoalMode = Literal["x", "y", "z", "parallel", "xyz"]
 StartMode = Literal["identity", "yaw", "quarter", "upstream"]
@@ -161,14 +161,13 @@ class HandRotateEnv(MujocoHandBlockEnv):
         if self.render_mode == "human":
             self.render()
         obs = self._get_obs()
-        success = float(angle_between(obs["achieved_goal"][3:], self.goal[3:]) < SUCCESS_THRESHOLD)
+        success = float(within_threshold(obs["achieved_goal"][3:], self.goal[3:]))
         info = {"is_success": success}
         return obs, success - 1.0, False, False, info
 
     # ------------------------------------------------------------ goal and metric
     def _is_success(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
-        theta = angle_between(achieved_goal[..., 3:], desired_goal[..., 3:])
-        return (theta < SUCCESS_THRESHOLD).astype(np.float32)
+        return within_threshold(achieved_goal[..., 3:], desired_goal[..., 3:]).astype(np.float32)
 
     def compute_reward(self, achieved_goal, goal, info) -> np.ndarray:
         """Sparse reward, 0 on success else -1, vectorised over leading axes (HER uses it)."""
