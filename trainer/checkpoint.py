@@ -60,6 +60,7 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600: a container's non-root user must read models
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -84,6 +85,7 @@ def save_policy(
     fd, tmp = tempfile.mkstemp(dir=out, prefix=".policy.")
     os.close(fd)
     save_numpy(tensors, tmp)
+    os.chmod(tmp, 0o644)
     os.replace(tmp, out / WEIGHTS)
     full = {
         **manifest,
