@@ -6,16 +6,34 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup serve test lint train-z bench clean
+# Locks: every package pinned with its hashes, so a fresh machine (and the image, from
+# requirements.lock) installs the same bits; pip installs them, nothing resolves at setup.
+DEV_LOCK := requirements-dev.lock
+RUN_LOCK := requirements.lock
+# Where the torch==2.13.0+cpu wheel is found when locking (this machine's pip find-links).
+TORCH_WHEELS ?= /opt/wheels
+LOCK_FLAGS := --generate-hashes --python-version 3.11 --python-platform x86_64-manylinux_2_28 \
+	--find-links $(TORCH_WHEELS) --custom-compile-command "make lock" --quiet
 
-$(STAMP): pyproject.toml
+.PHONY: setup serve test lint lock train-z bench clean
+
+$(STAMP): pyproject.toml $(DEV_LOCK)
 	@command -v $(PY) >/dev/null || { echo "need $(PY) on PATH"; exit 1; }
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
-	# torch first and exactly: an open range would pull a multi-GB CUDA build
-	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -e '.[dev,ray]'
+	# pinned and hash-checked, torch as its CPU build (an open range pulls multi-GB CUDA wheels)
+	$(BIN)/python -m pip install -q --require-hashes -r $(DEV_LOCK)
+	$(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .
+	@$(BIN)/python -m pip check || { echo "$(DEV_LOCK) lacks what pyproject.toml needs: run make lock"; exit 1; }
 	touch $(STAMP)
+
+# After changing a dependency in pyproject.toml or requirements.in (needs PyPI). uv only
+# writes the locks; it is not part of what they install.
+UV_VERSION := 0.13.15
+lock:
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q uv==$(UV_VERSION)
+	$(BIN)/uv pip compile pyproject.toml requirements.in --extra dev --extra ray $(LOCK_FLAGS) -o $(DEV_LOCK)
+	$(BIN)/uv pip compile pyproject.toml requirements.in -c $(DEV_LOCK) $(LOCK_FLAGS) -o $(RUN_LOCK)
 
 setup: $(STAMP)
 

@@ -100,6 +100,12 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorBody'
+        '408':
+          description: The request body did not arrive within BODY_TIMEOUT_S.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
         '413':
           description: Request body over MAX_BODY_BYTES.
           content:
@@ -149,6 +155,12 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
         '401':
           description: Missing or wrong API key (when API_KEY is set).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '408':
+          description: The request body did not arrive within BODY_TIMEOUT_S.
           content:
             application/json:
               schema:
@@ -214,6 +226,12 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
         '401':
           description: Missing or wrong API key (when API_KEY is set).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '408':
+          description: The request body did not arrive within BODY_TIMEOUT_S.
           content:
             application/json:
               schema:
@@ -308,6 +326,12 @@ paths:
                 $ref: '#/components/schemas/ErrorBody'
         '401':
           description: Missing or wrong API key (when API_KEY is set).
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorBody'
+        '408':
+          description: The request body did not arrive within BODY_TIMEOUT_S.
           content:
             application/json:
               schema:
@@ -718,6 +742,13 @@ components:
           type: object
           title: Models
           description: Model name -> sha256 of the weights used.
+        reason:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Reason
+          description: Why a closed-loop episode stopped early (a re-plan needed a stage no loaded primitive
+            runs); null when it ran its course.
         elapsed_s:
           type: number
           title: Elapsed S
@@ -931,9 +962,24 @@ components:
             $ref: '#/components/schemas/ModelInfo'
           type: array
           title: Models
+        primitives:
+          additionalProperties:
+            type: string
+          type: object
+          title: Primitives
+          description: Axis -> the model chained episodes use for it.
+        unresolved:
+          additionalProperties:
+            type: string
+          type: object
+          title: Unresolved
+          description: Axis -> why no model chains it (e.g. two claim it and PRIMITIVES names neither);
+            chained episodes that need it are refused.
       type: object
       required:
       - models
+      - primitives
+      - unresolved
       title: ModelsResponse
     Ready:
       properties:

@@ -1,4 +1,9 @@
-"""Training throughput (env steps per wall second, updates included): ours vs SB3.
+"""Training throughput (env steps per wall second, updates included): presets, and ours vs SB3.
+
+``--presets`` (the default): every named preset (``trainer.presets``) and a few
+in-between configs train RotateZ for the same env steps in this one process,
+interleaved round by round; each prints env steps/s, updates/s and samples/s,
+and its env-steps/s ratio to ``faithful``. ``--sb3`` runs the comparison below.
 
 Both sides train on RotateZ with the same networks (3x256), batch size (256)
 and gradient steps per env step (40 per 200, baselines' ratio), for a fixed
@@ -11,7 +16,8 @@ Ours runs as shipped: one learner process and one env worker, collection
 overlapped with updates. Run it on an otherwise idle machine: a second job on
 the two cores hurts the side that uses both more.
 
-    python benchmarks/bench_train.py [--steps 10000] [--rounds 3]
+    python benchmarks/bench_train.py [--steps 16000] [--rounds 3]          # presets
+    python benchmarks/bench_train.py --sb3 [--steps 10000] [--rounds 3]    # vs SB3
 """
 
 from __future__ import annotations
@@ -25,17 +31,34 @@ import warnings
 warnings.filterwarnings("ignore")
 
 
-def run_ours(steps: int, threads: int) -> float:
-    from trainer.config import TrainConfig
+CONFIGS: dict[str, dict] = {
+    "faithful": {"preset": "faithful"},
+    "faithful+fused": {"preset": "faithful", "adam": "fused"},
+    "4 envs, 1 worker": {"preset": "faithful", "n_envs": 4, "adam": "fused"},
+    "fast fp32": {"preset": "fast", "bf16": False},
+    "fast": {"preset": "fast"},
+}
+
+
+def run_config(steps: int, preset: str = "faithful", **over) -> float:
+    """Wall seconds for ``steps`` env steps: one epoch, its test episodes included."""
+    from trainer.presets import preset_config
     from trainer.train import Trainer
 
-    cfg = TrainConfig(task="rotate-z", total_steps=steps, n_cycles=steps // 200,
-                      n_test_episodes=2, torch_threads=threads, checkpoint_every_s=1e9)
+    base = preset_config(preset)
+    per_cycle = over.get("n_envs", base.n_envs) * base.episode_steps
+    cfg = preset_config(preset, task="rotate-z", total_steps=steps, snapshot_every=0,
+                        n_cycles=max(1, steps // per_cycle), checkpoint_every_s=1e9,
+                        n_test_episodes=over.pop("n_workers", base.n_workers) * 2, **over)
     with tempfile.TemporaryDirectory() as d:
         trainer = Trainer(cfg, d, progress=False, keep_buffer=False)
         t0 = time.perf_counter()
         trainer.run()
         return time.perf_counter() - t0
+
+
+def run_ours(steps: int, threads: int) -> float:
+    return run_config(steps, torch_threads=threads)
 
 
 def run_sb3(steps: int, threads: int) -> float:
@@ -62,12 +85,39 @@ def run_sb3(steps: int, threads: int) -> float:
     return time.perf_counter() - t0
 
 
+def compare_presets(steps: int, rounds: int) -> None:
+    from trainer.presets import preset_config
+
+    times: dict[str, list[float]] = {name: [] for name in CONFIGS}
+    for r in range(rounds):
+        for name, over in CONFIGS.items():
+            times[name].append(run_config(steps, **dict(over)))
+        print(f"round {r}: " + ", ".join(f"{n} {t[-1]:.1f} s" for n, t in times.items()),
+              flush=True)
+    base = steps / statistics.median(times["faithful"])
+    print(f"\n{'config':>18} {'env steps/s':>12} {'x faithful':>11} {'updates/s':>10} "
+          f"{'samples/s':>10}")
+    for name, over in CONFIGS.items():
+        over = dict(over)
+        cfg = preset_config(over.pop("preset"), **over)
+        wall = statistics.median(times[name])
+        cycles = steps // (cfg.n_envs * cfg.episode_steps)
+        updates = cycles * cfg.n_batches
+        print(f"{name:>18} {steps / wall:>12.0f} {steps / wall / base:>10.2f}x "
+              f"{updates / wall:>10.1f} {updates * cfg.batch_size / wall:>10.0f}")
+    print(f"(median of {rounds} interleaved rounds, {steps} env steps each, RotateZ)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=10000)
+    ap.add_argument("--steps", type=int, default=16000)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--sb3", action="store_true", help="ours (faithful) against SB3 instead")
     ap.add_argument("--sb3-threads", type=int, default=1)
     args = ap.parse_args()
+    if not args.sb3:
+        compare_presets(args.steps, args.rounds)
+        return
     times: dict[str, list[float]] = {"ours": [], "sb3": []}
     for r in range(args.rounds):
         times["ours"].append(run_ours(args.steps, 1))

@@ -37,15 +37,32 @@ def log_config(level: str) -> dict[str, Any]:
 
 
 def serve(_: argparse.Namespace) -> int:
+    """uvicorn with the environment's settings; exit 2, naming the problem, on a bad one."""
     import uvicorn
+    from pydantic import ValidationError
 
     from service.config import get_settings
+    from service.metrics_dir import multiprocess_dir
 
-    settings = get_settings()  # fail here, before forking workers, on a bad setting
-    uvicorn.run("service.app:app", host=settings.host, port=settings.port,
-                workers=settings.workers, log_level=settings.log_level.lower(),
-                log_config=log_config(settings.log_level), proxy_headers=True,
-                timeout_graceful_shutdown=30)
+    try:
+        settings = get_settings()  # fail here, before forking workers, on a bad setting
+    except ValidationError as exc:
+        # Each problem on its own line, without the input values (API_KEY is one of them).
+        for err in exc.errors(include_input=False, include_url=False):
+            where = ".".join(str(p) for p in err["loc"]).upper()
+            message = str(err["msg"]).removeprefix("Value error, ")
+            print(f"service: refusing to start: {where + ': ' if where else ''}{message}",
+                  file=sys.stderr)
+        return 2
+    # WORKERS > 1: the workers (spawned, so they inherit it) share metrics through a
+    # directory exported before anything imports prometheus_client (service.metrics_dir).
+    with multiprocess_dir(settings.workers, settings.metrics_dir):
+        uvicorn.run("service.app:app", host=settings.host, port=settings.port,
+                    workers=settings.workers, log_level=settings.log_level.lower(),
+                    log_config=log_config(settings.log_level), proxy_headers=True,
+                    limit_concurrency=settings.limit_concurrency,
+                    timeout_keep_alive=settings.timeout_keep_alive,
+                    timeout_graceful_shutdown=settings.graceful_shutdown_s)
     return 0
 
 

@@ -15,14 +15,15 @@ from contextlib import asynccontextmanager
 import torch
 from fastapi import Depends, FastAPI
 
-from service.config import Settings, get_settings
+from service.config import Settings, get_settings, is_loopback
 from service.deps import ServiceState, documents_bearer, settings_of
 from service.errors import install_error_handlers
-from service.metrics import Metrics
+from service.metrics import Metrics, route_templates
 from service.middleware import RequestGuard, RequestMetrics
-from service.pool import WorkPool
+from service.pool import Gate, WorkPool
 from service.registry import load_models
 from service.routers import act, decompose, episode, health, metrics, models
+from service.ui import router as ui_router
 from service.worker import Workers
 
 log = logging.getLogger("service")
@@ -40,20 +41,29 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.settings = cfg
         torch_threads = torch.get_num_threads()
         torch.set_num_threads(cfg.torch_threads)
-        registry = load_models(cfg.models_dir)
+        registry = load_models(cfg.models_dir, cfg.primitives)
         metrics_ = app.state.metrics
-        metrics_.models_loaded = len(registry.models)
-        metrics_.models_refused = len(registry.refused)
+        metrics_.set_models(registry.models, registry.refused)
         pool = WorkPool(cfg.pool_threads, cfg.queue_size, cfg.request_deadline_s,
                         cfg.retry_after_s, metrics_)
-        app.state.service = ServiceState(cfg, registry, Workers(registry.models), pool, metrics_)
-        log.info("serving %d model(s) from %s with %d pool threads (queue %d)",
-                 len(registry.models), cfg.models_dir, cfg.pool_threads, cfg.queue_size)
+        act_pool = WorkPool(cfg.act_threads, cfg.queue_size, cfg.request_deadline_s,
+                            cfg.retry_after_s, metrics_)
+        videos = Gate(cfg.video_concurrency, "videos", cfg.retry_after_s, metrics_)
+        workers = Workers(registry.models, registry.primitives)
+        app.state.service = ServiceState(cfg, registry, workers, pool, metrics_, act_pool, videos)
+        log.info("serving %d model(s) from %s with %d pool threads (queue %d), %d for /act, "
+                 "%d video(s) at once", len(registry.models), cfg.models_dir, cfg.pool_threads,
+                 cfg.queue_size, cfg.act_threads, cfg.video_concurrency)
+        if not is_loopback(cfg.host) and cfg.api_key is None:
+            log.warning("serving on %s without API_KEY (ALLOW_NO_AUTH=1): anyone who can reach "
+                        "it can use it", cfg.host)
         try:
             yield
         finally:
             app.state.service = None
             pool.shutdown()
+            act_pool.shutdown()
+            metrics_.close()  # WORKERS > 1: this worker's gauges stop counting
             torch.set_num_threads(torch_threads)  # process-wide: give back what we found
 
     app = FastAPI(
@@ -70,13 +80,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.metrics = Metrics()
     install_error_handlers(app)
     app.include_router(health.router)
+    app.include_router(ui_router)  # the browser page (service/ui): not in the schema
     protected = [Depends(documents_bearer)]
     for module in (models, decompose, act, episode, metrics):
         app.include_router(module.router, dependencies=protected)
     _document_optional_auth(app)
     app.add_middleware(RequestGuard, settings=lambda: settings_of(app), json_paths=JSON_PATHS)
-    paths = [getattr(route, "path", "") for route in app.routes]
-    app.add_middleware(RequestMetrics, metrics=app.state.metrics, paths=paths)
+    # Read at the first request, so every route included by then has its template.
+    app.add_middleware(RequestMetrics, metrics=app.state.metrics,
+                       templates=lambda: route_templates(app.routes))
     return app
 
 

@@ -7,30 +7,93 @@ default that ``python -m service`` and ``uvicorn service.app:app`` use.
 
 from __future__ import annotations
 
+import ipaddress
 import os
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 from pydantic import Field, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 PLACEHOLDER_KEYS = frozenset({"changethis", "changeme", "secret", "password", "apikey", "api_key"})
 MIN_API_KEY_LENGTH = 16
 
 
-def _cores() -> int:
-    """Cores this process may run on (the affinity mask, not the machine's count)."""
+CGROUP_ROOT = Path("/sys/fs/cgroup")
+"""Where the container's cgroup files are (a test points it elsewhere)."""
+MAX_POOL_THREADS = 64
+"""POOL_THREADS' upper bound, and so the cap on its default."""
+LOOPBACK_NAMES = frozenset({"localhost", "localhost.localdomain", "ip6-localhost"})
+
+
+def cgroup_cpus(root: Path | None = None) -> float | None:
+    """The CPU quota of this process's cgroup in CPUs (e.g. ``docker run --cpus 2``), or None.
+
+    A container sees all of the host's cores (affinity included) but may only
+    use its quota: cgroup v2's ``cpu.max`` ("200000 100000" = 2 CPUs, "max" =
+    none), else cgroup v1's ``cpu.cfs_quota_us`` / ``cpu.cfs_period_us``.
+    """
+    root = CGROUP_ROOT if root is None else root
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        quota, _, period = (root / "cpu.max").read_text().strip().partition(" ")
+        if quota == "max":
+            return None
+        return int(quota) / int(period or 100_000)
+    except (OSError, ValueError):
+        pass
+    for sub in ("cpu", "cpu,cpuacct", "."):
+        try:
+            quota_us = int((root / sub / "cpu.cfs_quota_us").read_text())
+            period_us = int((root / sub / "cpu.cfs_period_us").read_text())
+        except (OSError, ValueError):
+            continue
+        return quota_us / period_us if quota_us > 0 and period_us > 0 else None
+    return None
+
+
+def _cores() -> int:
+    """Cores this process may run on: the affinity mask, capped by the cgroup's CPU quota."""
+    try:
+        cores = max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - not on Linux
-        return max(1, os.cpu_count() or 1)
+        cores = max(1, os.cpu_count() or 1)
+    quota = cgroup_cpus()
+    if quota is not None:
+        cores = min(cores, max(1, int(quota)))  # a fraction of a CPU still runs one thread
+    return cores
+
+
+def is_loopback(host: str) -> bool:
+    """Whether binding ``host`` keeps the service on this machine (127.0.0.0/8, ::1, localhost)."""
+    name = host.strip().strip("[]").lower()
+    if name in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(name).is_loopback
+    except ValueError:
+        return False  # any other host name may resolve to a public interface
+
+
+def _primitive_choice(value: Any) -> Any:
+    """``PRIMITIVES=z=rotate-z-v2,x=rotate-x`` (or a mapping) -> {"z": "rotate-z-v2", ...}."""
+    if not isinstance(value, str):
+        return value
+    out: dict[str, str] = {}
+    for item in filter(None, (part.strip() for part in value.split(","))):
+        axis, sep, name = item.partition("=")
+        if not sep or not axis.strip() or not name.strip():
+            raise ValueError(f"PRIMITIVES entry {item!r} is not AXIS=MODEL (e.g. z=rotate-z-v2)")
+        out[axis.strip()] = name.strip()
+    return out
 
 
 class Settings(BaseSettings):
     """Every knob of the service; each field is an environment variable of the same name."""
 
-    model_config = SettingsConfigDict(case_sensitive=False, extra="ignore", frozen=True)
+    # hide_input_in_errors: a refused setting may be API_KEY, which must not reach a log.
+    model_config = SettingsConfigDict(case_sensitive=False, extra="ignore", frozen=True,
+                                      hide_input_in_errors=True)
 
     models_dir: Path = Field(Path("models"), description="Directory of model subdirectories.")
     host: str = Field("127.0.0.1", description="Interface uvicorn binds (0.0.0.0 in the image).")
@@ -39,10 +102,22 @@ class Settings(BaseSettings):
     api_key: str | None = Field(
         None, description="When set, every endpoint but /healthz and /readyz needs Bearer auth."
     )
+    allow_no_auth: bool = Field(
+        False, description="Serve without API_KEY on a non-loopback HOST (refused otherwise).")
     pool_threads: int = Field(
-        1, ge=1, le=64,
-        description="Threads per worker process that run simulation and inference (one env "
-                    "set each); default: the cores this process may use, divided by WORKERS.",
+        1, ge=1, le=MAX_POOL_THREADS,
+        description="Threads per worker process that run episodes and videos (one env set "
+                    "each); default: the cores this process may use (its CPU quota in a "
+                    "container), divided by WORKERS, at most 64.",
+    )
+    act_threads: int = Field(
+        1, ge=1, le=MAX_POOL_THREADS,
+        description="Threads per worker process for /act only, so inference never waits "
+                    "behind episodes or videos.",
+    )
+    video_concurrency: int = Field(
+        1, ge=1, le=MAX_POOL_THREADS,
+        description="Videos rendering or queued at once per worker process; more get 503.",
     )
     queue_size: int = Field(
         8, ge=0, le=10_000,
@@ -59,6 +134,25 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(
         2_000_000, ge=1024, le=1_000_000_000, description="Larger request bodies get 413."
     )
+    body_timeout_s: float = Field(
+        10.0, gt=0, le=600, description="A request body not received within this gets 408.")
+    limit_concurrency: int | None = Field(
+        256, ge=1, le=100_000,
+        description="uvicorn's limit: connections and tasks per worker process beyond which "
+                    "it answers 503 at once.",
+    )
+    timeout_keep_alive: int = Field(
+        5, ge=1, le=600, description="Seconds uvicorn keeps an idle keep-alive connection.")
+    graceful_shutdown_s: int = Field(
+        8, ge=1, le=3600,
+        description="On SIGTERM, seconds in-flight requests get to finish (docker stop waits "
+                    "10 s before SIGKILL).",
+    )
+    primitives: Annotated[dict[str, str], NoDecode] = Field(
+        default_factory=dict,
+        description="AXIS=MODEL pairs, e.g. 'z=rotate-z-v2', choosing the folder that chains "
+                    "an axis when several claim it.",
+    )
     video_max_size: int = Field(480, ge=32, le=1024, description="Largest GIF side in pixels.")
     video_max_frames: int = Field(150, ge=2, le=2000, description="Most GIF frames.")
     torch_threads: int = Field(
@@ -66,6 +160,13 @@ class Settings(BaseSettings):
         description="Intra-op threads per inference call; the pool gives the parallelism.",
     )
     log_level: str = Field("info", description="Python logging level name.")
+    metrics_public: bool = Field(
+        False, description="Serve /metrics without the key even when API_KEY is set (for a "
+                           "scraper that cannot send a bearer token); the rest stays closed.")
+    metrics_dir: Path | None = Field(
+        None, description="With WORKERS > 1, the directory the workers share their metrics "
+                          "through; its *.db files are deleted at start-up. Default: a fresh "
+                          "temporary directory per start.")
 
     @model_validator(mode="before")
     @classmethod
@@ -76,8 +177,22 @@ class Settings(BaseSettings):
                 workers = max(1, int(data.get("workers") or 1))
             except (TypeError, ValueError):
                 return data  # the field's own validation reports the bad WORKERS
-            data = {**data, "pool_threads": max(1, _cores() // workers)}
+            data = {**data, "pool_threads": min(MAX_POOL_THREADS, max(1, _cores() // workers))}
         return data
+
+    @field_validator("primitives", mode="before")
+    @classmethod
+    def _parse_primitives(cls, value: Any) -> Any:
+        return _primitive_choice(value)
+
+    @model_validator(mode="after")
+    def _refuse_open_bind(self) -> Settings:
+        """A service reachable from other machines must have a key, or say it needs none."""
+        if not is_loopback(self.host) and self.api_key is None and not self.allow_no_auth:
+            raise ValueError(
+                f"HOST={self.host} serves other machines but API_KEY is not set: set API_KEY "
+                "(>= 16 characters), or ALLOW_NO_AUTH=1 if an open service is intended")
+        return self
 
     @field_validator("api_key")
     @classmethod
@@ -89,6 +204,10 @@ class Settings(BaseSettings):
             raise ValueError(f"API_KEY is the placeholder {value!r}; set a real secret")
         if len(value) < MIN_API_KEY_LENGTH:
             raise ValueError(f"API_KEY must be at least {MIN_API_KEY_LENGTH} characters")
+        if not (value.isascii() and value.isprintable()) or any(c.isspace() for c in value):
+            # A header carries bytes; a non-ASCII key could never be sent the way it is
+            # compared, so nobody could authenticate.
+            raise ValueError("API_KEY must be printable ASCII without spaces")
         return value
 
 

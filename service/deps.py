@@ -16,18 +16,22 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from service.config import Settings, get_settings
 from service.errors import ApiError
 from service.metrics import Metrics
-from service.pool import WorkPool
+from service.pool import Gate, WorkPool
 from service.registry import Registry
 from service.worker import Workers
 
 
 @dataclass
 class ServiceState:
+    """What the lifespan built: episodes and videos run in ``pool``, ``/act`` in ``act_pool``."""
+
     settings: Settings
     registry: Registry
     workers: Workers
     pool: WorkPool
     metrics: Metrics
+    act_pool: WorkPool
+    videos: Gate
 
 
 def settings_of(app: Any) -> Settings:

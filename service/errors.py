@@ -76,6 +76,10 @@ def _validation_message(err: dict[str, Any]) -> tuple[int, str, str]:
         return 422, "missing_field", "field required"
     if kind == "extra_forbidden":
         return 422, "unknown_field", "unknown field (not part of the request schema)"
+    if kind == "batch_too_large":
+        return 422, "batch_too_large", msg
+    if kind == "too_many_unknown_fields":
+        return 422, "unknown_field", msg
     return 422, "invalid_field", msg
 
 
@@ -121,6 +125,7 @@ def responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
     text = {
         400: "Malformed JSON.",
         401: "Missing or wrong API key (when API_KEY is set).",
+        408: "The request body did not arrive within BODY_TIMEOUT_S.",
         413: "Request body over MAX_BODY_BYTES.",
         415: "Content type is not application/json.",
         422: "A field is invalid; `field` names it.",

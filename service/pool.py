@@ -11,6 +11,11 @@ is kept thread-locally and ``check_deadline()`` (called by every policy call,
 see ``service.worker``) raises once it has passed. The request is answered 504
 at the deadline; its thread stops at its next step and only then frees its
 slot, so admission never counts a still-running job as free.
+
+The service runs two pools: one for episodes and videos (POOL_THREADS), and
+one for ``/act`` (ACT_THREADS), whose calls take a millisecond and must not
+wait behind a video that holds a thread for tens of seconds; videos are
+further capped by a ``Gate`` (VIDEO_CONCURRENCY).
 """
 
 from __future__ import annotations
@@ -51,6 +56,36 @@ def _call(deadline: float, fn: Callable[..., T], args: tuple[Any, ...]) -> T:
         _local.deadline = None
 
 
+def _busy(metrics: Metrics, retry_after_s: int, what: str) -> ApiError:
+    """The 503 for a full pool or gate, counted, with when to come back."""
+    metrics.add("rejected", 1)
+    return ApiError(503, "busy", f"{what}; retry after {retry_after_s} s",
+                    headers={"Retry-After": str(retry_after_s)})
+
+
+class Gate:
+    """At most ``limit`` jobs of one kind in a pool at once (running or queued); more get 503.
+
+    Videos hold a thread for tens of seconds and hundreds of MB each, so they
+    get a cap of their own (VIDEO_CONCURRENCY) inside the episode pool. Counted
+    on the event loop only, like the pool's admission.
+    """
+
+    def __init__(self, limit: int, what: str, retry_after_s: int, metrics: Metrics) -> None:
+        self.limit = limit
+        self.what = what
+        self.retry_after_s = retry_after_s
+        self.metrics = metrics
+        self.held = 0
+
+    def admit(self) -> None:
+        """Raise the 503 if the gate is full; the pool counts the job in once it is queued."""
+        if self.held >= self.limit:
+            raise _busy(self.metrics, self.retry_after_s,
+                        f"{self.held} {self.what} already running or queued "
+                        f"(at most {self.limit})")
+
+
 class WorkPool:
     """``await pool.run(fn, *args)``: run ``fn`` on a worker thread, bounded and with a deadline."""
 
@@ -73,24 +108,34 @@ class WorkPool:
         self._pending -= 1
         self.metrics.add("jobs_in_pool", -1)
 
-    async def run(self, fn: Callable[..., T], *args: Any) -> T:
+    async def run(self, fn: Callable[..., T], *args: Any, gate: Gate | None = None) -> T:
+        """``fn(*args)`` on a pool thread; ``gate`` bounds one kind of job (videos) further.
+
+        A gate's place, like the pool's, is freed only when the job's thread is
+        done, so a job cut off at its deadline still counts until it stops.
+        """
+        if gate is not None:
+            gate.admit()
         if self._pending >= self.threads + self.queue_size:
-            self.metrics.add("rejected", 1)
-            raise ApiError(
-                503, "busy",
-                f"the service is busy ({self.threads} jobs running, {self.queue_size} queued); "
-                f"retry after {self.retry_after_s} s",
-                headers={"Retry-After": str(self.retry_after_s)},
-            )
+            raise _busy(self.metrics, self.retry_after_s,
+                        f"the service is busy ({self.threads} jobs running, "
+                        f"{self.queue_size} queued)")
         loop = asyncio.get_running_loop()
         deadline = time.monotonic() + self.deadline_s
         self._pending += 1
         self.metrics.add("jobs_in_pool", 1)
+        if gate is not None:
+            gate.held += 1
+
+        def release() -> None:
+            self._release()
+            if gate is not None:
+                gate.held -= 1
 
         def done(_: Future[T]) -> None:
             # The loop may have closed during shutdown; then nothing is left to count.
             with contextlib.suppress(RuntimeError):
-                loop.call_soon_threadsafe(self._release)
+                loop.call_soon_threadsafe(release)
 
         future = self._executor.submit(_call, deadline, fn, args)
         future.add_done_callback(done)

@@ -8,29 +8,77 @@ never takes the other models down.
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from trainer.checkpoint import MANIFEST, Policy
+from trainer.executor import PRIMITIVE_TASKS
 
 log = logging.getLogger("service.models")
 
 
 @dataclass(frozen=True)
 class Registry:
-    """Loaded policies by directory name, plus the refused directories and why."""
+    """Loaded policies by directory name, the refused directories and why, and which
+    model chains each axis (``primitives``) or why none does (``unresolved``)."""
 
     models: dict[str, Policy] = field(default_factory=dict)
     refused: dict[str, str] = field(default_factory=dict)
+    primitives: dict[str, str] = field(default_factory=dict)
+    unresolved: dict[str, str] = field(default_factory=dict)
 
 
-def load_models(models_dir: Path) -> Registry:
+def choose_primitives(models: dict[str, Policy], choice: Mapping[str, str] | None = None
+                      ) -> tuple[dict[str, str], dict[str, str]]:
+    """The model that chains each axis, and for the axes left without one, why.
+
+    One primitive per axis is used as is; of several, the one ``choice``
+    (PRIMITIVES) names, else the folder named after the task ('rotate-z'), as
+    the trainer's executor does. Otherwise the axis is ambiguous: chained
+    episodes cannot use it (which folder should?), but every model still serves
+    ``/act`` and ``/models``, and the other axes still chain.
+    """
+    choice = dict(choice or {})
+    claims: dict[str, list[str]] = {}
+    for name, policy in sorted(models.items()):
+        if policy.task in PRIMITIVE_TASKS:
+            claims.setdefault(policy.axis or PRIMITIVE_TASKS[policy.task], []).append(name)
+    chosen: dict[str, str] = {}
+    unresolved: dict[str, str] = {}
+    for axis in sorted(set(claims) | set(choice)):
+        names = claims.get(axis, [])
+        pick = choice.get(axis)
+        if pick is not None:
+            if pick in names:
+                chosen[axis] = pick
+            else:
+                found = ", ".join(names) or "none"
+                unresolved[axis] = (f"PRIMITIVES names {pick!r} for axis {axis}, but it is not a "
+                                    f"loaded primitive for {axis} (loaded: {found})")
+        elif len(names) == 1:
+            chosen[axis] = names[0]
+        else:
+            named = [n for n in names if n == f"rotate-{axis}"]
+            if named:
+                chosen[axis] = named[0]
+            else:
+                unresolved[axis] = (f"{' and '.join(repr(n) for n in names)} all claim axis "
+                                    f"{axis}; choose one with PRIMITIVES={axis}=NAME")
+    for axis, why in unresolved.items():
+        log.error("no primitive chains axis %s: %s", axis, why)
+    return chosen, unresolved
+
+
+def load_models(models_dir: Path, primitives: Mapping[str, str] | None = None) -> Registry:
+    """Every loadable model under ``models_dir``; a bad one is logged and refused, never fatal."""
     models: dict[str, Policy] = {}
     refused: dict[str, str] = {}
     if not models_dir.is_dir():
         log.warning("models directory %s does not exist; serving no models", models_dir)
-        return Registry()
+        chosen, unresolved = choose_primitives({}, primitives)
+        return Registry(primitives=chosen, unresolved=unresolved)
     for sub in sorted(p for p in models_dir.iterdir() if (p / MANIFEST).is_file()):
         try:
             policy = Policy.load(sub)
@@ -45,7 +93,8 @@ def load_models(models_dir: Path) -> Registry:
         models[sub.name] = policy
         log.info("loaded model %s (task %s, sha256 %s...)", sub.name, policy.task,
                  policy.sha256[:12])
-    return Registry(models, refused)
+    chosen, unresolved = choose_primitives(models, primitives)
+    return Registry(models, refused, chosen, unresolved)
 
 
 def model_info(name: str, policy: Policy) -> dict[str, Any]:

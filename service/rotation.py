@@ -7,11 +7,12 @@ unit quaternion is scipy's, the convention the API documents.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal, Self
+from typing import Annotated, Any, Literal, Self
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat, field_validator, model_validator
 from pydantic.json_schema import SkipJsonSchema
+from pydantic_core import PydanticCustomError
 from scipy.spatial.transform import Rotation as ScipyRotation
 
 MATRIX_TOL = 1e-6
@@ -26,6 +27,32 @@ Angle = Annotated[FiniteFloat, Field(ge=-MAX_ANGLE, le=MAX_ANGLE)]
 Angles3 = Annotated[list[Angle], Field(min_length=3, max_length=3)]
 _AXIS_TRIPLES = tuple(a + b + c for a in "xyz" for b in "xyz" for c in "xyz" if a != b != c)
 EulerSequence = Literal[(*_AXIS_TRIPLES, *(t.upper() for t in _AXIS_TRIPLES))]  # type: ignore[valid-type]
+
+
+MAX_UNKNOWN_FIELDS = 8
+"""More unknown keys than this in one object are refused with a single error."""
+
+
+class Bounded(BaseModel):
+    """An object whose unknown keys cost one error, however many there are.
+
+    ``extra="forbid"`` reports an error per unknown key, and turning 150,000 of
+    them (a 1.7 MB body) into the 422 held the event loop for a second; a few
+    are still reported one by one, with their names as the field.
+    """
+
+    @model_validator(mode="before")
+    @classmethod
+    def _few_unknown_fields(cls, data: Any) -> Any:
+        if isinstance(data, dict) and len(data) > len(cls.model_fields):
+            unknown = [k for k in data if k not in cls.model_fields]
+            if len(unknown) > MAX_UNKNOWN_FIELDS:
+                names = ", ".join(repr(str(k))[:40] for k in unknown[:3])
+                raise PydanticCustomError(
+                    "too_many_unknown_fields",
+                    "{count} unknown fields ({names}, ...): not part of the request schema",
+                    {"count": len(unknown), "names": names})
+        return data
 
 
 PASS_THROUGH = (1e-3, 1e3)
@@ -48,7 +75,7 @@ def scaled_quaternion(values: list[float], name: str = "quaternion") -> np.ndarr
     return q / scale
 
 
-class Euler(BaseModel):
+class Euler(Bounded):
     """Three angles about the axes of ``sequence`` (scipy's convention)."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
@@ -62,7 +89,7 @@ class Euler(BaseModel):
     degrees: bool = False
 
 
-class Rotation(BaseModel):
+class Rotation(Bounded):
     """An orientation or rotation; give exactly one of the four forms."""
 
     model_config = ConfigDict(

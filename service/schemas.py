@@ -1,26 +1,31 @@
 """Request and response bodies, split by endpoint; the OpenAPI schema is generated from these.
 
 Limits that depend on settings (batch size, steps per stage) are checked in
-the handlers, so the committed ``openapi.yaml`` does not change with them.
+the handlers (MAX_BATCH: in the validation, see ``max_batch_rows``), so the
+committed ``openapi.yaml`` does not change with them.
 """
 
 from __future__ import annotations
 
+from contextvars import ContextVar
 from typing import Annotated, Any, Literal, Self
 
 import numpy as np
 from pydantic import (
     BaseModel,
     ConfigDict,
+    Discriminator,
     Field,
     FiniteFloat,
+    Tag,
     WithJsonSchema,
     field_validator,
     model_validator,
 )
 from pydantic.json_schema import SkipJsonSchema
+from pydantic_core import PydanticCustomError
 
-from service.rotation import PASS_THROUGH, Rotation, Vec3, Vec4
+from service.rotation import PASS_THROUGH, Bounded, Rotation, Vec3, Vec4
 from trainer.decompose import ORTHO_TOL, SEQUENCES
 from trainer.networks import ACTION_DIM, GOAL_DIM, OBS_DIM
 
@@ -31,7 +36,7 @@ AxesTriple = Annotated[list[Axis], Field(min_length=3, max_length=3)]
 BASIS = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 
 
-class Strict(BaseModel):
+class Strict(Bounded):
     """Unknown fields are refused (a typo such as 'seeed' must not silently use a default),
     and values are not coerced ("yes" is no bool, 3.0 no step count)."""
 
@@ -123,7 +128,43 @@ class DecomposeResponse(BaseModel):
 
 
 # --------------------------------------------------------------------------- /act
-Row = list[FiniteFloat]
+MAX_BATCH_LIMIT = 100_000
+"""The largest MAX_BATCH a deployment may set; the schema's bound on a batch's rows."""
+
+max_batch_rows: ContextVar[int] = ContextVar("max_batch_rows", default=MAX_BATCH_LIMIT)
+"""This request's MAX_BATCH, set by ``RequestGuard`` before the body is validated.
+
+The committed schema cannot carry a deployment setting, yet a batch over
+MAX_BATCH must be refused before its numbers are looked at; the guard runs in
+the request's own task, so the value it sets is the one this validation sees.
+"""
+
+
+def _row_type(width: int) -> Any:
+    """Exactly ``width`` finite numbers; the first bad element ends the validation."""
+    return Annotated[list[FiniteFloat], Field(min_length=width, max_length=width, fail_fast=True)]
+
+
+def _row_or_batch(value: Any) -> str:
+    """Which union member to validate: only one, so a bad body reports one member's errors."""
+    return "Batch" if isinstance(value, list) and value and isinstance(value[0], list) else "Row"
+
+
+def _rows_type(width: int) -> Any:
+    """One row of ``width`` numbers, or a non-empty batch of such rows.
+
+    Bounded everywhere and fail-fast, with an explicit discriminator instead of
+    a plain union: a plain ``list[float] | list[list[float]]`` tried both members
+    and collected an error per element, so a 1.9 MB body of strings held the
+    event loop for seconds and hundreds of MB before its 422.
+    """
+    row = _row_type(width)
+    batch = Annotated[list[row], Field(min_length=1, max_length=MAX_BATCH_LIMIT, fail_fast=True)]
+    return Annotated[
+        Annotated[row, Tag("Row")] | Annotated[batch, Tag("Batch")],
+        Discriminator(_row_or_batch),
+        WithJsonSchema(_rows_schema(width)),
+    ]
 
 
 def _rows_schema(width: int) -> dict[str, Any]:
@@ -132,10 +173,28 @@ def _rows_schema(width: int) -> dict[str, Any]:
     return {"anyOf": [row, {"type": "array", "items": row, "minItems": 1}]}
 
 
+ObsRows = _rows_type(OBS_DIM)
+GoalRows = _rows_type(GOAL_DIM)
 
-def _rows(value: list[Any], width: int, name: str) -> list[Any]:
+
+def _rows(value: Any, width: int, name: str) -> Any:
+    """Shape first, in O(rows): the count and width of every row, with messages that say so.
+
+    Runs before the element validation, so a body of the wrong shape is refused
+    without looking at its numbers; a batch over MAX_BATCH_LIMIT rows likewise
+    or over this deployment's MAX_BATCH (``max_batch_rows``).
+    """
+    if not isinstance(value, list):
+        return value  # the type validation names it
     rows = value if value and isinstance(value[0], list) else [value]
+    limit = min(max_batch_rows.get(), MAX_BATCH_LIMIT)
+    if rows is value and len(rows) > limit:
+        raise PydanticCustomError("batch_too_large",
+                                  "batch of {rows} rows exceeds MAX_BATCH={limit}",
+                                  {"rows": len(rows), "limit": limit})
     for i, row in enumerate(rows):
+        if not isinstance(row, list):
+            raise ValueError(f"{name} row {i} is not a list of {width} numbers")
         if len(row) != width:
             where = f"row {i} has" if rows is value else "has"
             raise ValueError(f"{name} {where} {len(row)} values; expected {width}")
@@ -145,19 +204,19 @@ def _rows(value: list[Any], width: int, name: str) -> list[Any]:
 class ActRequest(Strict):
     model: str = Field(min_length=1, max_length=200, description="A name from GET /models.",
                        examples=["rotate-z"])
-    observation: Annotated[Row | list[Row], WithJsonSchema(_rows_schema(OBS_DIM))] = Field(
+    observation: ObsRows = Field(
         description=f"[{OBS_DIM}] or [B][{OBS_DIM}], B up to MAX_BATCH.")
-    desired_goal: Annotated[Row | list[Row], WithJsonSchema(_rows_schema(GOAL_DIM))] = Field(
+    desired_goal: GoalRows = Field(
         description=f"[{GOAL_DIM}] or [B][{GOAL_DIM}].")
 
-    @field_validator("observation")
+    @field_validator("observation", mode="before")
     @classmethod
-    def _obs_width(cls, value: list[Any]) -> list[Any]:
+    def _obs_width(cls, value: Any) -> Any:
         return _rows(value, OBS_DIM, "observation")
 
-    @field_validator("desired_goal")
+    @field_validator("desired_goal", mode="before")
     @classmethod
-    def _goal_width(cls, value: list[Any]) -> list[Any]:
+    def _goal_width(cls, value: Any) -> Any:
         return _rows(value, GOAL_DIM, "desired_goal")
 
 
@@ -236,6 +295,9 @@ class EpisodeResponse(BaseModel):
     stages: list[EpisodeStage]
     trajectory: Trajectory | None = Field(description="None when record='summary'.")
     models: dict[str, str] = Field(description="Model name -> sha256 of the weights used.")
+    reason: str | None = Field(
+        None, description="Why a closed-loop episode stopped early (a re-plan needed a stage "
+                          "no loaded primitive runs); null when it ran its course.")
     elapsed_s: float
 
 
@@ -254,6 +316,11 @@ class ModelInfo(BaseModel):
 
 class ModelsResponse(BaseModel):
     models: list[ModelInfo]
+    primitives: dict[str, str] = Field(
+        description="Axis -> the model chained episodes use for it.")
+    unresolved: dict[str, str] = Field(
+        description="Axis -> why no model chains it (e.g. two claim it and PRIMITIVES names "
+                    "neither); chained episodes that need it are refused.")
 
 
 class Health(BaseModel):

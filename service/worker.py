@@ -9,6 +9,7 @@ through ``DeadlinePolicy`` so a job past its deadline stops at its next step.
 from __future__ import annotations
 
 import threading
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -40,19 +41,24 @@ class DeadlinePolicy:
 class Workers:
     """The jobs, over one set of loaded models; safe to call from many threads at once."""
 
-    def __init__(self, models: dict[str, Policy]) -> None:
+    def __init__(self, models: dict[str, Policy],
+                 primitives: Mapping[str, str] | None = None) -> None:
+        """``primitives``: axis -> model name for chaining (``registry.choose_primitives``)."""
         self._wrapped: dict[str, Any] = {k: DeadlinePolicy(p) for k, p in models.items()}
+        self._primitives = None if primitives is None else dict(primitives)
         self._local = threading.local()
         self.renderer = Renderer()
-        # An executor holds no env until it runs, so one for validation costs nothing;
-        # it also fails start-up loudly if two primitives claim one axis.
-        self.checker = Executor(self._wrapped, max_batch=1)
+        # An executor holds no env until it runs, so one for validation costs nothing.
+        self.checker = self._new_executor()
+
+    def _new_executor(self) -> Executor:
+        return Executor(self._wrapped, max_batch=1, primitives=self._primitives)
 
     def executor(self) -> Executor:
         """This thread's executor (built on first use)."""
         ex = getattr(self._local, "executor", None)
         if ex is None:
-            ex = self._local.executor = Executor(self._wrapped, max_batch=1)
+            ex = self._local.executor = self._new_executor()
         return ex
 
     def check(self, request: EpisodeRequest) -> None:

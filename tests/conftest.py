@@ -20,3 +20,9 @@ def tiny_models(tmp_path_factory):
     for i, task in enumerate(("rotate-x", "rotate-y", "rotate-z")):
         save_untrained(root / task, task, hidden=32, seed=i)
     return root
+
+
+@pytest.fixture(autouse=True)
+def _replay_cache(tmp_path_factory, monkeypatch):
+    """Training runs in tests keep their replay buffers in a temp cache, never in ~/.cache."""
+    monkeypatch.setenv("DAVENPORT_CACHE", str(tmp_path_factory.mktemp("cache")))

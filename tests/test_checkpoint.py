@@ -53,3 +53,40 @@ def test_missing_and_bad_inputs(tmp_path):
     policy = Policy.load(tmp_path / "m")
     with pytest.raises(ValueError, match="observation"):
         policy.act(np.zeros(60), np.zeros(7))
+
+
+@pytest.mark.parametrize(("key", "value", "words"), [
+    ("hidden", 2**31, "config.hidden"),     # would be a 584 GB first layer
+    ("layers", 10**12, "config.layers"),    # would be 10**12 modules
+    ("hidden", 0, "positive integer"),
+    ("layers", True, "positive integer"),
+])
+def test_manifest_config_is_checked_against_the_header_before_any_network_is_built(
+        tmp_path, monkeypatch, key, value, words):
+    import trainer.checkpoint as checkpoint
+
+    save_untrained(tmp_path / "m", "rotate-z", hidden=16)
+    mpath = tmp_path / "m" / "manifest.json"
+    m = json.loads(mpath.read_text())
+    m["config"][key] = value  # weights, sha256 and shapes untouched: only the config lies
+    mpath.write_text(json.dumps(m))
+    built = []
+
+    class Spy(checkpoint.Actor):
+        def __init__(self, *args, **kwargs):
+            built.append((args, kwargs))
+            raise AssertionError(f"a network of {args} was built before the shapes were checked")
+
+    monkeypatch.setattr(checkpoint, "Actor", Spy)
+    with pytest.raises(CheckpointError, match=words):
+        Policy.load(tmp_path / "m")
+    assert built == []
+
+
+def test_header_shapes_are_read_without_the_tensors(tmp_path):
+    from trainer.checkpoint import header_shapes
+
+    manifest = save_untrained(tmp_path / "m", "rotate-x", hidden=24, layers=3)
+    shapes = header_shapes(tmp_path / "m" / "policy.safetensors")
+    assert shapes == {k: tuple(v) for k, v in manifest["shapes"].items()}
+    assert shapes["actor.net.0.weight"] == (24, 68) and shapes["actor.net.6.bias"] == (20,)

@@ -2,8 +2,9 @@
 
 No container engine runs here, so this reads the Dockerfile and does what it
 says: stages the files its COPY lines copy (minus .dockerignore), runs its
-``pip install`` steps with a new venv's pip (the torch step without its
-``--index-url``: the CPU wheel of torch==2.13.0 is on this machine's disk),
+``pip install`` steps with a new venv's pip (the locked step without its
+``--extra-index-url``: the CPU wheel of torch==2.13.0 is on this machine's disk),
+checks that exactly the lock was installed,
 then starts ``python -m service serve`` from that venv, outside the checkout,
 with the image's environment, and runs the image's HEALTHCHECK command.
 
@@ -71,8 +72,12 @@ def stage(src: Path, dest: Path, patterns: list[str]) -> None:
         stage(child, dest / child.name, patterns)
 
 
+INDEX_FLAGS = ("--index-url", "--extra-index-url")
+"""Dropped here: this machine reaches no such index; its pip finds the same files locally."""
+
+
 def pip_steps(run_args: str) -> list[list[str]]:
-    """The ``pip install`` commands of a RUN line, with any ``--index-url URL`` removed."""
+    """The ``pip install`` commands of a RUN line, with any ``--(extra-)index-url URL`` removed."""
     steps = []
     for part in run_args.split("&&"):
         words = shlex.split(part)
@@ -82,12 +87,22 @@ def pip_steps(run_args: str) -> list[list[str]]:
         for w in words[2:]:
             if skip:
                 skip = False
-            elif w == "--index-url":
+            elif w in INDEX_FLAGS:
                 skip = True
-            elif not w.startswith("--index-url="):
+            elif not w.startswith(tuple(f + "=" for f in INDEX_FLAGS)):
                 kept.append(w)
         steps.append(kept)
     return steps
+
+
+def locked(path: Path) -> dict[str, str]:
+    """name -> version of every pin in a hashed lock file."""
+    pins = {}
+    for line in path.read_text().splitlines():
+        if line and not line[0].isspace() and not line.startswith("#") and "==" in line:
+            name, _, version = line.split(" ", 1)[0].partition("==")
+            pins[name.lower().replace("_", "-")] = version
+    return pins
 
 
 def test_dockerfile_install_serves(tmp_path):
@@ -118,7 +133,17 @@ def test_dockerfile_install_serves(tmp_path):
                 subprocess.run([python, "-m", "pip", "install", "--quiet", *step], cwd=app,
                                check=True, timeout=900)
                 pip_runs += 1
-    assert pip_runs == 2, "expected the torch step and the package step"
+    assert pip_runs == 2, "expected the locked step and the package step"
+    check = subprocess.run([python, "-m", "pip", "check"], capture_output=True, text=True)
+    assert check.returncode == 0, check.stdout + check.stderr
+    freeze = subprocess.run([python, "-m", "pip", "freeze", "--all"], capture_output=True,
+                            text=True, check=True).stdout
+    installed = {n.lower().replace("_", "-"): v for n, _, v in
+                 (line.partition("==") for line in freeze.splitlines() if "==" in line)}
+    installed.pop("davenport-hrl", None)
+    # exactly the lock: nothing resolved at install time, torch the CPU build
+    assert installed == locked(ROOT / "requirements.lock")
+    assert installed["torch"] == "2.13.0+cpu"
     assert (app / "models").is_dir() and not list(app.glob("models/*/resume"))
 
     # Served from the venv, outside the checkout, so only the installed package is importable.
@@ -134,6 +159,9 @@ def test_dockerfile_install_serves(tmp_path):
             names = [m["name"] for m in c.get("/models").json()["models"]]
             assert names == sorted(p.name for p in (app / "models").iterdir()
                                    if (p / "manifest.json").is_file())
+            page = c.get("/ui/")  # the page's files are package data: here from the wheel
+            assert page.status_code == 200 and "app.js" in page.text, page.text[:200]
+            assert c.get("/ui/app.js").status_code == 200
             dec = c.post("/decompose", json={"target": {"rotvec": [0.0, 0.0, 1.0]}})
             assert dec.status_code == 200 and dec.json()["n_rotations"] == 1
             # one shipped model, run end to end, so this needs no full set of primitives

@@ -292,3 +292,41 @@ def test_one_executor_serves_concurrent_threads(executor):
     with ThreadPoolExecutor(4) as pool:
         together = list(pool.map(executor.run, reqs))
     assert all(_same(a, b) for a, b in zip(alone, together, strict=True))
+
+
+# --------------------------------------------------------------------------- partial primitives
+@pytest.fixture(scope="module")
+def z_only(tmp_path_factory):
+    """Only rotate-z loaded, as shipped today: yaw goals chain, tilt corrections cannot."""
+    path = tmp_path_factory.mktemp("z-only") / "rotate-z"
+    save_untrained(path, "rotate-z", hidden=16, seed=0)
+    return Executor({"rotate-z": Policy.load(path)})
+
+
+YAW_06 = quat_from_axis_angle("z", 0.6)
+
+
+def test_re_plan_drops_small_stages_before_asking_for_primitives(z_only):
+    """A 0.6 rad yaw left, with a 0.02 rad tilt (the palm's settling does that): z runs."""
+    target = np.asarray(quat_mul(YAW_06, quat_from_axis_angle("x", 0.3)))
+    current = np.asarray(quat_mul(quat_from_axis_angle("x", 0.32), [1.0, 0.0, 0.0, 0.0]))
+    req = EpisodeRequest(target=target.tolist(), mode="closed_loop")
+    _, stages = z_only._plan(target, current, req, MIN_STAGE_ANGLE)
+    assert [s.axis for s in stages] == ["z"] and abs(stages[0].angle) > 0.5
+
+
+def test_closed_loop_with_missing_primitives_ends_as_a_failure_with_a_reason(z_only):
+    # Measured with the tiny rotate-z: seed 0's first re-plan needs an x stage over the
+    # tolerance; seed 1's re-plans only ever need small ones (the old code raised for both).
+    stopped = EpisodeRequest(rotation=YAW_06, mode="closed_loop", steps_per_stage=10, seed=0,
+                             record="summary")
+    runs_on = EpisodeRequest(rotation=YAW_06, mode="closed_loop", steps_per_stage=10, seed=1,
+                             record="summary")
+    open_loop = EpisodeRequest(rotation=YAW_06, steps_per_stage=10, seed=2, record="summary")
+    a, b, c = z_only.run_batch([stopped, runs_on, open_loop])  # one batch: nothing aborts it
+    assert not a.success and a.steps == 10 and len(a.stages) == 1
+    assert a.reason is not None and a.reason.startswith("re-plan after stage 1")
+    assert "primitive" in a.reason and a.to_dict()["reason"] == a.reason
+    assert b.reason is None and b.steps == 30 and all(s.axis == "z" for s in b.stages)
+    assert c.reason is None and [s.axis for s in c.stages] == ["z"]
+    assert _same(a, z_only.run(stopped)) and _same(b, z_only.run(runs_on))

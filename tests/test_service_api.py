@@ -401,8 +401,9 @@ def test_metrics(client):
     body = text.text
     assert 'service_requests_total{method="POST",route="/episode",status="200"}' in body
     assert 'service_requests_total{method="POST",route="/decompose",status="422"}' in body
-    assert 'service_request_duration_seconds_bucket{route="/episode",le="+Inf"}' in body
-    assert 'service_episodes_total{policy="chained",mode="open_loop"}' in body
+    # prometheus-client writes each sample's labels sorted by name
+    assert 'service_request_duration_seconds_bucket{le="+Inf",route="/episode"}' in body
+    assert 'service_episodes_total{mode="open_loop",policy="chained"}' in body
     assert "service_episode_successes_total" in body
     assert "service_in_flight_requests 1" in body  # this very request
     assert "service_models_loaded 4" in body and "service_models_refused 1" in body

@@ -17,11 +17,12 @@ FLAGS = ["--task", "rotate-z", "--n-cycles", "2", "--n-batches", "2", "--batch-s
 def test_two_cycles_then_resume(tmp_path):
     out = tmp_path / "rz"
     assert main(["train", "--out", str(out), "--steps", "400", *FLAGS]) == 0
-    policy = Policy.load(out)
+    policy = Policy.load(out / "candidate")  # the run's best; `ship` decides what is served
     assert policy.act(np.zeros(61), np.zeros(7)).shape == (20,)
+    assert not (out / "manifest.json").exists()
     state = json.loads((out / "resume" / "state.json").read_text())
     assert state["env_steps"] == 400 and state["epoch"] == 1
-    run = json.loads((out / "manifest.json").read_text())["run"]
+    run = json.loads((out / "candidate" / "manifest.json").read_text())["run"]
     assert run["finished"] and run["env_steps"] == 400
     assert (out / "curve.png").stat().st_size > 1000
     # a second run into the same directory without --resume is refused, nothing overwritten
@@ -36,8 +37,8 @@ def test_two_cycles_then_resume(tmp_path):
 def test_same_seed_same_run(tmp_path):
     for name in ("a", "b"):
         assert main(["train", "--out", str(tmp_path / name), "--steps", "400", *FLAGS]) == 0
-    a = (tmp_path / "a" / "policy.safetensors").read_bytes()
-    b = (tmp_path / "b" / "policy.safetensors").read_bytes()
+    a = (tmp_path / "a" / "candidate" / "policy.safetensors").read_bytes()
+    b = (tmp_path / "b" / "candidate" / "policy.safetensors").read_bytes()
     assert a == b
 
 

@@ -7,7 +7,8 @@ runner from several threads at once, so the same core drives:
 - ``InProcessRunner``: an ``Executor`` here (one worker);
 - ``ProcessRunner``: a ``ProcessPoolExecutor`` whose workers each load the models once;
 - ``RayRunner``: Ray actors, each loading the models once from the manifest-checked
-  files, on a local Ray instance or an existing cluster (``address``);
+  files, on a local Ray instance or an existing cluster (``address``; ``connect_ray``,
+  which training's Ray backend, ``trainer.ray_pool``, shares);
 - an HTTP runner on the service side, which ``trainer`` never imports.
 
 Every worker runs torch with one thread and ``Executor.run_batch``; since
@@ -164,6 +165,37 @@ def init_ray(address: str | None = None, num_cpus: int = RAY_LOCAL_CPUS) -> bool
     return address is None
 
 
+def check_backend(backend: str, address: str | None = None) -> None:
+    """Refuse an unknown backend, or an address without Ray, before any work starts."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, not {backend!r}")
+    if address is not None and backend != "ray":
+        raise ValueError("address is only used with --backend ray")
+
+
+def connect_ray(address: str | None, workers: int,
+                num_cpus: int = RAY_LOCAL_CPUS) -> tuple[Any, bool]:
+    """(the ray module, initialised; whether this call started a local instance).
+
+    Unless Ray is already initialised, ``address`` None starts a local instance
+    of ``num_cpus`` (no dashboard) and an address joins that cluster. A cluster
+    with fewer CPUs than ``workers`` one-CPU actors is refused: the extra actors
+    would wait for a CPU forever.
+    """
+    try:
+        import ray
+    except ImportError as exc:
+        raise ValueError("the ray backend needs Ray: pip install '.[ray]' "
+                         "(ray[default]==2.60.0)") from exc
+    started = not ray.is_initialized() and init_ray(address, num_cpus)
+    cpus = ray.cluster_resources().get("CPU", 0)
+    if workers > cpus:
+        if started:
+            ray.shutdown()
+        raise ValueError(f"workers ({workers}) exceed the Ray cluster's {cpus:g} CPUs")
+    return ray, started
+
+
 class RayRunner:
     """``workers`` Ray actors; each call takes an idle actor, so calls run side by side.
 
@@ -173,18 +205,8 @@ class RayRunner:
     """
 
     def __init__(self, models_dir: str | Path, workers: int, address: str | None = None) -> None:
-        try:
-            import ray
-        except ImportError as exc:
-            raise ValueError("the ray backend needs Ray: pip install '.[ray]' "
-                             "(ray[default]==2.60.0)") from exc
-        self.ray = ray
-        self.started = not ray.is_initialized() and init_ray(address)
-        cpus = ray.cluster_resources().get("CPU", 0)
-        if workers > cpus:  # the extra actors would wait for a CPU forever
-            if self.started:
-                ray.shutdown()
-            raise ValueError(f"workers ({workers}) exceed the Ray cluster's {cpus:g} CPUs")
+        self.ray, self.started = connect_ray(address, workers)
+        ray = self.ray
         files = ray.put(model_files(models_dir))
         actor = ray.remote(num_cpus=1)(_RayWorker)
         self.actors = [actor.remote(files) for _ in range(workers)]
@@ -210,12 +232,9 @@ class RayRunner:
 def make_runner(backend: str, models_dir: str | Path, workers: int = 1,
                 address: str | None = None) -> Iterator[tuple[Runner, int]]:
     """(runner, how many calls it can run at once), closed on exit."""
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, not {backend!r}")
+    check_backend(backend, address)
     if workers < 1:
         raise ValueError(f"workers must be positive, got {workers}")
-    if address is not None and backend != "ray":
-        raise ValueError("address is only used with --backend ray")
     runner: Any
     if backend == "ray":
         runner = RayRunner(models_dir, workers, address)

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from safetensors import safe_open
 from safetensors.numpy import load_file as load_numpy
 from safetensors.numpy import save_file as save_numpy
 
@@ -116,6 +117,57 @@ def read_manifest(model_dir: str | Path) -> dict[str, Any]:
     return manifest
 
 
+def actor_shapes(config: dict[str, Any], n_tensors: int) -> dict[str, tuple[int, ...]]:
+    """The ``actor.*`` tensor shapes the manifest's ``config.hidden``/``layers`` imply.
+
+    Checked against the file before any network is built: the network is sized
+    by the config, so a manifest whose ``hidden`` says 10**9 would otherwise
+    allocate for it (and exhaust memory) before its tensors were ever compared.
+    ``n_tensors`` (the file's count of actor tensors) bounds ``layers`` first, so
+    not even this dict can be made huge.
+    """
+    hidden, layers = config.get("hidden"), config.get("layers")
+    for key, value in (("hidden", hidden), ("layers", layers)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise CheckpointError(f"manifest config.{key} must be a positive integer, "
+                                  f"got {value!r}")
+    assert isinstance(hidden, int) and isinstance(layers, int)
+    if 2 * (layers + 1) != n_tensors:
+        raise CheckpointError(f"manifest config.layers={layers} needs {2 * (layers + 1)} actor "
+                              f"tensors; the weights have {n_tensors}")
+    shapes: dict[str, tuple[int, ...]] = {}
+    width = OBS_DIM + GOAL_DIM
+    for i in range(layers + 1):
+        out = hidden if i < layers else ACTION_DIM
+        shapes[f"actor.net.{2 * i}.weight"] = (out, width)
+        shapes[f"actor.net.{2 * i}.bias"] = (out,)
+        width = out
+    return shapes
+
+
+def check_actor_shapes(config: dict[str, Any], shapes: dict[str, tuple[int, ...]],
+                       where: str) -> None:
+    """Refuse weights whose actor tensors are not the network ``config`` describes."""
+    actual = {k: tuple(v) for k, v in shapes.items() if k.startswith("actor.")}
+    expected = actor_shapes(config, len(actual))
+    if actual != expected:
+        wrong = sorted(k for k in expected.keys() | actual.keys()
+                       if expected.get(k) != actual.get(k))
+        raise CheckpointError(
+            f"{where}: weights do not fit the manifest's network (config.hidden="
+            f"{config['hidden']}, config.layers={config['layers']}): {wrong[0]} is "
+            f"{actual.get(wrong[0])}, the config makes it {expected.get(wrong[0])}")
+
+
+def header_shapes(path: Path) -> dict[str, tuple[int, ...]]:
+    """Tensor shapes from a safetensors file's header alone (no tensor data is read)."""
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            return {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}  # noqa: SIM118
+    except Exception as exc:  # safetensors raises its own error types
+        raise CheckpointError(f"{path}: not a readable safetensors file ({exc})") from exc
+
+
 class Policy:
     """A deterministic actor loaded from a checkpoint: ``act(obs, goal) -> action``.
 
@@ -134,6 +186,8 @@ class Policy:
         self.clip_obs = float(cfg["clip_obs"])
         self.norm_clip = float(cfg["norm_clip"])
         self.stats = {k: tensors[k] for k in ("o_mean", "o_std", "g_mean", "g_std")}
+        # Before building: the network's size comes from the config, not the tensors.
+        check_actor_shapes(cfg, {k: v.shape for k, v in tensors.items()}, str(path or "policy"))
         self.actor = Actor(int(cfg["hidden"]), int(cfg["layers"]))
         weights = {k[len("actor."):]: torch.from_numpy(v.copy()) for k, v in tensors.items()
                    if k.startswith("actor.")}
@@ -151,6 +205,14 @@ class Policy:
         weights = model_dir / manifest["weights"]
         if Path(manifest["weights"]).name != manifest["weights"] or not weights.is_file():
             raise CheckpointError(f"{model_dir}: weight file {manifest['weights']!r} missing")
+        # Shapes first, from the header: the manifest's, the file's and the config's must agree
+        # before the weights are hashed, read or a network is built for them.
+        expected = {k: tuple(v) for k, v in manifest["shapes"].items()}
+        if not isinstance(manifest["config"], dict):
+            raise CheckpointError(f"{model_dir}: manifest config is not an object")
+        check_actor_shapes(manifest["config"], expected, str(model_dir / MANIFEST))
+        if header_shapes(weights) != expected:
+            raise CheckpointError(f"{weights}: tensor shapes differ from the manifest")
         digest = sha256_file(weights)
         if digest != manifest["sha256"]:
             raise CheckpointError(
@@ -161,7 +223,6 @@ class Policy:
             tensors = load_numpy(str(weights))
         except Exception as exc:  # safetensors raises its own error types
             raise CheckpointError(f"{weights}: not a readable safetensors file ({exc})") from exc
-        expected = {k: tuple(v) for k, v in manifest["shapes"].items()}
         actual = {k: tuple(v.shape) for k, v in tensors.items()}
         if expected != actual:
             raise CheckpointError(f"{weights}: tensor shapes differ from the manifest")

@@ -9,7 +9,9 @@ import logging
 import sys
 from pathlib import Path
 
+from trainer.backends import BACKENDS
 from trainer.config import TrainConfig
+from trainer.presets import PRESETS
 
 
 def _add_config_flags(p: argparse.ArgumentParser) -> None:
@@ -40,23 +42,39 @@ def cmd_train(args: argparse.Namespace) -> int:
         if getattr(args, flag) is not None:
             given[name] = getattr(args, flag)
     state = Path(args.out) / "resume" / "state.json"
-    base = json.loads(state.read_text())["config"] if args.resume and state.is_file() else {}
+    if args.resume and args.preset is not None:
+        raise ValueError("--preset starts a run; a resumed run keeps its saved config "
+                         "(give single flags to change it)")
+    if args.resume and state.is_file():
+        base = json.loads(state.read_text())["config"]
+    else:
+        base = PRESETS[args.preset or "faithful"]
     cfg = TrainConfig.from_dict({**base, **given})
-    result = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
+    result = train(cfg, args.out, resume=args.resume, progress=not args.no_progress,
+                   backend=args.backend, address=args.address)
     print(json.dumps(result))
     return 0
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from trainer.evaluate import evaluate_policy, record_evaluation
+    from trainer.evaluate import evaluate_policy, format_report, record_evaluation
 
     result = evaluate_policy(args.model, episodes=args.episodes, workers=args.workers,
                              task=args.task)
     print(f"{args.model}: success {result['success_rate']:.3f} over {result['episodes']} episodes "
           f"on {result['task']}, mean final angle error {result['mean_angle_error']:.3f} rad "
           f"(seeds {result['seeds'][0]}..{result['seeds'][1]}, {result['wall_s']} s)")
+    print(format_report(result))
     if args.record:
         record_evaluation(args.model, result)
+    return 0
+
+
+def cmd_ship(args: argparse.Namespace) -> int:
+    from trainer.ship import describe, ship
+
+    result = ship(args.run, episodes=args.episodes, workers=args.workers)
+    print(describe(result))
     return 0
 
 
@@ -69,9 +87,18 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--steps", type=int, default=None, help="total env steps (2,000,000)")
     t.add_argument("--out", required=True, help="model directory, e.g. models/rotate-z")
     t.add_argument("--resume", action="store_true", help="continue the run saved in --out")
+    t.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                   help="named config, flags override it: faithful (baselines' HER, the "
+                        "default) or fast (two env workers, large bf16 updates)")
     t.add_argument("--envs", type=int, default=None, help="episodes per cycle")
     t.add_argument("--seed", type=int, default=None, help="seed (0)")
     t.add_argument("--no-progress", action="store_true", help="log lines instead of a bar")
+    t.add_argument("--backend", choices=BACKENDS, default="local",
+                   help="where the env workers run: local processes (default) or Ray actors; "
+                        "not saved with the run, a resumed run may use the other")
+    t.add_argument("--address", default=None,
+                   help="Ray cluster address, e.g. auto or ray://HEAD:10001 "
+                        "(default: start a local Ray instance)")
     _add_config_flags(t)
     t.set_defaults(func=cmd_train)
 
@@ -82,6 +109,12 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--task", default=None, help="another task than the checkpoint's own")
     e.add_argument("--record", action="store_true", help="write the result into the manifest")
     e.set_defaults(func=cmd_evaluate)
+
+    s = sub.add_parser("ship", help="replace a run's shipped policy by its candidate if better")
+    s.add_argument("--run", required=True, help="run directory, e.g. models/rotate-x")
+    s.add_argument("--episodes", type=int, default=200)
+    s.add_argument("--workers", type=int, default=1)
+    s.set_defaults(func=cmd_ship)
 
     try:
         from trainer.paper_tables import add_parser as add_tables

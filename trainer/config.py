@@ -14,6 +14,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+ADAM_IMPLS = ("foreach", "fused", "single")
+
 
 @dataclass
 class TrainConfig:
@@ -43,11 +45,21 @@ class TrainConfig:
     norm_clip: float = 5.0
     n_test_episodes: int = field(default=10, metadata={"help": "deterministic tests per epoch"})
     torch_threads: int = 1
+    bf16: bool = field(
+        default=False,
+        metadata={"help": "learner forward/backward under bfloat16 autocast (AMX CPUs)"},
+    )
+    adam: str = field(
+        default="foreach", metadata={"help": "Adam kernel: 'foreach', 'fused' or 'single'"},
+    )
     overlap: bool = field(
         default=True,
         metadata={"help": "collect the next cycle while updating (policy one cycle stale)"},
     )
     checkpoint_every_s: float = 300.0
+    snapshot_every: int = field(
+        default=1_000_000, metadata={"help": "keep the policy every this many env steps (0: off)"},
+    )
     episode_steps: int = 100
 
     def __post_init__(self) -> None:
@@ -55,6 +67,8 @@ class TrainConfig:
             raise ValueError(f"n_envs ({self.n_envs}) must be a multiple of n_workers")
         if self.n_test_episodes % self.n_workers:
             raise ValueError("n_test_episodes must be a multiple of n_workers")
+        if self.adam not in ADAM_IMPLS:
+            raise ValueError(f"adam must be one of {ADAM_IMPLS}, not {self.adam!r}")
         for name in ("total_steps", "n_envs", "n_cycles", "n_batches", "batch_size"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive")

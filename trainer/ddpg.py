@@ -7,14 +7,27 @@ Targets move by polyak averaging once per cycle, not per batch.
 
 from __future__ import annotations
 
+import contextlib
 import copy
+from collections.abc import Iterable
 
 import numpy as np
 import torch
 
 from trainer.config import TrainConfig
-from trainer.networks import GOAL_DIM, OBS_DIM, Actor, Critic, preprocess
+from trainer.networks import ACTION_DIM, GOAL_DIM, OBS_DIM, Actor, Critic, preprocess
 from trainer.normalizer import Normalizer
+
+
+def _adam(params: Iterable[torch.nn.Parameter], lr: float, impl: str) -> torch.optim.Adam:
+    """Adam with the chosen kernel: the update maths is the same, only its speed differs.
+
+    'single' is torch's per-tensor loop; 'foreach' batches the 8 small tensors of a
+    3x256 net into a few multi-tensor ops; 'fused' is one kernel per step.
+    """
+    flags = {"foreach": {"foreach": True}, "fused": {"fused": True},
+             "single": {"foreach": False}}[impl]
+    return torch.optim.Adam(params, lr=lr, **flags)
 
 
 class DDPGLearner:
@@ -27,13 +40,20 @@ class DDPGLearner:
         self.critic_target = copy.deepcopy(self.critic)
         for p in (*self.actor_target.parameters(), *self.critic_target.parameters()):
             p.requires_grad_(False)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr_actor)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.lr_critic)
+        self.actor_opt = _adam(self.actor.parameters(), cfg.lr_actor, cfg.adam)
+        self.critic_opt = _adam(self.critic.parameters(), cfg.lr_critic, cfg.adam)
         self.o_norm = Normalizer(OBS_DIM, cfg.norm_eps, cfg.norm_clip)
         self.g_norm = Normalizer(GOAL_DIM, cfg.norm_eps, cfg.norm_clip)
         gamma = cfg.discount
         self.gamma = gamma
         self.clip_return = 1.0 / (1.0 - gamma) if cfg.clip_return else np.inf
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        """bf16 runs the matrix products in bfloat16 (AMX on recent x86); weights, Adam's
+        moments, targets and losses stay float32. Off, nothing changes."""
+        if self.cfg.bf16:
+            return torch.autocast("cpu", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
 
     def norm_stats(self) -> dict[str, np.ndarray]:
         return {"o_mean": self.o_norm.mean, "o_std": self.o_norm.std,
@@ -48,18 +68,23 @@ class DDPGLearner:
         x2 = self._inputs(batch["o2"], batch["g"], stats)
         u = torch.from_numpy(batch["u"])
         r = torch.from_numpy(batch["r"])
-        with torch.no_grad():
-            q2 = self.critic_target(x2, self.actor_target(x2))
-            y = torch.clamp(r + self.gamma * q2, -self.clip_return, 0.0)
-        critic_loss = torch.mean(torch.square(self.critic(x, u) - y))
+        with torch.no_grad(), self._autocast():
+            q2 = self.critic_target(x2, self.actor_target(x2)).float()
+        y = torch.clamp(r + self.gamma * q2, -self.clip_return, 0.0)
+        with self._autocast():
+            q = self.critic(x, u).float()
+        critic_loss = torch.mean(torch.square(q - y))
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
 
         for p in self.critic.parameters():  # no critic weight grads for the actor's loss
             p.requires_grad_(False)
-        pi = self.actor(x)
-        actor_loss = -self.critic(x, pi).mean() + self.cfg.action_l2 * torch.mean(torch.square(pi))
+        with self._autocast():
+            pi = self.actor(x)
+            q_pi = self.critic(x, pi)
+        pi = pi.float()
+        actor_loss = -q_pi.float().mean() + self.cfg.action_l2 * torch.mean(torch.square(pi))
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()
@@ -112,3 +137,18 @@ class DDPGLearner:
             opt.load_state_dict(sd)
         for prefix, norm in (("o_norm", self.o_norm), ("g_norm", self.g_norm)):
             norm.load_state({k: t[f"{prefix}.{k}"].numpy() for k in ("sum", "sumsq", "count")})
+
+
+def synthetic_batch(n: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """A replay batch of the learner's shapes with random contents (70% reward -1).
+
+    For timing and checking an update without an env or a buffer: the cost of an update
+    does not depend on what the numbers are.
+    """
+    rng = np.random.default_rng(seed)
+    f = np.float32
+    return {"o": rng.standard_normal((n, OBS_DIM)).astype(f),
+            "o2": rng.standard_normal((n, OBS_DIM)).astype(f),
+            "g": rng.standard_normal((n, GOAL_DIM)).astype(f),
+            "u": rng.uniform(-1, 1, (n, ACTION_DIM)).astype(f),
+            "r": -(rng.uniform(size=n) < 0.7).astype(f)}

@@ -7,6 +7,8 @@ exactly the episodes it ran and any machine can rerun them.
 
 from __future__ import annotations
 
+import itertools
+import multiprocessing as mp
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -20,6 +22,9 @@ from trainer.tasks import EPISODE_STEPS, make_env
 
 EVAL_SEED_BASE = 1_000_000
 BATCH = 10  # episodes stepped side by side, the policy queried once per step for all
+ANGLE_BINS = (0.0, np.pi / 4, np.pi / 2, 3 * np.pi / 4, np.pi)
+"""Bins of the goal's rotation from the settled start; the last one includes pi."""
+PER_EPISODE = ("success", "angle_error", "goal_angle", "dropped")
 
 
 def _run_seeds(model_dir: str, task: str, seeds: list[int]) -> dict[str, list[float]]:
@@ -28,13 +33,50 @@ def _run_seeds(model_dir: str, task: str, seeds: list[int]) -> dict[str, list[fl
     torch.set_num_threads(1)
     policy = Policy.load(model_dir)
     envs = [make_env(task) for _ in range(min(BATCH, len(seeds)))]
-    succ, err = [], []
+    out: dict[str, list[float]] = {k: [] for k in PER_EPISODE}
     for i in range(0, len(seeds), len(envs)):
         chunk = seeds[i : i + len(envs)]
         res = run_episodes(envs[: len(chunk)], policy.act, EPISODE_STEPS, seeds=chunk)
-        succ += res["success"].tolist()
-        err += res["angle_error"].tolist()
-    return {"success": succ, "angle_error": err}
+        for k in PER_EPISODE:
+            out[k] += np.asarray(res[k], np.float64).tolist()
+    return out
+
+
+def binned_report(success: np.ndarray, angle_error: np.ndarray, goal_angle: np.ndarray,
+                  dropped: np.ndarray) -> list[dict[str, Any]]:
+    """Success, mean final error and drops by the size of the rotation asked for.
+
+    A primitive that fails mostly on large goals needs another training regime than
+    one that drops the cube, and a single success rate hides which it is.
+    """
+    rows = []
+    for lo, hi in itertools.pairwise(ANGLE_BINS):
+        last = hi == ANGLE_BINS[-1]
+        sel = (goal_angle >= lo) & ((goal_angle <= hi) if last else (goal_angle < hi))
+        n = int(sel.sum())
+        rows.append({
+            "goal_angle": [round(lo, 4), round(hi, 4)], "episodes": n,
+            "success_rate": float(success[sel].mean()) if n else None,
+            "mean_angle_error": float(angle_error[sel].mean()) if n else None,
+            "drop_rate": float(dropped[sel].mean()) if n else None,
+        })
+    return rows
+
+
+def format_report(result: dict[str, Any]) -> str:
+    lines = [f"{'|goal angle| (rad)':>18} {'episodes':>8} {'success':>8} {'mean err':>9} "
+             f"{'drops':>6}"]
+    for row in result["bins"]:
+        lo, hi = row["goal_angle"]
+        if not row["episodes"]:
+            lines.append(f"{f'[{lo:.2f}, {hi:.2f})':>18} {0:>8}")
+            continue
+        lines.append(f"{f'[{lo:.2f}, {hi:.2f})':>18} {row['episodes']:>8} "
+                     f"{row['success_rate']:>8.1%} {row['mean_angle_error']:>9.3f} "
+                     f"{row['drop_rate']:>6.1%}")
+    lines.append(f"{'all':>18} {result['episodes']:>8} {result['success_rate']:>8.1%} "
+                 f"{result['mean_angle_error']:>9.3f} {result['drop_rate']:>6.1%}")
+    return "\n".join(lines)
 
 
 def evaluate_policy(model_dir: str | Path, episodes: int = 100, workers: int = 1,
@@ -48,12 +90,16 @@ def evaluate_policy(model_dir: str | Path, episodes: int = 100, workers: int = 1
         parts = [_run_seeds(str(model_dir), task, seeds)]
     else:
         chunks = [seeds[i::workers] for i in range(workers)]
-        with ProcessPoolExecutor(workers) as ex:
+        # spawn, as every other pool here: forking after torch has started its threads
+        # can deadlock the child
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as ex:
             parts = list(ex.map(_run_seeds, [str(model_dir)] * workers, [task] * workers, chunks))
         order = np.argsort(np.concatenate(chunks))
         parts = [{k: np.concatenate([p[k] for p in parts])[order].tolist() for k in parts[0]}]
     succ = np.array(parts[0]["success"])
     err = np.array(parts[0]["angle_error"])
+    goal_angle = np.array(parts[0]["goal_angle"])
+    dropped = np.array(parts[0]["dropped"])
     return {
         "task": task,
         "episodes": episodes,
@@ -61,6 +107,8 @@ def evaluate_policy(model_dir: str | Path, episodes: int = 100, workers: int = 1
         "success_rate": float(succ.mean()),
         "mean_angle_error": float(err.mean()),
         "median_angle_error": float(np.median(err)),
+        "drop_rate": float(dropped.mean()),
+        "bins": binned_report(succ, err, goal_angle, dropped),
         "wall_s": round(time.monotonic() - t0, 1),
         "sha256": manifest["sha256"],
     }

@@ -21,6 +21,9 @@ Why it looks like this:
   (``attempt``) ends after as many stages as its plan had; an unsuccessful pass
   starts another while budget is left, at most ``MAX_ATTEMPTS`` passes. With
   ``sequence="auto"`` every re-plan chooses again (the record names the first).
+  Small stages are dropped *before* the plan is checked for missing primitives;
+  a re-plan that still needs one that is not loaded ends the episode as a
+  failure with a ``reason`` (its steps are spent: never an error after work).
 - Closed loop and end-to-end policies get ``CHAIN_LENGTH * steps_per_stage``
   steps (300 by default, a full 3-stage chain's budget) unless the request's
   ``budget`` says otherwise (the paper tables also run end-to-end at one
@@ -43,7 +46,7 @@ Why it looks like this:
 from __future__ import annotations
 
 import threading
-from collections.abc import Generator, Sequence
+from collections.abc import Generator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -109,6 +112,15 @@ def _axis_vectors(axes: Sequence[Any]) -> tuple[np.ndarray, ...]:
             raise ValueError(f"axes[{i}] must be a finite non-zero 3-vector, got {a!r}")
         out.append(v / np.linalg.norm(v))
     return tuple(out)
+
+
+def _kept(stages: Sequence[Stage], skip_below: float) -> list[Stage]:
+    """The stages worth running: those of at least ``skip_below``, else the largest one
+    (the target is not reached yet, or the caller would have stopped)."""
+    kept = [s for s in stages if abs(s.angle) >= skip_below]
+    if not kept and stages:
+        kept = [max(stages, key=lambda s: abs(s.angle))]
+    return kept
 
 
 def _tuple(q: np.ndarray) -> Quat:
@@ -225,6 +237,9 @@ class EpisodeRecord:
     stages: list[StageRecord] = field(default_factory=list)
     trajectory: dict[str, np.ndarray] = field(default_factory=dict)
     models: dict[str, str] = field(default_factory=dict)
+    reason: str | None = None
+    """Why the episode stopped before its plan or budget did: a closed-loop re-plan asked
+    for a stage that no loaded primitive can run. None when it ran its course."""
 
     def to_dict(self) -> dict[str, Any]:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -295,13 +310,25 @@ class Executor:
     (or their task name, e.g. "rotate-xyz").
     """
 
-    def __init__(self, models: dict[str, Policy], max_batch: int = 64) -> None:
+    def __init__(self, models: dict[str, Policy], max_batch: int = 64,
+                 primitives: Mapping[str, str] | None = None) -> None:
+        """``primitives`` (axis -> model name), when given, says which models chain which
+        axes, and no other model does; else each axis's primitive is found by its task."""
         if max_batch < 1:
             raise ValueError("max_batch must be positive")
         self.models = dict(models)
         self.max_batch = max_batch
         self.primitives: dict[str, Policy] = {}
+        for axis, name in (primitives or {}).items():
+            policy = self.models.get(name)
+            if policy is None or policy.task not in PRIMITIVE_TASKS \
+                    or (policy.axis or PRIMITIVE_TASKS[policy.task]) != axis:
+                raise ValueError(f"primitive for axis {axis}: {name!r} is not a loaded "
+                                 f"rotate-{axis} model")
+            self.primitives[axis] = policy
         for name, policy in sorted(self.models.items()):
+            if primitives is not None:
+                break  # the caller chose; no other model chains an axis
             if policy.task not in PRIMITIVE_TASKS:
                 continue
             axis = policy.axis or PRIMITIVE_TASKS[policy.task]
@@ -363,11 +390,13 @@ class Executor:
         """The proper sequences "auto" prefers: those whose every axis has a primitive."""
         return tuple(s for s in PROPER_SEQUENCES if set(s) <= set(self.primitives))
 
-    def _covered(self, target: np.ndarray, current: np.ndarray, split: bool) -> tuple[str, ...]:
-        """Proper sequences whose plan for this goal needs only loaded primitives."""
+    def _covered(self, target: np.ndarray, current: np.ndarray, split: bool,
+                 skip_below: float = 0.0) -> tuple[str, ...]:
+        """Proper sequences whose plan for this goal, stages under ``skip_below`` dropped,
+        needs only loaded primitives."""
         return tuple(s for s in PROPER_SEQUENCES
-                     if all(st.axis in self.primitives
-                            for st in decompose(target, current, s, split_large=split).stages))
+                     if all(st.axis in self.primitives for st in _kept(
+                         decompose(target, current, s, split_large=split).stages, skip_below)))
 
     def _loaded(self) -> str:
         return ", ".join(f"{a} ({p.name})" for a, p in sorted(self.primitives.items())) or "none"
@@ -441,21 +470,21 @@ class Executor:
         """
         candidates = self.candidates
         if req.resolved_sequence == "auto" and not candidates:
-            candidates = self._covered(target, current, req.split_large)
+            candidates = self._covered(target, current, req.split_large, skip_below)
             if not candidates:
                 raise ValueError("sequence: no proper sequence reaches this target with the "
                                  f"loaded primitives ({self._loaded()})")
         dec = decompose(target, current, req.resolved_sequence,
                         axes=None if req.axes is None else _axis_vectors(req.axes),
                         split_large=req.split_large, candidates=candidates)
-        missing = sorted({s.axis for s in dec.stages} - set(self.primitives))
+        # Small stages go first: a re-plan's stage under the tolerance is skipped anyway, so
+        # it must not make the plan ask for a primitive (the palm's settling tilt does).
+        stages = _kept(dec.stages, skip_below)
+        missing = sorted({s.axis for s in stages} - set(self.primitives))
         if missing:
             field_ = "axes" if req.axes is not None else "sequence"
             raise ValueError(f"{field_}: this target needs a stage about {', '.join(missing)}, "
                              f"which has no primitive; loaded: {self._loaded()}")
-        stages = [s for s in dec.stages if abs(s.angle) >= skip_below]
-        if not stages and dec.stages:
-            stages = [max(dec.stages, key=lambda s: abs(s.angle))]
         return dec.sequence, stages
 
     def _run_stage(self, run: _Run, policy: Policy, goal: np.ndarray, steps: int,
@@ -488,6 +517,7 @@ class Executor:
         run = _Run(env, _Trace(req.record))
         run.trace.observe(env, obs)
         dropped = False
+        reason: str | None = None
         if req.policy != CHAINED:
             policy = self._end_to_end(req.policy)
             sequence = END_TO_END
@@ -505,18 +535,25 @@ class Executor:
                 if dropped:
                     break
         else:
-            sequence, dropped = yield from self._closed_loop(run, req, target, start, obs)
+            sequence, dropped, reason = yield from self._closed_loop(run, req, target, start,
+                                                                     obs)
         final = float(angle_between(env.cube_pose()[3:], target))
         return EpisodeRecord(
             success=bool(final < SUCCESS_THRESHOLD and not dropped), angle_error=final,
             steps=sum(r.steps for r in run.records), dropped=bool(dropped), seed=int(req.seed),
             sequence=sequence, target=_tuple(target), initial=_tuple(start),
-            stages=run.records, trajectory=run.trace.arrays(), models=run.used)
+            stages=run.records, trajectory=run.trace.arrays(), models=run.used, reason=reason)
 
     def _closed_loop(self, run: _Run, req: EpisodeRequest, target: np.ndarray,
                      start: np.ndarray, obs: np.ndarray
-                     ) -> Generator[StepRequest, np.ndarray, tuple[str, bool]]:
-        """Re-plan from the actual orientation after every stage; retry passes on budget."""
+                     ) -> Generator[StepRequest, np.ndarray, tuple[str, bool, str | None]]:
+        """Re-plan from the actual orientation after every stage; retry passes on budget.
+
+        Returns (sequence, dropped, reason). The first plan's refusal is a ValueError
+        (nothing has run yet); a re-plan that cannot be run ends the episode as a
+        failure with a ``reason``: the steps are spent, and in ``run_batch`` the other
+        episodes of the batch go on.
+        """
         sequence, plan = self._plan(target, start, req, MIN_STAGE_ANGLE)
         budget = req.total_budget
         attempt, in_pass, pass_len = 0, 0, len(plan)
@@ -529,18 +566,21 @@ class Executor:
             run.finish(policy, stage.axis, stage.angle, goal, steps, attempt)
             budget -= steps
             if dropped:
-                return sequence, True
+                return sequence, True, None
             current = run.env.cube_pose()[3:]
             if angle_between(current, target) < SUCCESS_THRESHOLD:
                 break
             in_pass += 1
-            _, plan = self._plan(target, current, req, MIN_STAGE_ANGLE)
+            try:
+                _, plan = self._plan(target, current, req, MIN_STAGE_ANGLE)
+            except ValueError as exc:
+                return sequence, False, f"re-plan after stage {len(run.records)}: {exc}"
             if in_pass >= pass_len:
                 attempt += 1
                 if attempt >= MAX_ATTEMPTS:
                     break
                 in_pass, pass_len = 0, len(plan)
-        return sequence, False
+        return sequence, False, None
 
 
 __all__ = ["EpisodeRecord", "EpisodeRequest", "Executor", "StageRecord"]

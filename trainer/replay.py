@@ -50,17 +50,35 @@ class EpisodeBuffer:
         )
 
     def arrays(self) -> dict[str, np.ndarray]:
+        """The stored episodes in ring order, with the counters that place them."""
         n = self.size
         return {"o": self.o[:n], "ag": self.ag[:n], "g": self.g[:n], "u": self.u[:n],
-                "n_stored": np.array([self.n_stored])}
+                "n_stored": np.array([self.n_stored]), "capacity": np.array([self.capacity])}
 
     def load_arrays(self, data: dict[str, np.ndarray]) -> None:
-        n = data["o"].shape[0]
-        if n > self.capacity:
-            raise ValueError("saved buffer is larger than this buffer's capacity")
+        """Restore saved episodes; a buffer of another capacity keeps the newest that fit.
+
+        Same capacity: the ring is restored slot for slot, so a resumed run samples
+        exactly what the uninterrupted run would have. Other capacity: the saved ring is
+        unrolled oldest first, the newest ``capacity`` episodes are kept, and the counter
+        restarts at their number, so ``size`` never covers a slot that holds no episode.
+        """
+        n = int(data["o"].shape[0])
+        n_stored = int(data["n_stored"][0])
+        saved_capacity = int(data["capacity"][0]) if "capacity" in data else n
+        if n != min(n_stored, saved_capacity):
+            raise ValueError(f"saved buffer holds {n} episodes, its counters say "
+                             f"{min(n_stored, saved_capacity)}")
+        if saved_capacity == self.capacity:
+            for key in ("o", "ag", "g", "u"):
+                getattr(self, key)[:n] = data[key]
+            self.n_stored = n_stored
+            return
+        oldest_first = (n_stored - n + np.arange(n)) % saved_capacity
+        keep = oldest_first[-self.capacity:]
         for key in ("o", "ag", "g", "u"):
-            getattr(self, key)[:n] = data[key]
-        self.n_stored = int(data["n_stored"][0])
+            getattr(self, key)[: len(keep)] = data[key][keep]
+        self.n_stored = len(keep)
 
 
 def sample_her(

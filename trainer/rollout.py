@@ -1,16 +1,23 @@
-"""Env workers: each process steps its envs in lockstep and batches the actor.
+"""Env workers: each steps its envs in lockstep and batches the actor.
 
 The learner never waits on physics it does not need: with ``overlap`` it
 sends the next cycle's rollout request before doing its gradient steps, and a
 worker answers requests strictly in order, so the run stays deterministic for
 a seed and worker count.
+
+One worker implementation, ``EnvWorker``, runs behind every backend: a spawned
+process and a pipe here (``WorkerPool``, the default), or a Ray actor
+(``trainer.ray_pool.RayWorkerPool``, ``--backend ray``). Both pools take the same
+commands through ``EnvWorker.handle``, so a seed and worker count give the same
+episodes whatever the backend (``tests/test_train_ray.py``).
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -58,81 +65,167 @@ def run_episodes(envs: list, actor_fn, T: int, explore_fn=None,
         g[:, t] = goals
         u[:, t] = act
     err = angle_between(ag[:, T, 3:], goals[:, 3:])
+    # the rotation the episode asked for, from the settled start to the goal
+    goal_angle = angle_between(ag[:, 0, 3:], goals[:, 3:])
+    dropped = np.array([bool(getattr(env, "cube_dropped", lambda: False)()) for env in envs])
     return {"o": o.astype(np.float32), "ag": ag.astype(np.float32), "g": g.astype(np.float32),
-            "u": u.astype(np.float32), "success": success, "angle_error": err}
+            "u": u.astype(np.float32), "success": success, "angle_error": err,
+            "goal_angle": goal_angle, "dropped": dropped}
 
 
-def _worker_main(conn, spec: RolloutSpec, index: int) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import torch
+def worker_spec(spec: RolloutSpec, n_workers: int) -> RolloutSpec:
+    """One worker's share of a run's spec: ``n_envs / n_workers`` envs each."""
+    return replace(spec, n_envs=spec.n_envs // n_workers)
 
-    from trainer.networks import Actor, preprocess
-    from trainer.tasks import make_env
 
-    torch.set_num_threads(1)
-    kwargs = {} if spec.start is None else {"start": spec.start}
-    envs = [make_env(spec.task, **kwargs) for _ in range(spec.n_envs)]
-    for i, env in enumerate(envs):
-        env.reset(seed=spec.seed * 10_007 + index * 101 + i)
-    test_envs = [make_env(spec.task, **kwargs) for _ in range(spec.n_envs)]
-    for i, env in enumerate(test_envs):
-        env.reset(seed=spec.seed * 10_007 + 5_003 + index * 101 + i)
-    rng = np.random.default_rng([spec.seed, 77, index])
-    actor = Actor(spec.hidden, spec.layers)
+class EnvWorker:
+    """One env worker: its envs (train and test), exploration RNG and a copy of the actor.
 
-    def set_policy(weights: dict[str, np.ndarray], stats: dict[str, np.ndarray]):
-        actor.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
+    Worker ``index`` of a seed always builds the same envs and RNGs, whichever
+    backend hosts it. Between requests its whole state is ``get_rng()`` (the
+    weights come with every request): every episode starts with a reset that
+    puts qpos/qvel back to the XML's and settles from there, drawing only on the
+    env's RNG, so the episodes before it leave no trace and a fresh worker given
+    those states collects bit for bit what this one would have
+    (``tests/test_train_ray.py``). ``--resume`` relies on that, and so does the
+    Ray backend when it replaces a dead actor and re-collects its cycle.
+    """
+
+    def __init__(self, spec: RolloutSpec, index: int) -> None:
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        import torch
+
+        from trainer.networks import Actor
+        from trainer.tasks import make_env
+
+        torch.set_num_threads(1)
+        self.spec = spec
+        kwargs = {} if spec.start is None else {"start": spec.start}
+        self.envs = [make_env(spec.task, **kwargs) for _ in range(spec.n_envs)]
+        for i, env in enumerate(self.envs):
+            env.reset(seed=spec.seed * 10_007 + index * 101 + i)
+        self.test_envs = [make_env(spec.task, **kwargs) for _ in range(spec.n_envs)]
+        for i, env in enumerate(self.test_envs):
+            env.reset(seed=spec.seed * 10_007 + 5_003 + index * 101 + i)
+        self.rng = np.random.default_rng([spec.seed, 77, index])
+        self.actor = Actor(spec.hidden, spec.layers)
+
+    def policy(self, weights: dict[str, np.ndarray],
+               stats: dict[str, np.ndarray]) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        """The actor with these weights and normaliser stats, as a batch (o, g) -> u."""
+        import torch
+
+        from trainer.networks import preprocess
+
+        spec = self.spec
+        self.actor.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
 
         @torch.no_grad()
-        def act(o, g):
+        def act(o: np.ndarray, g: np.ndarray) -> np.ndarray:
             x = preprocess(o, g, stats, spec.clip_obs, spec.norm_clip)
-            return actor(torch.from_numpy(x)).numpy().astype(np.float64)
+            return self.actor(torch.from_numpy(x)).numpy().astype(np.float64)
 
         return act
 
-    def explore(u: np.ndarray) -> np.ndarray:
+    def explore(self, u: np.ndarray) -> np.ndarray:
+        """Baselines' exploration: Gaussian noise, then a random action with random_eps."""
+        spec, rng = self.spec, self.rng
         u = np.clip(u + spec.noise_eps * rng.standard_normal(u.shape), -1.0, 1.0)
         random_u = rng.uniform(-1.0, 1.0, size=u.shape)
         pick = rng.binomial(1, spec.random_eps, size=(u.shape[0], 1))
         return u + pick * (random_u - u)
 
+    def rollout(self, weights: dict[str, np.ndarray],
+                stats: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """One exploring episode per train env: a cycle's share of episodes."""
+        return run_episodes(self.envs, self.policy(weights, stats), self.spec.T, self.explore)
+
+    def test(self, weights: dict[str, np.ndarray], stats: dict[str, np.ndarray],
+             n: int) -> dict[str, np.ndarray]:
+        """``n`` deterministic episodes on the test envs: success and final angle error."""
+        act = self.policy(weights, stats)
+        rounds = -(-n // self.spec.n_envs)
+        results = [run_episodes(self.test_envs, act, self.spec.T) for _ in range(rounds)]
+        return {k: np.concatenate([r[k] for r in results])[:n]
+                for k in ("success", "angle_error")}
+
+    def get_rng(self) -> dict[str, Any]:
+        """Every RNG state of the worker (JSON-able): its whole state between requests."""
+        return {"rng": self.rng.bit_generator.state,
+                "envs": [e.np_random.bit_generator.state for e in self.envs],
+                "test_envs": [e.np_random.bit_generator.state for e in self.test_envs]}
+
+    def set_rng(self, state: dict[str, Any]) -> bool:
+        """Put the worker back into a state ``get_rng`` returned."""
+        self.rng.bit_generator.state = state["rng"]
+        for e, st in zip(self.envs, state["envs"], strict=True):
+            e.np_random.bit_generator.state = st
+        for e, st in zip(self.test_envs, state["test_envs"], strict=True):
+            e.np_random.bit_generator.state = st
+        return True
+
+    def handle(self, cmd: str, payload: Any = None) -> Any:
+        """Answer one pool command; every backend goes through here."""
+        if cmd == "rollout":
+            return self.rollout(*payload)
+        if cmd == "test":
+            return self.test(*payload)
+        if cmd == "get_rng":
+            return self.get_rng()
+        if cmd == "set_rng":
+            return self.set_rng(payload)
+        raise ValueError(f"unknown worker command {cmd!r}")
+
+
+def _worker_main(conn, spec: RolloutSpec, index: int) -> None:
+    worker = EnvWorker(spec, index)
     while True:
         cmd, payload = conn.recv()
-        if cmd == "rollout":
-            conn.send(run_episodes(envs, set_policy(*payload), spec.T, explore))
-        elif cmd == "test":
-            weights, stats, n = payload
-            act = set_policy(weights, stats)
-            rounds = -(-n // spec.n_envs)
-            results = [run_episodes(test_envs, act, spec.T) for _ in range(rounds)]
-            conn.send({k: np.concatenate([r[k] for r in results])[:n]
-                       for k in ("success", "angle_error")})
-        elif cmd == "get_rng":
-            conn.send({"rng": rng.bit_generator.state,
-                       "envs": [e.np_random.bit_generator.state for e in envs],
-                       "test_envs": [e.np_random.bit_generator.state for e in test_envs]})
-        elif cmd == "set_rng":
-            rng.bit_generator.state = payload["rng"]
-            for e, st in zip(envs, payload["envs"], strict=True):
-                e.np_random.bit_generator.state = st
-            for e, st in zip(test_envs, payload["test_envs"], strict=True):
-                e.np_random.bit_generator.state = st
-            conn.send(True)
-        elif cmd == "close":
+        if cmd == "close":
             conn.send(True)
             return
-        else:  # pragma: no cover - programming error
-            raise ValueError(f"unknown worker command {cmd!r}")
+        conn.send(worker.handle(cmd, payload))
 
 
-class WorkerPool:
-    """A fixed set of env worker processes; requests are broadcast, replies gathered in order."""
+REPLY_TIMEOUT_S = 600
+"""How long a pool waits for one worker's reply before calling the run stuck."""
+
+
+class Pool:
+    """A fixed set of env workers, each answering its requests in order: what the trainer drives.
+
+    ``send`` queues one request per worker, ``gather`` returns the oldest
+    unanswered reply of each, in worker order; a backend implements those two
+    and ``close``.
+    """
+
+    n_workers: int
+
+    def send(self, cmd: str, payloads: list[Any]) -> None:
+        raise NotImplementedError
+
+    def gather(self) -> list[Any]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def broadcast(self, cmd: str, payload: Any = None) -> None:
+        self.send(cmd, [payload] * self.n_workers)
+
+    def gather_episodes(self) -> dict[str, np.ndarray]:
+        parts = self.gather()
+        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+class WorkerPool(Pool):
+    """Env worker processes (spawned, one pipe each): the default, local backend."""
 
     def __init__(self, spec: RolloutSpec, n_workers: int) -> None:
         ctx = mp.get_context("spawn")
         self.conns = []
         self.procs = []
-        per = RolloutSpec(**{**spec.__dict__, "n_envs": spec.n_envs // n_workers})
+        per = worker_spec(spec, n_workers)
         for i in range(n_workers):
             parent, child = ctx.Pipe()
             p = ctx.Process(target=_worker_main, args=(child, per, i), daemon=True)
@@ -145,20 +238,14 @@ class WorkerPool:
         for conn, payload in zip(self.conns, payloads, strict=True):
             conn.send((cmd, payload))
 
-    def broadcast(self, cmd: str, payload: Any = None) -> None:
-        self.send(cmd, [payload] * self.n_workers)
-
     def gather(self) -> list[Any]:
         out = []
         for conn, proc in zip(self.conns, self.procs, strict=True):
-            if not conn.poll(600):
-                raise RuntimeError(f"env worker {proc.pid} did not answer within 600 s")
+            if not conn.poll(REPLY_TIMEOUT_S):
+                raise RuntimeError(
+                    f"env worker {proc.pid} did not answer within {REPLY_TIMEOUT_S} s")
             out.append(conn.recv())
         return out
-
-    def gather_episodes(self) -> dict[str, np.ndarray]:
-        parts = self.gather()
-        return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
     def close(self) -> None:
         for conn in self.conns:
@@ -171,3 +258,17 @@ class WorkerPool:
             p.join(timeout=5)
             if p.is_alive():
                 p.terminate()
+
+
+def make_pool(spec: RolloutSpec, n_workers: int, backend: str = "local",
+              address: str | None = None) -> Pool:
+    """The env workers of a run: local processes (default) or Ray actors (``address``:
+    join that cluster; None starts a local Ray instance unless Ray is already up)."""
+    from trainer.backends import check_backend
+
+    check_backend(backend, address)
+    if backend == "ray":
+        from trainer.ray_pool import RayWorkerPool
+
+        return RayWorkerPool(spec, n_workers, address)
+    return WorkerPool(spec, n_workers)

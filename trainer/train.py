@@ -6,8 +6,13 @@ deterministic test episodes, a row in ``progress.csv`` and, when the smoothed
 test success is the best so far, the shipped policy. Every
 ``checkpoint_every_s`` (and at the end) the full training state is written
 under ``<out>/resume/`` so ``--resume`` continues the run, on this machine or
-another; the replay buffer goes beside it when there is room and is never
-committed.
+another; the replay buffer goes to the user's cache, keyed by the run's id
+(``trainer.buffer_store``), never into the work tree.
+
+The best policy by test success goes to ``<out>/candidate/``, not to ``<out>``
+itself: ten or twenty test episodes an epoch are too few to ship on, so
+``python -m trainer ship`` measures a candidate on held-out episodes and
+replaces the shipped policy in ``<out>`` only when it is better.
 """
 
 from __future__ import annotations
@@ -26,12 +31,15 @@ import torch
 from safetensors.torch import load_file as load_torch
 from safetensors.torch import save_file as save_torch
 
+from trainer.backends import check_backend
+from trainer.buffer_store import BufferMismatch, BufferStore, new_run_id
 from trainer.checkpoint import MANIFEST, save_policy, versions, write_json
 from trainer.config import TrainConfig
 from trainer.ddpg import DDPGLearner
 from trainer.networks import ACTION_DIM, GOAL_DIM, OBS_DIM
+from trainer.presets import preset_name
 from trainer.replay import EpisodeBuffer, sample_her
-from trainer.rollout import RolloutSpec, WorkerPool
+from trainer.rollout import Pool, RolloutSpec, make_pool
 from trainer.tasks import make_env, task_spec
 
 log = logging.getLogger("trainer")
@@ -39,6 +47,8 @@ log = logging.getLogger("trainer")
 PROGRESS_FIELDS = ["epoch", "env_steps", "wall_s", "test_success", "test_angle_error",
                    "train_success", "critic_loss", "actor_loss", "steps_per_s", "buffer_episodes"]
 SMOOTH = 3  # epochs averaged to pick the best checkpoint; 10 tests an epoch are noisy
+CANDIDATE = "candidate"  # <out>/candidate: the run's best policy, not yet shipped
+SNAPSHOTS = "snapshots"  # <out>/snapshots/<env_steps>: the policy every snapshot_every steps
 
 
 class _Progress:
@@ -122,8 +132,20 @@ def plot_curve(progress_csv: Path, out_png: Path, title: str) -> None:
 
 
 class Trainer:
+    """One run: the learner here, the env workers on ``backend``.
+
+    ``backend`` "local" (spawned processes) or "ray" (actors on a local Ray
+    instance, or on the cluster at ``address``) is where the run executes, not
+    what it learns: it is not part of the config or the saved state, the same
+    seeds give the same run on either, and ``--resume`` may pick another one.
+    """
+
     def __init__(self, cfg: TrainConfig, out_dir: str | Path, resume: bool = False,
-                 progress: bool = True, keep_buffer: bool = True) -> None:
+                 progress: bool = True, keep_buffer: bool = True,
+                 buffer_root: Path | None = None, backend: str = "local",
+                 address: str | None = None) -> None:
+        check_backend(backend, address)
+        self.backend, self.address = backend, address
         self.cfg = cfg
         self.out = Path(out_dir)
         self.state_dir = self.out / "resume"
@@ -143,6 +165,9 @@ class Trainer:
         self.wall_s = 0.0
         self.best = -1.0
         self.worker_rng: list[dict] | None = None
+        self.buffer_root = buffer_root
+        self.run_id = new_run_id(cfg.task, cfg.seed)
+        self.legacy_replay: Path | None = None
         if resume:
             self._load_state()
         elif self.progress_csv.exists():
@@ -157,7 +182,7 @@ class Trainer:
         spec = RolloutSpec(cfg.task, cfg.start, cfg.n_envs, cfg.seed, cfg.episode_steps,
                            cfg.hidden, cfg.layers, cfg.clip_obs, cfg.norm_clip,
                            cfg.noise_eps, cfg.random_eps)
-        pool = WorkerPool(spec, cfg.n_workers)
+        pool = make_pool(spec, cfg.n_workers, self.backend, self.address)
         bar = _Progress(cfg.total_steps, self.env_steps, self.progress_enabled)
         last_ckpt = time.monotonic()
         stop = _StopRequest()
@@ -178,6 +203,7 @@ class Trainer:
                 if not self.progress_enabled:
                     log.info("epoch %d steps %d test %.2f (%.0f steps/s)", self.epoch,
                              self.env_steps, row["test_success"], row["steps_per_s"])
+                self._maybe_snapshot()
                 if time.monotonic() - last_ckpt >= cfg.checkpoint_every_s:
                     self._save_state(pool)
                     last_ckpt = time.monotonic()
@@ -197,7 +223,7 @@ class Trainer:
         stats = {k: v.copy() for k, v in self.learner.norm_stats().items()}
         return self.learner.actor_weights(), stats
 
-    def _epoch(self, pool: WorkerPool) -> dict[str, Any]:
+    def _epoch(self, pool: Pool) -> dict[str, Any]:
         cfg = self.cfg
         closs, aloss, train_succ = [], [], []
         pool.broadcast("rollout", self._stats())
@@ -251,6 +277,8 @@ class Trainer:
         rows = _read_progress(self.progress_csv)
         return {
             "name": self.out.name,
+            "run_id": self.run_id,
+            "preset": preset_name(self.cfg),
             "task": self.cfg.task,
             "axis": self.spec.axis,
             "start": self.cfg.start or self.spec.start,
@@ -275,9 +303,19 @@ class Trainer:
             manifest["selection"] = {"smoothed_test_success": score, "epochs_averaged": len(recent),
                                      "episodes_per_epoch": self.cfg.n_test_episodes}
             # keep a previous measured evaluation out: it belonged to other weights
-            save_policy(self.out, actor, stats, manifest)
+            save_policy(self.out / CANDIDATE, actor, stats, manifest)
 
-    def _save_state(self, pool: WorkerPool) -> None:
+    def _maybe_snapshot(self) -> None:
+        """Keep the policy at every multiple of ``snapshot_every`` env steps (~0.6 MB each),
+        so success against training budget can be measured after the run."""
+        every, epoch = self.cfg.snapshot_every, self.cfg.steps_per_epoch
+        if not every or self.env_steps // every == (self.env_steps - epoch) // every:
+            return
+        actor, stats = self._stats()
+        save_policy(self.out / SNAPSHOTS / f"{self.env_steps:09d}", actor, stats,
+                    {**self._manifest(), "snapshot": True})
+
+    def _save_state(self, pool: Pool) -> None:
         pool.broadcast("get_rng")
         worker_rng = pool.gather()
         self.state_dir.mkdir(parents=True, exist_ok=True)
@@ -285,10 +323,12 @@ class Trainer:
         save_torch(tensors, str(self.state_dir / "state.safetensors.tmp"))
         (self.state_dir / "state.safetensors.tmp").replace(self.state_dir / "state.safetensors")
         if self.keep_buffer:
-            tmp = self.state_dir / "replay.tmp.npz"
-            np.savez(tmp, **self.buffer.arrays())
-            tmp.replace(self.state_dir / "replay.npz")
+            self._buffer_store().save(self.buffer.arrays(), self.env_steps)
+            if self.legacy_replay is not None:  # moved to the cache: out of the work tree
+                self.legacy_replay.unlink(missing_ok=True)
+                self.legacy_replay = None
         write_json(self.state_dir / "state.json", {
+            "run_id": self.run_id,
             "config": self.cfg.to_dict(), "epoch": self.epoch, "env_steps": self.env_steps,
             "wall_s": self.wall_s, "best": self.best, "rng": self.rng.bit_generator.state,
             "worker_rng": worker_rng, "buffer_n_stored": self.buffer.n_stored,
@@ -297,14 +337,19 @@ class Trainer:
         plot_curve(self.progress_csv, self.out / "curve.png", f"{self.cfg.task} (HER+DDPG)")
         self._mark_run()
 
+    def _buffer_store(self) -> BufferStore:
+        return BufferStore(self.run_id, self.buffer_root)
+
     def _mark_run(self) -> None:
-        """Tell the shipped policy's manifest how far the run that produced it has got."""
-        path = self.out / MANIFEST
-        if not path.is_file():
-            return
-        manifest = json.loads(path.read_text())
-        manifest["run"] = self._run_info()
-        write_json(path, manifest)
+        """Tell this run's candidate and shipped manifests how far the run has got."""
+        for path in (self.out / CANDIDATE / MANIFEST, self.out / MANIFEST):
+            if not path.is_file():
+                continue
+            manifest = json.loads(path.read_text())
+            if manifest.get("run_id") != self.run_id:
+                continue  # shipped from an earlier run: its own record stays
+            manifest["run"] = self._run_info()
+            write_json(path, manifest)
 
     def _run_info(self) -> dict[str, Any]:
         return {"env_steps": self.env_steps, "total_steps": self.cfg.total_steps,
@@ -325,14 +370,7 @@ class Trainer:
         self.wall_s, self.best = float(state["wall_s"]), float(state["best"])
         self.rng.bit_generator.state = state["rng"]
         self.worker_rng = state["worker_rng"]
-        replay = self.state_dir / "replay.npz"
-        if replay.is_file():
-            with np.load(replay, allow_pickle=False) as data:
-                self.buffer.load_arrays({k: data[k] for k in data.files})
-            if self.buffer.n_stored != state["buffer_n_stored"]:
-                log.warning("replay buffer on disk is from another save; continuing with it anyway")
-        else:
-            log.warning("no replay buffer at %s: resuming with an empty buffer", replay)
+        self._load_buffer(state)
         # Drop progress rows written after the saved state (an interrupted epoch's rows).
         rows = [r for r in _read_progress(self.progress_csv) if r["epoch"] <= self.epoch]
         if self.progress_csv.exists():
@@ -343,6 +381,41 @@ class Trainer:
                     {k: int(r[k]) if k in ints else r[k] for k in PROGRESS_FIELDS})
 
 
+    def _load_buffer(self, state: dict[str, Any]) -> None:
+        """The saved episodes if they belong to this run at this step, else an empty buffer.
+
+        A buffer of another ``buffer_size`` is carried over (the newest episodes that fit);
+        a state saved before run ids existed finds its buffer beside it, once.
+        """
+        n_stored = int(state["buffer_n_stored"])
+        if "run_id" in state:
+            self.run_id = str(state["run_id"])
+            found = self._buffer_store().load(self.env_steps, n_stored)
+        else:
+            legacy = self.state_dir / "replay.npz"
+            found = BufferMismatch(f"no replay buffer at {legacy}")
+            if legacy.is_file():
+                with np.load(legacy, allow_pickle=False) as data:
+                    arrays = {k: data[k] for k in data.files}
+                found = arrays if int(arrays["n_stored"][0]) == n_stored else BufferMismatch(
+                    f"{legacy} is from another save ({int(arrays['n_stored'][0])} episodes "
+                    f"stored, the state says {n_stored})")
+                self.legacy_replay = legacy
+        if isinstance(found, BufferMismatch):
+            log.warning("%s: resuming with an EMPTY replay buffer (the networks, optimisers "
+                        "and normaliser are restored; early updates see only new episodes)",
+                        found.reason)
+            return
+        self.buffer.load_arrays(found)
+        if self.buffer.capacity != int(found.get("capacity", [self.buffer.capacity])[0]):
+            log.warning("buffer size changed: kept the newest %d of %d saved episodes",
+                        self.buffer.size, found["o"].shape[0])
+        log.info("replay buffer restored: %d episodes", self.buffer.size)
+
+
 def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False,
-          progress: bool = True) -> dict[str, Any]:
-    return Trainer(cfg, out_dir, resume=resume, progress=progress).run()
+          progress: bool = True, backend: str = "local",
+          address: str | None = None) -> dict[str, Any]:
+    """Run (or with ``resume`` continue) a training run into ``out_dir``; its summary."""
+    return Trainer(cfg, out_dir, resume=resume, progress=progress, backend=backend,
+                   address=address).run()

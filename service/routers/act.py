@@ -14,7 +14,7 @@ router = APIRouter(tags=["act"])
 
 
 @router.post("/act", response_model=ActResponse,
-             responses=responses(400, 401, 413, 415, 422, 503, 504))
+             responses=responses(400, 401, 408, 413, 415, 422, 503, 504))
 async def act(body: ActRequest, state: ServiceDep) -> ActResponse:
     """A single row gives a single action; a batch of B rows gives B actions."""
     start = time.perf_counter()
@@ -32,10 +32,11 @@ async def act(body: ActRequest, state: ServiceDep) -> ActResponse:
         if len(body.desired_goal) != rows:
             raise ApiError(422, "invalid_field", f"desired_goal has {len(body.desired_goal)} "
                            f"rows but observation has {rows}", "desired_goal")
-        if rows > state.settings.max_batch:
+        if rows > state.settings.max_batch:  # the validation refused it already (guard's limit)
             raise ApiError(422, "batch_too_large", f"batch of {rows} rows exceeds "
                            f"MAX_BATCH={state.settings.max_batch}", "observation")
-    action = await state.pool.run(state.workers.act, body.model, body.observation,
-                                  body.desired_goal)
+    # Its own pool: a millisecond of inference never queues behind a video or an episode.
+    action = await state.act_pool.run(state.workers.act, body.model, body.observation,
+                                      body.desired_goal)
     return ActResponse(model=body.model, sha256=policy.sha256, action=action,
                        elapsed_s=time.perf_counter() - start)

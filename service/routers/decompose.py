@@ -20,7 +20,7 @@ router = APIRouter(tags=["decompose"])
 
 
 @router.post("/decompose", response_model=DecomposeResponse,
-             responses=responses(400, 401, 413, 415, 422))
+             responses=responses(400, 401, 408, 413, 415, 422))
 async def decompose(body: DecomposeRequest) -> DecomposeResponse:
     """Split target (from initial) into extrinsic one-axis stages, first applied first."""
     start = time.perf_counter()

@@ -51,25 +51,34 @@ def to_request(body: EpisodeBody, state: ServiceState, record: str | None = None
     try:
         state.workers.check(request)
     except ValueError as exc:
-        raise invalid(exc) from None
+        raise _invalid(exc, state) from None
     return request
 
 
-async def _run(state: ServiceState, fn: Any, *args: Any) -> Any:
+def _invalid(exc: ValueError, state: ServiceState) -> ApiError:
+    """The trainer's 422, plus why an axis it lacks has no primitive when the registry knows."""
+    error = invalid(exc)
+    if "primitive" in error.message and state.registry.unresolved:
+        error.message += "; unresolved: " + "; ".join(
+            f"{axis}: {why}" for axis, why in sorted(state.registry.unresolved.items()))
+    return error
+
+
+async def _run(state: ServiceState, fn: Any, *args: Any, **kwargs: Any) -> Any:
     try:
-        return await state.pool.run(fn, *args)
-    except ValueError as exc:  # what check() cannot see before the run; none known
-        raise invalid(exc) from None
+        return await state.pool.run(fn, *args, **kwargs)
+    except ValueError as exc:  # a plan the start pose rules out (found after the reset)
+        raise _invalid(exc, state) from None
 
 
 @router.post("/episode", response_model=EpisodeResponse,
-             responses=responses(400, 401, 413, 415, 422, 503, 504))
+             responses=responses(400, 401, 408, 413, 415, 422, 503, 504))
 async def episode(body: EpisodeBody, state: ServiceDep) -> EpisodeResponse:
     """Decompose the target, run every stage with its primitive, report how it went."""
     start = time.perf_counter()
     request = to_request(body, state)
     record = await _run(state, state.workers.episode, request)
-    state.metrics.observe_episode(body.policy, body.mode, bool(record["success"]))
+    state.metrics.observe_episode(body.policy, body.mode, record)
     record["trajectory"] = record["trajectory"] or None
     return EpisodeResponse(**record, elapsed_s=time.perf_counter() - start)
 
@@ -80,7 +89,7 @@ async def episode(body: EpisodeBody, state: ServiceDep) -> EpisodeResponse:
     responses={200: {"content": {"image/gif": {"schema": {"type": "string",
                                                           "format": "binary"}}},
                      "description": "Looping GIF of the rollout, captioned by stage."},
-               **responses(400, 401, 413, 415, 422, 503, 504)},
+               **responses(400, 401, 408, 413, 415, 422, 503, 504)},
 )
 async def episode_video(
     body: EpisodeBody,
@@ -105,10 +114,11 @@ async def episode_video(
                        f"{settings.video_max_frames}", "max_frames")
     request = to_request(body, state, record="full")
     try:
-        gif, record = await _run(state, state.workers.video, request, size, max_frames)
+        gif, record = await _run(state, state.workers.video, request, size, max_frames,
+                                 gate=state.videos)
     except RenderUnavailable as exc:
         raise ApiError(503, "rendering_unavailable", str(exc)) from None
-    state.metrics.observe_episode(body.policy, body.mode, bool(record["success"]))
+    state.metrics.observe_episode(body.policy, body.mode, record)
     headers = {"X-Episode-Success": str(record["success"]).lower(),
                "X-Episode-Angle-Error": repr(record["angle_error"]),
                "X-Episode-Steps": str(record["steps"])}

@@ -23,8 +23,9 @@ async def readyz(state: ServiceDep) -> Ready:
     """Ready means: start-up finished and at least one model passed its checks."""
     if not state.registry.models:
         refused = len(state.registry.refused)
+        # No path here: this answers without auth, and the start-up log names the directory.
         raise ApiError(503, "no_models",
-                       f"no model loaded from {state.settings.models_dir} "
-                       f"({refused} refused; see the server log)",
+                       f"no model loaded ({refused} refused); the server log says where "
+                       "it looked and why",
                        headers={"Retry-After": str(state.settings.retry_after_s)})
     return Ready(models=len(state.registry.models), pool_threads=state.pool.threads)

@@ -14,5 +14,7 @@ router = APIRouter(tags=["models"])
 
 @router.get("/models", response_model=ModelsResponse, responses=responses(401, 503))
 async def list_models(state: ServiceDep) -> ModelsResponse:
+    registry = state.registry
     return ModelsResponse(models=[ModelInfo(**model_info(name, policy))
-                                  for name, policy in sorted(state.registry.models.items())])
+                                  for name, policy in sorted(registry.models.items())],
+                          primitives=registry.primitives, unresolved=registry.unresolved)

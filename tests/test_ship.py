@@ -1,0 +1,90 @@
+"""`ship`: a candidate replaces the shipped policy only when it measures better on the
+same held-out episodes, and the evaluation reports success by goal-angle bin and drops."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from trainer.checkpoint import Policy, read_manifest, save_untrained
+from trainer.cli import main
+from trainer.evaluate import ANGLE_BINS, binned_report, evaluate_policy
+from trainer.ship import ship
+
+
+def test_binned_report_puts_every_episode_in_one_bin():
+    angles = np.array([0.0, 0.5, np.pi / 4, 1.6, 2.5, np.pi])
+    succ = np.array([1, 1, 0, 1, 0, 0], float)
+    err = np.array([0.01, 0.05, 0.9, 0.02, 2.0, 3.0])
+    drop = np.array([0, 0, 0, 0, 1, 0], float)
+    rows = binned_report(succ, err, angles, drop)
+    assert [r["episodes"] for r in rows] == [2, 1, 1, 2]  # pi/4 opens bin 2; pi closes bin 4
+    assert rows[0]["success_rate"] == 1.0 and rows[1]["success_rate"] == 0.0
+    assert rows[3]["drop_rate"] == 0.5 and rows[3]["mean_angle_error"] == 2.5
+    assert len(rows) == len(ANGLE_BINS) - 1
+
+
+def test_evaluation_reports_bins_and_drops_that_add_up(tmp_path):
+    save_untrained(tmp_path / "m", "rotate-z", seed=3)
+    res = evaluate_policy(tmp_path / "m", episodes=6)
+    assert sum(b["episodes"] for b in res["bins"]) == 6
+    assert 0.0 <= res["drop_rate"] <= 1.0
+    weighted = sum(b["episodes"] * b["success_rate"] for b in res["bins"] if b["episodes"])
+    assert abs(weighted / 6 - res["success_rate"]) < 1e-12
+
+
+def _as_candidate(run, seed):
+    save_untrained(run / "candidate", "rotate-z", seed=seed)
+
+
+def test_ship_keeps_the_better_policy(tmp_path, monkeypatch):
+    run = tmp_path / "rotate-z"
+    _as_candidate(run, seed=1)
+    first = ship(run, episodes=4)
+    assert first["shipped"] and first["previous"] is None
+    shipped = read_manifest(run)
+    assert shipped["sha256"] == first["candidate"]["sha256"]
+    assert shipped["evaluations"]["rotate-z"]["bins"], "the shipped manifest carries its report"
+    Policy.load(run)  # loadable, hash checked
+    # an equally good candidate with a larger error is not shipped: make the comparison decide
+    import trainer.ship as ship_mod
+
+    _as_candidate(run, seed=2)
+    results = {first["candidate"]["sha256"]: (0.5, 0.3)}
+
+    def fake_eval(model_dir, episodes, workers, seed_base):
+        sha = read_manifest(model_dir)["sha256"]
+        rate, err = results.get(sha, (0.5, 0.9))
+        return {"task": "rotate-z", "sha256": sha, "success_rate": rate, "episodes": episodes,
+                "mean_angle_error": err, "seeds": [seed_base, seed_base + episodes - 1],
+                "bins": [], "drop_rate": 0.0}
+
+    monkeypatch.setattr(ship_mod, "evaluate_policy", fake_eval)
+    monkeypatch.setattr(ship_mod, "_recorded", lambda *a: None)
+    second = ship(run, episodes=4)
+    assert not second["shipped"] and read_manifest(run)["sha256"] == first["candidate"]["sha256"]
+    results[read_manifest(run / "candidate")["sha256"]] = (0.75, 0.9)
+    assert ship(run, episodes=4)["shipped"]
+    assert read_manifest(run)["sha256"] == read_manifest(run / "candidate")["sha256"]
+
+
+def test_ship_through_the_cli_without_a_candidate_is_a_clear_error(tmp_path, capsys):
+    assert main(["ship", "--run", str(tmp_path / "nothing")]) == 2
+    assert "no candidate policy" in capsys.readouterr().err
+
+
+def test_a_second_ship_reuses_the_recorded_evaluation(tmp_path, monkeypatch):
+    run = tmp_path / "rotate-z"
+    _as_candidate(run, seed=1)
+    ship(run, episodes=3)
+    import trainer.ship as ship_mod
+
+    def boom(*a, **k):
+        raise AssertionError("measured again although the record matches")
+
+    monkeypatch.setattr(ship_mod, "evaluate_policy", boom)
+    result = ship(run, episodes=3)
+    assert not result["shipped"]  # same weights: not better than itself
+    recorded = json.loads((run / "manifest.json").read_text())["evaluations"]["rotate-z"]
+    assert recorded["episodes"] == 3

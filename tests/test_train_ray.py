@@ -1,0 +1,150 @@
+"""Training on Ray actors: the same run as the local pool, bit for bit, even when actors die.
+
+Every run goes through the real CLI (``python -m trainer train --backend ray``) on
+one local 2-CPU Ray instance shared by the module, with real MuJoCo envs and tiny
+networks: 2 env workers (one env each), 2 epochs of 2 cycles. The reference is the
+same config on the default local process pool.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from trainer.buffer_store import BufferMismatch, BufferStore
+from trainer.cli import main
+
+try:
+    import ray
+except ImportError:  # pragma: no cover - depends on the install
+    pytest.skip("ray is not installed (optional extra: pip install '.[ray]')",
+                allow_module_level=True)
+
+from trainer.ray_pool import RayWorkerPool
+
+FLAGS = ["--task", "rotate-z", "--n-cycles", "2", "--n-batches", "2", "--batch-size", "32",
+         "--hidden", "32", "--n-test-episodes", "2", "--buffer-size", "2000", "--no-progress",
+         "--n-workers", "2", "--envs", "2"]
+STEPS = ["--steps", "800"]  # 2 epochs: a test round and a worker-state save in between
+ROW_KEYS = ("epoch", "env_steps", "test_success", "test_angle_error", "train_success",
+            "critic_loss", "actor_loss", "buffer_episodes")
+
+
+def train(out: Path, *extra: str) -> dict[str, Any]:
+    """Run the CLI into ``out``; what the run produced that must not depend on the backend."""
+    assert main(["train", "--out", str(out), *FLAGS, *extra]) == 0
+    state = json.loads((out / "resume" / "state.json").read_text())
+    buffer = BufferStore(state["run_id"]).load(state["env_steps"], state["buffer_n_stored"])
+    assert not isinstance(buffer, BufferMismatch), buffer
+    with (out / "progress.csv").open() as f:
+        rows = [{k: r[k] for k in ROW_KEYS} for r in csv.DictReader(f)]
+    return {"buffer": buffer, "rows": rows, "rng": state["rng"],
+            "worker_rng": state["worker_rng"],
+            "policy": (out / "candidate" / "policy.safetensors").read_bytes()}
+
+
+def assert_same_run(got: dict[str, Any], want: dict[str, Any]) -> None:
+    assert sorted(got["buffer"]) == sorted(want["buffer"])
+    for key, array in want["buffer"].items():
+        assert got["buffer"][key].dtype == array.dtype, key
+        assert np.array_equal(got["buffer"][key], array), f"buffer {key!r} differs"
+    assert int(got["buffer"]["n_stored"][0]) == 8  # 2 epochs x 2 cycles x 2 episodes
+    assert got["rows"] == want["rows"]
+    assert got["worker_rng"] == want["worker_rng"] and got["rng"] == want["rng"]
+    assert got["policy"] == want["policy"]
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    """One local Ray instance of 2 CPUs for the module (``trainer`` as a py_module)."""
+    from trainer.backends import init_ray
+
+    init_ray(num_cpus=2)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory) -> dict[str, Any]:
+    """The reference: the same config on the local process pool."""
+    root = tmp_path_factory.mktemp("local")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("DAVENPORT_CACHE", str(root / "cache"))
+        return train(root / "run", *STEPS)
+
+
+def test_ray_backend_gives_the_local_run_bitwise(ray_instance, local_run, tmp_path):
+    assert_same_run(train(tmp_path / "ray", *STEPS, "--backend", "ray"), local_run)
+
+
+@pytest.mark.parametrize(("how", "at_rollout", "victim"),
+                         [("ray.kill", 2, 0), ("os.kill", 3, 1)])
+def test_a_killed_actor_loses_no_episode_and_counts_none_twice(
+        ray_instance, local_run, tmp_path, monkeypatch, how, at_rollout, victim):
+    """Kill one actor while it collects a cycle (epoch 1's second, or epoch 2's first)."""
+    pools: list[RayWorkerPool] = []
+    rollouts = 0
+    send = RayWorkerPool.send
+
+    def send_then_kill(self: RayWorkerPool, cmd: str, payloads: list[Any]) -> None:
+        nonlocal rollouts
+        if self not in pools:
+            pools.append(self)
+        rollouts += cmd == "rollout"
+        kill = cmd == "rollout" and rollouts == at_rollout
+        pid = self.pid(victim) if kill and how == "os.kill" else None  # asked while idle
+        send(self, cmd, payloads)
+        if kill and pid is None:
+            ray.kill(self.actors[victim])
+        elif kill:
+            os.kill(pid, signal.SIGKILL)
+
+    monkeypatch.setattr(RayWorkerPool, "send", send_then_kill)
+    got = train(tmp_path / "ray", *STEPS, "--backend", "ray")
+    assert [p.restarts for p in pools] == [1]
+    assert_same_run(got, local_run)
+
+
+def test_resume_on_ray_continues_a_local_run(ray_instance, local_run, tmp_path):
+    """Half a run on the local pool, the rest on Ray: the run it would have been."""
+    out = tmp_path / "run"
+    assert main(["train", "--out", str(out), *FLAGS, "--steps", "400"]) == 0
+    assert_same_run(train(out, *STEPS, "--resume", "--backend", "ray"), local_run)
+
+
+def test_bad_backend_settings_are_refused_before_any_work(ray_instance, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train", "--out", str(out), *FLAGS, "--address", "auto"]) == 2
+    assert "only used with --backend ray" in capsys.readouterr().err
+    # 2 CPUs cannot hold 4 one-CPU actors: refused rather than waiting forever
+    assert main(["train", "--out", str(out), *FLAGS, "--backend", "ray", "--n-workers", "4",
+                 "--envs", "4", "--n-test-episodes", "4"]) == 2
+    assert "exceed the Ray cluster's 2 CPUs" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_an_actor_that_keeps_dying_stops_the_run(ray_instance, monkeypatch):
+    """A worker that cannot even start (here: an unknown task) fails the run after
+    MAX_RESTARTS replacements (1 here, to start fewer actors), with its own error as
+    the cause, instead of looping."""
+    from trainer import ray_pool
+    from trainer.rollout import RolloutSpec
+
+    monkeypatch.setattr(ray_pool, "MAX_RESTARTS", 1)
+    spec = RolloutSpec("no-such-task", None, 1, 0, 10, 32, 3, 200.0, 5.0, 0.2, 0.3)
+    pool = RayWorkerPool(spec, 1)
+    try:
+        pool.broadcast("get_rng")
+        with pytest.raises(RuntimeError, match="died 2 times") as info:
+            pool.gather()
+        assert pool.restarts == 1
+        assert "no-such-task" in str(info.value.__cause__)
+    finally:
+        pool.close()

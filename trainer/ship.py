@@ -1,0 +1,92 @@
+"""Ship a run's candidate policy only when it measures better than the one shipped.
+
+The trainer keeps its best policy by test success in ``<run>/candidate/``; those
+tests are 10-20 episodes an epoch, +-15% noise. ``ship`` runs the candidate
+and, where its record is missing or was taken on other episodes, the shipped
+policy on the same held-out seeds, and replaces ``<run>/policy.safetensors`` and
+``manifest.json`` only when the candidate succeeds more often (equal success: lower
+mean final error). Either way the measured evaluation is recorded in the
+candidate's manifest, so asking again costs nothing until the candidate changes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+from trainer.checkpoint import MANIFEST, WEIGHTS, atomic_write_bytes, read_manifest, write_json
+from trainer.evaluate import EVAL_SEED_BASE, evaluate_policy, record_evaluation
+from trainer.train import CANDIDATE
+
+log = logging.getLogger("trainer")
+
+
+class CandidateChanged(ValueError):
+    """The run replaced its candidate while ``ship`` was measuring the old one."""
+
+
+def _recorded(model_dir: Path, episodes: int, seed_base: int) -> dict[str, Any] | None:
+    """A stored evaluation of these exact weights on these exact episodes, if any."""
+    manifest = read_manifest(model_dir)
+    rec = (manifest.get("evaluations") or {}).get(manifest["task"])
+    want = [seed_base, seed_base + episodes - 1]
+    if rec and rec.get("sha256") == manifest["sha256"] and rec.get("seeds") == want \
+            and "bins" in rec:
+        return rec
+    return None
+
+
+def _measure(model_dir: Path, episodes: int, workers: int, seed_base: int) -> dict[str, Any]:
+    rec = _recorded(model_dir, episodes, seed_base)
+    if rec is None:
+        rec = evaluate_policy(model_dir, episodes=episodes, workers=workers, seed_base=seed_base)
+        record_evaluation(model_dir, rec)
+    return rec
+
+
+def _better(new: dict[str, Any], old: dict[str, Any]) -> bool:
+    if new["success_rate"] != old["success_rate"]:
+        return new["success_rate"] > old["success_rate"]
+    return new["mean_angle_error"] < old["mean_angle_error"]
+
+
+def ship(run_dir: str | Path, episodes: int = 200, workers: int = 1,
+         seed_base: int = EVAL_SEED_BASE) -> dict[str, Any]:
+    """Measure, compare, and replace the shipped policy if the candidate is better."""
+    run = Path(run_dir)
+    candidate = run / CANDIDATE
+    if not (candidate / MANIFEST).is_file():
+        raise FileNotFoundError(f"{candidate}: no candidate policy (has the run saved one?)")
+    new = _measure(candidate, episodes, workers, seed_base)
+    old = _measure(run, episodes, workers, seed_base) if (run / MANIFEST).is_file() else None
+    shipped = old is None or _better(new, old)
+    if shipped:
+        weights = (candidate / WEIGHTS).read_bytes()
+        manifest = json.loads((candidate / MANIFEST).read_text())
+        digest = hashlib.sha256(weights).hexdigest()
+        if digest != new["sha256"] or \
+                manifest["sha256"] != new["sha256"]:
+            raise CandidateChanged(f"{candidate} changed while it was measured (the run saved a "
+                               "better one); run ship again")
+        manifest["name"] = run.name
+        atomic_write_bytes(run / WEIGHTS, weights)  # weights first, manifest (and hash) last
+        write_json(run / MANIFEST, manifest)
+    return {"shipped": shipped, "candidate": new, "previous": old}
+
+
+def describe(result: dict[str, Any]) -> str:
+    from trainer.evaluate import format_report
+
+    new, old = result["candidate"], result["previous"]
+    lines = [f"candidate {new['sha256'][:12]}: {new['success_rate']:.1%} over "
+             f"{new['episodes']} held-out episodes (seeds {new['seeds'][0]}..{new['seeds'][1]})",
+             format_report(new)]
+    if old is not None:
+        lines.append(f"shipped   {old['sha256'][:12]}: {old['success_rate']:.1%}, mean error "
+                     f"{old['mean_angle_error']:.3f} rad")
+    lines.append("shipped the candidate" if result["shipped"] else
+                 "kept the shipped policy: the candidate is not better")
+    return "\n".join(lines)
