@@ -49,7 +49,7 @@ def run_config(steps: int, preset: str = "faithful", **over) -> float:
     per_cycle = over.get("n_envs", base.n_envs) * base.episode_steps
     cfg = preset_config(preset, task="rotate-z", total_steps=steps, snapshot_every=0,
                         n_cycles=max(1, steps // per_cycle), checkpoint_every_s=1e9,
-                        n_test_episodes=over.pop("n_workers", base.n_workers) * 2, **over)
+                        n_test_episodes=over.get("n_workers", base.n_workers) * 2, **over)
     with tempfile.TemporaryDirectory() as d:
         trainer = Trainer(cfg, d, progress=False, keep_buffer=False)
         t0 = time.perf_counter()
