@@ -35,6 +35,7 @@ RUN pip install --no-cache-dir --require-hashes -r requirements.lock \
         --extra-index-url https://download.pytorch.org/whl/cpu
 
 COPY pyproject.toml README.md ./
+# trainer/ brings its package data along: the paper's test set (trainer/evaluation/testset.npz)
 COPY trainer ./trainer
 COPY service ./service
 # The project alone: its dependencies are all in the lock, and `pip check` proves it.

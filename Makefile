@@ -42,12 +42,14 @@ serve: setup
 
 test: setup
 	$(BIN)/ruff check .
+	$(BIN)/mypy
 	$(BIN)/hadolint Dockerfile
 	$(BIN)/python -m service openapi --check
 	MUJOCO_GL=egl $(BIN)/python -m pytest -q
 
 lint: setup
 	$(BIN)/ruff check .
+	$(BIN)/mypy
 
 train-z: setup
 	$(BIN)/python -m trainer train --task rotate-z --steps 2000000 --out models/rotate-z

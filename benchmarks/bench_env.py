@@ -20,8 +20,7 @@ import mujoco
 import numpy as np
 
 warnings.filterwarnings("ignore")
-import trainer  # noqa: E402,F401
-from trainer.tasks import make_env  # noqa: E402
+from trainer.hand.env import make_env  # noqa: E402
 
 gymnasium.register_envs(gymnasium_robotics)
 

@@ -1,13 +1,13 @@
 """Evaluation throughput (env steps/s): 1 and 2 workers, local processes and Ray.
 
 Every configuration runs the same chained open-loop episodes on the same test
-cases through ``trainer.paper_tables.evaluate``, in this one process; runners
+cases through ``trainer.evaluation.paper_tables.run_jobs``, in this one process; runners
 are started once (start-up reported apart), then rounds are interleaved so
 drift of a shared machine hits all alike, after one untimed warm-up round
 (every worker's envs built). Reported: the median env steps/s
 over rounds and its ratio to one local worker. The records of every
 configuration are also checked to be identical (they must be, see
-``trainer/backends.py``).
+``trainer/evaluation/runners.py``).
 
 Models: ``--models DIR`` if given, else untrained checkpoints of the
 baselines' size (3x256), which cost the same per step as trained ones. Ray
@@ -27,10 +27,10 @@ import warnings
 from pathlib import Path
 
 warnings.filterwarnings("ignore")
-from trainer.backends import available_models, make_runner  # noqa: E402
-from trainer.checkpoint import save_untrained  # noqa: E402
-from trainer.paper_tables import OPEN, build_jobs, evaluate  # noqa: E402
-from trainer.testset import load_testset  # noqa: E402
+from trainer.evaluation.paper_tables import OPEN, build_jobs, run_jobs  # noqa: E402
+from trainer.evaluation.runners import available_models, make_runner  # noqa: E402
+from trainer.evaluation.testset import load_testset  # noqa: E402
+from trainer.policy import save_untrained  # noqa: E402
 
 
 def main() -> None:
@@ -87,13 +87,13 @@ def run(configs, models_dir: Path, jobs, args) -> None:
         for backend, workers in configs:
             t0 = time.perf_counter()
             runner, parallel = stack.enter_context(make_runner(backend, models_dir, workers))
-            evaluate(jobs[:1], runner, parallel, progress=False)  # models loaded
+            run_jobs(jobs[:1], runner, parallel, progress=False)  # models loaded
             startup[backend, workers] = time.perf_counter() - t0
             runners[backend, workers] = (runner, parallel)
         for round_ in range(args.rounds + 1):  # round 0 warms up (every worker's envs made)
             for config, (runner, parallel) in runners.items():
                 t0 = time.perf_counter()
-                rows = evaluate(jobs, runner, parallel, args.chunk, progress=False)
+                rows = run_jobs(jobs, runner, parallel, args.chunk, progress=False)
                 elapsed = time.perf_counter() - t0
                 if round_:
                     rates[config].append(sum(r["steps"] for r in rows) / elapsed)

@@ -34,7 +34,8 @@ warnings.filterwarnings("ignore")
 from service.client import Client  # noqa: E402
 from service.registry import load_models  # noqa: E402
 from service.testing import serve  # noqa: E402
-from trainer.executor import EpisodeRequest, Executor  # noqa: E402
+from trainer.chain.executor import Executor  # noqa: E402
+from trainer.chain.request import EpisodeRequest  # noqa: E402
 
 YAW = [float(np.cos(0.6)), 0.0, 0.0, float(np.sin(0.6))]
 

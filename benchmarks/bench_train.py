@@ -1,6 +1,6 @@
 """Training throughput (env steps per wall second, updates included): presets, and ours vs SB3.
 
-``--presets`` (the default): every named preset (``trainer.presets``) and a few
+``--presets`` (the default): every named preset (``trainer.her.presets``) and a few
 in-between configs train RotateZ for the same env steps in this one process,
 interleaved round by round; each prints env steps/s, updates/s and samples/s,
 and its env-steps/s ratio to ``faithful``. ``--sb3`` runs the comparison below.
@@ -42,8 +42,8 @@ CONFIGS: dict[str, dict] = {
 
 def run_config(steps: int, preset: str = "faithful", **over) -> float:
     """Wall seconds for ``steps`` env steps: one epoch, its test episodes included."""
-    from trainer.presets import preset_config
-    from trainer.train import Trainer
+    from trainer.her.presets import preset_config
+    from trainer.her.train import Trainer
 
     base = preset_config(preset)
     per_cycle = over.get("n_envs", base.n_envs) * base.episode_steps
@@ -86,7 +86,7 @@ def run_sb3(steps: int, threads: int) -> float:
 
 
 def compare_presets(steps: int, rounds: int) -> None:
-    from trainer.presets import preset_config
+    from trainer.her.presets import preset_config
 
     times: dict[str, list[float]] = {name: [] for name in CONFIGS}
     for r in range(rounds):

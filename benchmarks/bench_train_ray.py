@@ -33,8 +33,8 @@ SAME = ("test_angle_error", "critic_loss", "actor_loss", "buffer_episodes")
 def run_once(preset: str, steps: int, backend: str,
              workers: int) -> tuple[float, float, list[dict]]:
     """(env steps/s of the second epoch, first epoch's extra seconds, the progress rows)."""
-    from trainer.presets import preset_config
-    from trainer.train import Trainer
+    from trainer.her.presets import preset_config
+    from trainer.her.train import Trainer
 
     base = preset_config(preset)
     cfg = preset_config(preset, task="rotate-z", total_steps=2 * steps, snapshot_every=0,
@@ -51,7 +51,7 @@ def run_once(preset: str, steps: int, backend: str,
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--preset", default="fast", help="trainer.presets name (fast: 8 envs)")
+    ap.add_argument("--preset", default="fast", help="trainer.her.presets name (fast: 8 envs)")
     ap.add_argument("--steps", type=int, default=8000, help="env steps per run (one epoch)")
     ap.add_argument("--rounds", type=int, default=3)
     args = ap.parse_args()

@@ -16,8 +16,8 @@ import time
 
 import torch
 
-from trainer.config import TrainConfig
-from trainer.ddpg import DDPGLearner, synthetic_batch
+from trainer.her.config import TrainConfig
+from trainer.her.ddpg import DDPGLearner, synthetic_batch
 
 VARIANTS = [  # (batch, bf16, adam)
     (256, False, "single"), (256, False, "foreach"), (256, False, "fused"),

@@ -15,8 +15,8 @@ import itertools
 
 import numpy as np
 
-from trainer.rotations import angle_between
-from trainer.tasks import make_env
+from trainer.hand.env import make_env
+from trainer.rotation.quaternion import angle_between
 
 
 def tilt(q: np.ndarray) -> float:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 import torch
 from fastapi import Depends, FastAPI
@@ -24,7 +25,7 @@ from service.pool import Gate, WorkPool
 from service.registry import load_models
 from service.routers import act, decompose, episode, health, metrics, models
 from service.ui import router as ui_router
-from service.worker import Workers
+from service.worker import Jobs
 
 log = logging.getLogger("service")
 
@@ -49,8 +50,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         act_pool = WorkPool(cfg.act_threads, cfg.queue_size, cfg.request_deadline_s,
                             cfg.retry_after_s, metrics_)
         videos = Gate(cfg.video_concurrency, "videos", cfg.retry_after_s, metrics_)
-        workers = Workers(registry.models, registry.primitives)
-        app.state.service = ServiceState(cfg, registry, workers, pool, metrics_, act_pool, videos)
+        jobs = Jobs(registry.models, registry.primitives)
+        app.state.service = ServiceState(cfg, registry, jobs, pool, metrics_, act_pool, videos)
         log.info("serving %d model(s) from %s with %d pool threads (queue %d), %d for /act, "
                  "%d video(s) at once", len(registry.models), cfg.models_dir, cfg.pool_threads,
                  cfg.queue_size, cfg.act_threads, cfg.video_concurrency)
@@ -66,7 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             metrics_.close()  # WORKERS > 1: this worker's gauges stop counting
             torch.set_num_threads(torch_threads)  # process-wide: give back what we found
 
-    app = FastAPI(
+    app = _App(
         title="Davenport chained rotations",
         version=API_VERSION,
         summary="Decompose cube rotations into one-axis stages and run them on the Shadow Hand.",
@@ -84,7 +85,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     protected = [Depends(documents_bearer)]
     for module in (models, decompose, act, episode, metrics):
         app.include_router(module.router, dependencies=protected)
-    _document_optional_auth(app)
     app.add_middleware(RequestGuard, settings=lambda: settings_of(app), json_paths=JSON_PATHS)
     # Read at the first request, so every route included by then has its template.
     app.add_middleware(RequestMetrics, metrics=app.state.metrics,
@@ -92,26 +92,24 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     return app
 
 
-def _document_optional_auth(app: FastAPI) -> None:
-    """Mark the bearer scheme optional in the schema (``security: [{}, {HTTPBearer: []}]``).
+class _App(FastAPI):
+    """FastAPI, with the bearer scheme marked optional in the schema
+    (``security: [{}, {HTTPBearer: []}]``).
 
     Whether a key is needed is a deployment setting (API_KEY), not part of the
     API, so the schema must accept requests both with and without one.
     """
-    build = app.openapi
 
-    def openapi() -> dict:
-        if app.openapi_schema is None:
-            schema = build()
+    def openapi(self) -> dict[str, Any]:
+        if self.openapi_schema is None:
+            schema = super().openapi()
             for path in schema.get("paths", {}).values():
                 for operation in path.values():
                     security = operation.get("security")
                     if security and {} not in security:
                         operation["security"] = [{}, *security]
-            app.openapi_schema = schema
-        return app.openapi_schema
-
-    app.openapi = openapi  # type: ignore[method-assign]
+            self.openapi_schema = schema
+        return self.openapi_schema
 
 
 app = create_app()

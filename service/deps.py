@@ -18,7 +18,7 @@ from service.errors import ApiError
 from service.metrics import Metrics
 from service.pool import Gate, WorkPool
 from service.registry import Registry
-from service.worker import Workers
+from service.worker import Jobs
 
 
 @dataclass
@@ -27,7 +27,7 @@ class ServiceState:
 
     settings: Settings
     registry: Registry
-    workers: Workers
+    jobs: Jobs
     pool: WorkPool
     metrics: Metrics
     act_pool: WorkPool

@@ -8,7 +8,8 @@ logged here and answered with a bare 500.
 from __future__ import annotations
 
 import logging
-from typing import Any
+from collections.abc import Awaitable, Callable
+from typing import Any, TypeVar
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -113,10 +114,26 @@ async def _on_unexpected(request: Request, exc: Exception) -> JSONResponse:
     return error_response(500, "internal_error", "internal server error; the log has details")
 
 
+E = TypeVar("E", bound=Exception)
+Handler = Callable[[Request, Exception], Awaitable[JSONResponse]]
+
+
+def _for(kind: type[E], handle: Callable[[Request, E], Awaitable[JSONResponse]]) -> Handler:
+    """``handle`` as Starlette types a handler (any exception): it only ever gets ``kind``."""
+    async def handler(request: Request, exc: Exception) -> JSONResponse:
+        if not isinstance(exc, kind):
+            raise exc
+        return await handle(request, exc)
+
+    return handler
+
+
 def install_error_handlers(app: FastAPI) -> None:
-    app.add_exception_handler(RequestValidationError, _on_validation_error)  # type: ignore[arg-type]
-    app.add_exception_handler(ApiError, _on_api_error)  # type: ignore[arg-type]
-    app.add_exception_handler(StarletteHTTPException, _on_http_error)  # type: ignore[arg-type]
+    app.add_exception_handler(RequestValidationError,
+                              _for(RequestValidationError, _on_validation_error))
+    app.add_exception_handler(ApiError, _for(ApiError, _on_api_error))
+    app.add_exception_handler(StarletteHTTPException,
+                              _for(StarletteHTTPException, _on_http_error))
     app.add_exception_handler(Exception, _on_unexpected)
 
 

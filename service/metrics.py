@@ -29,7 +29,7 @@ import glob
 import logging
 import os
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 from prometheus_client import (
@@ -49,7 +49,7 @@ from prometheus_client.registry import Collector
 from starlette.routing import compile_path
 
 from service.metrics_dir import MULTIPROC_ENV
-from trainer.rotations import SUCCESS_THRESHOLD
+from trainer.rotation.quaternion import SUCCESS_THRESHOLD
 
 log = logging.getLogger("service.metrics")
 
@@ -132,6 +132,11 @@ def _pid_alive(pid: int) -> bool:
 _LIVE_FILE = re.compile(r"gauge_live[a-z]+_(\d+)\.db$")
 
 
+def _constant(pid: int) -> Callable[[], int]:
+    """``ProcessCollector``'s pid argument for one fixed process."""
+    return lambda: pid
+
+
 class _LiveWorkers(Collector):
     """``process_*`` for every live worker, labelled ``pid``, after dropping dead workers.
 
@@ -166,7 +171,7 @@ class _LiveWorkers(Collector):
     def collect(self) -> Iterable[Metric]:
         families: dict[str, Metric] = {}
         for pid in self.live_pids():
-            for family in ProcessCollector(pid=lambda p=pid: p, registry=None).collect():
+            for family in ProcessCollector(pid=_constant(pid), registry=None).collect():
                 out = families.setdefault(
                     family.name, Metric(family.name, family.documentation, family.type))
                 for s in family.samples:
@@ -307,7 +312,7 @@ class Metrics:
         self._models_refused.set(len(refused))
         self._policies = frozenset({CHAINED, *loaded})
         end_to_end = {n for n, p in loaded.items() if getattr(p, "axis", None) is None}
-        axes = {getattr(p, "axis", None) for p in loaded.values()} & set(AXES)
+        axes = {str(a) for p in loaded.values() if (a := getattr(p, "axis", None)) in AXES}
         self._initialise({CHAINED, *end_to_end}, sorted(axes))
 
     def _initialise(self, policies: Iterable[str], axes: Iterable[str]) -> None:

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from trainer.checkpoint import MANIFEST, Policy
-from trainer.executor import PRIMITIVE_TASKS
+from trainer.hand.constants import PRIMITIVE_AXES
+from trainer.policy import MANIFEST, Policy
 
 log = logging.getLogger("service.models")
 
@@ -43,8 +43,8 @@ def choose_primitives(models: dict[str, Policy], choice: Mapping[str, str] | Non
     choice = dict(choice or {})
     claims: dict[str, list[str]] = {}
     for name, policy in sorted(models.items()):
-        if policy.task in PRIMITIVE_TASKS:
-            claims.setdefault(policy.axis or PRIMITIVE_TASKS[policy.task], []).append(name)
+        if policy.task in PRIMITIVE_AXES:
+            claims.setdefault(policy.axis or PRIMITIVE_AXES[policy.task], []).append(name)
     chosen: dict[str, str] = {}
     unresolved: dict[str, str] = {}
     for axis in sorted(set(claims) | set(choice)):

@@ -1,6 +1,6 @@
 """Run the paper-tables evaluation against a service: an episode runner that posts to /episode.
 
-``trainer.paper_tables`` takes any callable ``list[EpisodeRequest] -> list[dict]``;
+``trainer.evaluation.paper_tables`` takes any callable ``list[EpisodeRequest] -> list[dict]``;
 this one sends each request over HTTP (a few at a time; the server's pool
 bounds the real parallelism and 503s are retried) and returns exactly what
 the in-process executor's ``EpisodeRecord.to_dict()`` gives: the server's
@@ -20,18 +20,17 @@ from typing import Any
 
 from service.client import Client, Json, episode_body
 
-ROTATION_FIELDS = ("target", "rotation", "initial")
 PASSED_FIELDS = ("sequence", "policy", "mode", "split_large", "steps_per_stage", "budget",
                  "seed", "record")
 
 
 def request_body(request: Any) -> Json:
     """The /episode body for an ``EpisodeRequest`` (quaternions sent as quaternion objects)."""
-    values = (dataclasses.asdict(request) if dataclasses.is_dataclass(request)
-              else dict(vars(request)))
+    is_instance = dataclasses.is_dataclass(request) and not isinstance(request, type)
+    values = dataclasses.asdict(request) if is_instance else dict(vars(request))
     fields: dict[str, Any] = {k: values.get(k) for k in PASSED_FIELDS}
-    rotations = {k: values.get(k) for k in ROTATION_FIELDS}
-    return episode_body(**rotations, axes=values.get("axes"), **fields)
+    return episode_body(target=values.get("target"), rotation=values.get("rotation"),
+                        initial=values.get("initial"), axes=values.get("axes"), **fields)
 
 
 def local_record(response: Json) -> Json:
@@ -70,7 +69,7 @@ class HttpEpisodeRunner:
 
 # ------------------------------------------------------------------ python -m service paper-tables
 def remote_models(client: Client) -> dict[str, dict[str, Any]]:
-    """What the server can run, in the form ``trainer.paper_tables`` plans with."""
+    """What the server can run, in the form ``trainer.evaluation.paper_tables`` plans with."""
     return {m["name"]: {"task": m["task"], "sha256": m["sha256"], "untrained": m["untrained"]}
             for m in client.models()}
 
@@ -86,7 +85,7 @@ def paper_tables_main(argv: Sequence[str]) -> int:
     import argparse
     import os
 
-    from trainer.paper_tables import add_parser, choose_variants, run_paper_tables
+    from trainer.evaluation.paper_tables import add_parser, choose_variants, run_paper_tables
 
     holder = argparse.ArgumentParser(prog="python -m service")
     parser = add_parser(holder.add_subparsers())

@@ -23,7 +23,8 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
 from service.pool import check_deadline
-from trainer.tasks import HandRotateEnv, make_env
+from trainer.hand.constants import CHAIN_ENV_TASK
+from trainer.hand.env import HandRotateEnv, make_env
 
 log = logging.getLogger("service.render")
 
@@ -63,7 +64,7 @@ class Renderer:
         env = cache.get(size)
         if env is None:
             try:
-                env = make_env("rotate-z", render_mode="rgb_array", width=size, height=size)
+                env = make_env(CHAIN_ENV_TASK, render_mode="rgb_array", width=size, height=size)
                 env.reset(seed=0)
                 env.render()  # creates the GL context now, so failure is reported here
             except Exception as exc:
@@ -83,23 +84,20 @@ class Renderer:
     def gif(self, record: dict[str, Any], size: int, max_frames: int) -> bytes:
         """A looping GIF of the recorded episode, at most ``max_frames`` frames of size x size."""
         env = self._env(size)
-        viewer = env.mujoco_renderer._get_viewer("rgb_array")
-        viewer.make_context_current()
+        env.bind_render_context()
         obs = np.asarray(record["trajectory"]["observation"], dtype=np.float64)
         frames_at = _frame_indices(len(obs), max_frames)
         stride = (len(obs) - 1) / max(len(frames_at) - 1, 1)
         stage_of = _stage_index(record["stages"], len(obs))
         captions = [_caption_text(record, stage_of[t], t) for t in frames_at]
         font = _fit_font(max(captions, key=len), size)
-        images = []
+        images: list[Image.Image] = []
         for t in frames_at:
             check_deadline()  # ~20 ms a frame: a long video stops at its deadline too
             k = stage_of[t]
             stage = record["stages"][k] if record["stages"] else None
             goal = np.asarray(stage["goal"] if stage else record["target"], dtype=np.float64)
-            env.data.qpos[env._robot_qpos_idx] = obs[t, :24]
-            env.data.qpos[env._obj_qpos] = obs[t, 54:61]
-            env.goal = np.concatenate([obs[t, 54:57], goal])
+            env.show_observation(obs[t], goal)
             frame = env.render()
             images.append(_caption(frame, captions[len(images)], font))
         buf = io.BytesIO()

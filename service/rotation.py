@@ -15,6 +15,8 @@ from pydantic.json_schema import SkipJsonSchema
 from pydantic_core import PydanticCustomError
 from scipy.spatial.transform import Rotation as ScipyRotation
 
+from trainer.rotation.validation import RequestError, check_quaternion
+
 MATRIX_TOL = 1e-6
 """Largest |M^T M - I| entry (and |det M - 1|) accepted as a rotation matrix."""
 MAX_ANGLE = 1e6
@@ -25,8 +27,11 @@ Vec4 = Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)]
 Matrix3 = Annotated[list[Vec3], Field(min_length=3, max_length=3)]
 Angle = Annotated[FiniteFloat, Field(ge=-MAX_ANGLE, le=MAX_ANGLE)]
 Angles3 = Annotated[list[Angle], Field(min_length=3, max_length=3)]
-_AXIS_TRIPLES = tuple(a + b + c for a in "xyz" for b in "xyz" for c in "xyz" if a != b != c)
-EulerSequence = Literal[(*_AXIS_TRIPLES, *(t.upper() for t in _AXIS_TRIPLES))]  # type: ignore[valid-type]
+EulerSequence = Literal[
+    "xyx", "xyz", "xzx", "xzy", "yxy", "yxz", "yzx", "yzy", "zxy", "zxz", "zyx", "zyz",
+    "XYX", "XYZ", "XZX", "XZY", "YXY", "YXZ", "YZX", "YZY", "ZXY", "ZXZ", "ZYX", "ZYZ",
+]
+"""scipy's sequences: every axis triple whose neighbours differ, extrinsic then intrinsic."""
 
 
 MAX_UNKNOWN_FIELDS = 8
@@ -59,20 +64,22 @@ PASS_THROUGH = (1e-3, 1e3)
 """Quaternions whose largest entry lies in this range reach the trainer as sent."""
 
 
-def scaled_quaternion(values: list[float], name: str = "quaternion") -> np.ndarray:
+def scaled_quaternion(values: list[float]) -> np.ndarray:
     """A non-zero 4-vector that the trainer can normalise without under- or overflow.
 
     A quaternion of ordinary size is passed on bit for bit, so the trainer
     normalises it exactly as it does in process (``service.remote_eval``
     relies on that); only extreme ones are first divided by their largest entry.
+    Then the trainer's own check (``trainer.rotation.validation``) has its say.
     """
     q = np.asarray(values, dtype=np.float64)
     scale = float(np.max(np.abs(q)))
-    if scale == 0.0:
-        raise ValueError(f"{name} is zero; a rotation quaternion needs a non-zero norm")
-    if PASS_THROUGH[0] <= scale <= PASS_THROUGH[1]:
-        return q
-    return q / scale
+    if scale != 0.0 and not PASS_THROUGH[0] <= scale <= PASS_THROUGH[1]:
+        q = q / scale
+    try:
+        return check_quaternion(q, None)
+    except RequestError as exc:  # pydantic names the field: the message alone
+        raise ValueError(exc.message) from None
 
 
 class Euler(Bounded):

@@ -10,7 +10,6 @@ from __future__ import annotations
 from contextvars import ContextVar
 from typing import Annotated, Any, Literal, Self
 
-import numpy as np
 from pydantic import (
     BaseModel,
     ConfigDict,
@@ -26,10 +25,13 @@ from pydantic.json_schema import SkipJsonSchema
 from pydantic_core import PydanticCustomError
 
 from service.rotation import PASS_THROUGH, Bounded, Rotation, Vec3, Vec4
-from trainer.decompose import ORTHO_TOL, SEQUENCES
-from trainer.networks import ACTION_DIM, GOAL_DIM, OBS_DIM
+from trainer.hand.constants import ACTION_DIM, GOAL_DIM, OBS_DIM
+from trainer.rotation.validation import RequestError, davenport_axes
 
-SequenceName = Literal[(*SEQUENCES, "auto", "davenport")]  # type: ignore[valid-type]
+SequenceName = Literal["zxz", "zyz", "xyx", "xzx", "yxy", "yzy",
+                       "xyz", "xzy", "yxz", "yzx", "zxy", "zyx", "auto", "davenport"]
+"""``decompose.SEQUENCES``, "auto" and "davenport", written out (``tests/test_openapi.py``
+checks they stay the trainer's list)."""
 AxisName = Literal["x", "y", "z"]
 Axis = AxisName | Vec3
 AxesTriple = Annotated[list[Axis], Field(min_length=3, max_length=3)]
@@ -61,22 +63,13 @@ def axis_vectors(axes: list[Any]) -> list[list[float]]:
 
 
 def _check_axes(axes: list[Any] | None) -> list[Any] | None:
-    """Non-zero axes with a2 orthogonal to a1 and a3: what a Davenport triple needs."""
-    if axes is None:
-        return axes
-    vecs = []
-    for i, v in enumerate(axis_vectors(axes)):
-        arr = np.asarray(v, dtype=np.float64)
-        scale = float(np.max(np.abs(arr)))
-        if scale == 0.0:
-            raise ValueError(f"axes[{i}] is the zero vector")
-        arr = arr / scale
-        vecs.append(arr / np.linalg.norm(arr))
-    for i in (0, 2):
-        dot = abs(float(vecs[i] @ vecs[1]))
-        if dot > ORTHO_TOL:
-            raise ValueError(f"Davenport axes need a2 orthogonal to a{i + 1}: "
-                             f"|a{i + 1} . a2| = {dot:.3g} > {ORTHO_TOL:g}")
+    """Non-zero axes with a2 orthogonal to a1 and a3: the trainer's own check of a triple
+    (``trainer.rotation.validation``), on the vectors the trainer will be given."""
+    if axes is not None:
+        try:
+            davenport_axes(axis_vectors(axes), field=None)
+        except RequestError as exc:  # pydantic names the field: the message alone
+            raise ValueError(exc.message) from None
     return axes
 
 
@@ -140,31 +133,17 @@ the request's own task, so the value it sets is the one this validation sees.
 """
 
 
-def _row_type(width: int) -> Any:
+def _row(width: int) -> Any:
     """Exactly ``width`` finite numbers; the first bad element ends the validation."""
-    return Annotated[list[FiniteFloat], Field(min_length=width, max_length=width, fail_fast=True)]
+    return Field(min_length=width, max_length=width, fail_fast=True)
+
+
+_BATCH = Field(min_length=1, max_length=MAX_BATCH_LIMIT, fail_fast=True)
 
 
 def _row_or_batch(value: Any) -> str:
     """Which union member to validate: only one, so a bad body reports one member's errors."""
     return "Batch" if isinstance(value, list) and value and isinstance(value[0], list) else "Row"
-
-
-def _rows_type(width: int) -> Any:
-    """One row of ``width`` numbers, or a non-empty batch of such rows.
-
-    Bounded everywhere and fail-fast, with an explicit discriminator instead of
-    a plain union: a plain ``list[float] | list[list[float]]`` tried both members
-    and collected an error per element, so a 1.9 MB body of strings held the
-    event loop for seconds and hundreds of MB before its 422.
-    """
-    row = _row_type(width)
-    batch = Annotated[list[row], Field(min_length=1, max_length=MAX_BATCH_LIMIT, fail_fast=True)]
-    return Annotated[
-        Annotated[row, Tag("Row")] | Annotated[batch, Tag("Batch")],
-        Discriminator(_row_or_batch),
-        WithJsonSchema(_rows_schema(width)),
-    ]
 
 
 def _rows_schema(width: int) -> dict[str, Any]:
@@ -173,8 +152,19 @@ def _rows_schema(width: int) -> dict[str, Any]:
     return {"anyOf": [row, {"type": "array", "items": row, "minItems": 1}]}
 
 
-ObsRows = _rows_type(OBS_DIM)
-GoalRows = _rows_type(GOAL_DIM)
+# One row of OBS_DIM (GOAL_DIM) numbers, or a non-empty batch of such rows. Bounded
+# everywhere and fail-fast, with an explicit discriminator instead of a plain union: a
+# plain ``list[float] | list[list[float]]`` tried both members and collected an error per
+# element, so a 1.9 MB body of strings held the event loop for seconds and hundreds of MB
+# before its 422.
+ObsRow = Annotated[list[FiniteFloat], _row(OBS_DIM)]
+GoalRow = Annotated[list[FiniteFloat], _row(GOAL_DIM)]
+ObsRows = Annotated[
+    Annotated[ObsRow, Tag("Row")] | Annotated[list[ObsRow], _BATCH, Tag("Batch")],
+    Discriminator(_row_or_batch), WithJsonSchema(_rows_schema(OBS_DIM))]
+GoalRows = Annotated[
+    Annotated[GoalRow, Tag("Row")] | Annotated[list[GoalRow], _BATCH, Tag("Batch")],
+    Discriminator(_row_or_batch), WithJsonSchema(_rows_schema(GOAL_DIM))]
 
 
 def _rows(value: Any, width: int, name: str) -> Any:
@@ -279,8 +269,10 @@ class EpisodeStage(BaseModel):
 class Trajectory(BaseModel):
     quaternion: list[list[float]] = Field(description="[T][4] cube orientation, T = steps + 1.")
     position: list[list[float]] = Field(description="[T][3] cube position.")
-    action: list[list[float]] | None = Field(None, description="[T-1][20] when record='full'.")
-    observation: list[list[float]] | None = Field(None, description="[T][61] when record='full'.")
+    action: list[list[float]] | None = Field(
+        None, description=f"[T-1][{ACTION_DIM}] when record='full'.")
+    observation: list[list[float]] | None = Field(
+        None, description=f"[T][{OBS_DIM}] when record='full'.")
 
 
 class EpisodeResponse(BaseModel):

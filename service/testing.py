@@ -31,7 +31,7 @@ def write_models(root: Path, end_to_end: bool = True, broken: bool = False,
     The bad one ('tampered') has weights that no longer match its manifest's
     sha256, which the server must refuse while serving the rest.
     """
-    from trainer.checkpoint import WEIGHTS, save_untrained
+    from trainer.policy import WEIGHTS, save_untrained
 
     root.mkdir(parents=True, exist_ok=True)
     tasks = PRIMITIVES + (("rotate-xyz",) if end_to_end else ())

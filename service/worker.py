@@ -16,8 +16,9 @@ import numpy as np
 
 from service.pool import check_deadline
 from service.render import Renderer
-from trainer.checkpoint import Policy
-from trainer.executor import EpisodeRequest, Executor
+from trainer.chain.executor import Executor
+from trainer.chain.request import EpisodeRequest
+from trainer.policy import Policy
 
 
 class DeadlinePolicy:
@@ -38,8 +39,10 @@ class DeadlinePolicy:
         return self._policy.act(observation, desired_goal)
 
 
-class Workers:
-    """The jobs, over one set of loaded models; safe to call from many threads at once."""
+class Jobs:
+    """The job functions the pool threads run, over one set of loaded models; safe to call
+    from many threads at once. (Not to be confused with ``Settings.workers``, the number
+    of uvicorn processes: each process has one ``Jobs``.)"""
 
     def __init__(self, models: dict[str, Policy],
                  primitives: Mapping[str, str] | None = None) -> None:

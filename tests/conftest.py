@@ -14,7 +14,7 @@ warnings.filterwarnings("ignore", message=".*AdroitHand.*")
 @pytest.fixture(scope="session")
 def tiny_models(tmp_path_factory):
     """models/ with untrained rotate-x/y/z checkpoints (hidden 32) for executor/service tests."""
-    from trainer.checkpoint import save_untrained
+    from trainer.policy import save_untrained
 
     root = tmp_path_factory.mktemp("models")
     for i, task in enumerate(("rotate-x", "rotate-y", "rotate-z")):

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trainer.buffer_store import BufferMismatch, BufferStore
 from trainer.cli import main
-from trainer.replay import EpisodeBuffer
-from trainer.train import Trainer
+from trainer.her.buffer_store import BufferMismatch, BufferStore
+from trainer.her.replay import EpisodeBuffer
+from trainer.her.train import Trainer
 
 FLAGS = ["--task", "rotate-z", "--n-cycles", "2", "--n-batches", "2", "--batch-size", "32",
          "--hidden", "32", "--n-test-episodes", "2", "--no-progress"]
@@ -43,7 +43,7 @@ def test_buffer_is_saved_outside_the_run_and_found_on_resume(tmp_path, caplog):
     assert not list(out.rglob("*.npz")), "no buffer may be written into the run directory"
     saved = dict(np.load(store.path))
     caplog.set_level(logging.INFO, logger="trainer")
-    from trainer.config import TrainConfig
+    from trainer.her.config import TrainConfig
 
     cfg = TrainConfig.from_dict({**state["config"], "total_steps": 800})
     trainer = Trainer(cfg, out, resume=True, progress=False)

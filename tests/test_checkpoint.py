@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from trainer.checkpoint import CheckpointError, Policy, save_untrained
+from trainer.policy import CheckpointError, Policy, save_untrained
 
 
 def test_round_trip_and_batch(tmp_path):
@@ -63,7 +63,7 @@ def test_missing_and_bad_inputs(tmp_path):
 ])
 def test_manifest_config_is_checked_against_the_header_before_any_network_is_built(
         tmp_path, monkeypatch, key, value, words):
-    import trainer.checkpoint as checkpoint
+    import trainer.policy as checkpoint
 
     save_untrained(tmp_path / "m", "rotate-z", hidden=16)
     mpath = tmp_path / "m" / "manifest.json"
@@ -84,7 +84,7 @@ def test_manifest_config_is_checked_against_the_header_before_any_network_is_bui
 
 
 def test_header_shapes_are_read_without_the_tensors(tmp_path):
-    from trainer.checkpoint import header_shapes
+    from trainer.policy import header_shapes
 
     manifest = save_untrained(tmp_path / "m", "rotate-x", hidden=24, layers=3)
     shapes = header_shapes(tmp_path / "m" / "policy.safetensors")

@@ -143,7 +143,7 @@ def test_video_returns_bytes_and_sends_caps():
 
 
 @dataclasses.dataclass
-class FakeRequest:  # the fields of trainer.executor.EpisodeRequest
+class FakeRequest:  # the fields of trainer.chain.request.EpisodeRequest
     target: object = None
     rotation: object = None
     initial: object = None

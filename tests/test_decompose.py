@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from trainer import decompose as dmod
-from trainer.decompose import (
+from trainer.rotation import decompose as dmod
+from trainer.rotation.decompose import (
     ANGLE_TOL,
     PROPER_SEQUENCES,
     SEQUENCES,
@@ -21,7 +21,7 @@ from trainer.decompose import (
     split_large_stages,
     stage_goals,
 )
-from trainer.rotations import AXES, quat_from_axis_angle, quat_mul
+from trainer.rotation.quaternion import AXES, quat_from_axis_angle, quat_mul
 
 PI = np.pi
 EXACT = 1e-9

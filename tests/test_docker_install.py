@@ -176,3 +176,9 @@ def test_dockerfile_install_serves(tmp_path):
             [python, "-c", "import service, trainer; print(service.__file__)"],
             cwd=tmp_path, capture_output=True, text=True, check=True)
         assert str(venv) in installed.stdout
+        # the paper's test set is package data: the image can run paper-tables too
+        testset = subprocess.run(
+            [python, "-c", "from trainer.evaluation.testset import DEFAULT_PATH, read_arrays; "
+                           "print(DEFAULT_PATH, len(read_arrays()['seed']))"],
+            cwd=tmp_path, capture_output=True, text=True, check=True)
+        assert str(venv) in testset.stdout and testset.stdout.split()[-1] == "58800"

@@ -7,17 +7,19 @@ import json
 import numpy as np
 import pytest
 
-from trainer.checkpoint import Policy, read_manifest, save_policy, save_untrained
-from trainer.decompose import decompose
-from trainer.executor import (
-    MAX_ATTEMPTS,
-    MIN_STAGE_ANGLE,
-    EpisodeRecord,
-    EpisodeRequest,
-    Executor,
+from trainer.chain.episodes import MAX_ATTEMPTS
+from trainer.chain.executor import Executor
+from trainer.chain.planner import MIN_STAGE_ANGLE
+from trainer.chain.request import EpisodeRecord, EpisodeRequest
+from trainer.hand.env import make_env
+from trainer.policy import Policy, read_manifest, save_policy, save_untrained
+from trainer.rotation.decompose import decompose
+from trainer.rotation.quaternion import (
+    SUCCESS_THRESHOLD,
+    angle_between,
+    quat_from_axis_angle,
+    quat_mul,
 )
-from trainer.rotations import SUCCESS_THRESHOLD, angle_between, quat_from_axis_angle, quat_mul
-from trainer.tasks import make_env
 
 SPS = 12  # steps per stage: small, the tests check bookkeeping, not skill
 ZXZ = quat_mul(quat_from_axis_angle("z", 0.7),
@@ -311,7 +313,7 @@ def test_re_plan_drops_small_stages_before_asking_for_primitives(z_only):
     target = np.asarray(quat_mul(YAW_06, quat_from_axis_angle("x", 0.3)))
     current = np.asarray(quat_mul(quat_from_axis_angle("x", 0.32), [1.0, 0.0, 0.0, 0.0]))
     req = EpisodeRequest(target=target.tolist(), mode="closed_loop")
-    _, stages = z_only._plan(target, current, req, MIN_STAGE_ANGLE)
+    _, stages = z_only.planner.plan(target, current, req, MIN_STAGE_ANGLE)
     assert [s.axis for s in stages] == ["z"] and abs(stages[0].angle) > 0.5
 
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from trainer.normalizer import Normalizer
-from trainer.replay import EpisodeBuffer
-from trainer.tasks import make_env
+from trainer.hand.env import make_env
+from trainer.her.normalizer import Normalizer
+from trainer.her.replay import EpisodeBuffer
 
 
 def _episodes(n=6, T=100, seed=0):

@@ -21,3 +21,16 @@ def test_cli_check_agrees(capsys):
 
     assert main(["openapi", "--check"]) == 0
     assert "up to date" in capsys.readouterr().out
+
+
+def test_the_schemas_name_the_sequences_the_trainer_and_scipy_know():
+    """The literals are written out for the type checker; they must stay the trainer's list."""
+    from typing import get_args
+
+    from service.rotation import EulerSequence
+    from service.schemas import SequenceName
+    from trainer.rotation.decompose import SEQUENCES
+
+    assert get_args(SequenceName) == (*SEQUENCES, "auto", "davenport")
+    triples = tuple(a + b + c for a in "xyz" for b in "xyz" for c in "xyz" if a != b != c)
+    assert get_args(EulerSequence) == (*triples, *(t.upper() for t in triples))

@@ -6,11 +6,11 @@ import json
 
 import pytest
 
-from trainer.backends import InProcessRunner, ProcessRunner, available_models
-from trainer.checkpoint import save_untrained
 from trainer.cli import main
-from trainer.paper_tables import CLOSED, E2E_FULL, OPEN, run_paper_tables
-from trainer.testset import load_testset
+from trainer.evaluation.paper_tables import CLOSED, E2E_FULL, OPEN, run_paper_tables
+from trainer.evaluation.runners import InProcessRunner, ProcessRunner, available_models
+from trainer.evaluation.testset import load_testset
+from trainer.policy import save_untrained
 
 SPS = 4
 

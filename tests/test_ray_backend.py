@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from trainer.backends import InProcessRunner, available_models, make_runner
-from trainer.checkpoint import save_untrained
-from trainer.paper_tables import CLOSED, E2E_FULL, OPEN, run_paper_tables
+from trainer.evaluation.paper_tables import CLOSED, E2E_FULL, OPEN, run_paper_tables
+from trainer.evaluation.runners import InProcessRunner, available_models, make_runner
+from trainer.policy import save_untrained
 
 try:
     import ray  # noqa: F401

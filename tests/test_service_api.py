@@ -20,9 +20,10 @@ from service.app import create_app
 from service.config import Settings
 from service.rotation import Rotation
 from service.testing import write_models
-from trainer.checkpoint import Policy, read_manifest
-from trainer.evaluate import record_evaluation
-from trainer.executor import EpisodeRequest, Executor
+from trainer.chain.executor import Executor
+from trainer.chain.request import EpisodeRequest
+from trainer.evaluation.held_out import record_evaluation
+from trainer.policy import Policy, read_manifest
 
 STEPS = 5
 KEY = "k" * 32
@@ -412,7 +413,7 @@ def test_metrics(client):
 def test_unexpected_error_is_a_bare_500_and_the_service_lives_on(models_dir, monkeypatch):
     app = create_app(settings_for(models_dir))
     with TestClient(app, raise_server_exceptions=False) as c:
-        workers = app.state.service.workers
+        workers = app.state.service.jobs
 
         def boom(request):
             raise RuntimeError("secret internal detail")

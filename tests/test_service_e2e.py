@@ -18,8 +18,9 @@ import pytest
 from service.client import Client, ServiceError, quaternion
 from service.remote_eval import HttpEpisodeRunner, local_record
 from service.testing import serve, write_models
-from trainer.checkpoint import Policy
-from trainer.executor import EpisodeRequest, Executor
+from trainer.chain.executor import Executor
+from trainer.chain.request import EpisodeRequest
+from trainer.policy import Policy
 
 ROT = {"euler": {"sequence": "zxz", "angles": [0.4, 0.6, -0.3]}}
 Q = [0.8, 0.1, -0.3, 0.5]
@@ -100,7 +101,7 @@ def test_remote_runner_retries_through_503_and_matches_run_batch(server, executo
 def test_paper_tables_over_http_equal_the_local_run(server, executor, tmp_path):
     from service.__main__ import main
     from service.remote_eval import remote_models
-    from trainer.paper_tables import run_paper_tables
+    from trainer.evaluation.paper_tables import run_paper_tables
 
     out = tmp_path / "remote"
     rc = main(["paper-tables", "--url", server.url, "--limit", "1", "--steps-per-stage", "2",

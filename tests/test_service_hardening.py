@@ -26,7 +26,7 @@ from service import config as service_config
 from service.app import create_app
 from service.config import Settings
 from service.testing import free_port, serve, write_models
-from trainer.checkpoint import save_untrained
+from trainer.policy import save_untrained
 
 KEY = "hardening-key-0123456789"
 AUTH = {"Authorization": f"Bearer {KEY}"}

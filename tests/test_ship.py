@@ -7,10 +7,10 @@ import json
 
 import numpy as np
 
-from trainer.checkpoint import Policy, read_manifest, save_untrained
 from trainer.cli import main
-from trainer.evaluate import ANGLE_BINS, binned_report, evaluate_policy
-from trainer.ship import ship
+from trainer.evaluation.held_out import ANGLE_BINS, binned_report, evaluate_policy
+from trainer.evaluation.ship import ship
+from trainer.policy import Policy, read_manifest, save_untrained
 
 
 def test_binned_report_puts_every_episode_in_one_bin():
@@ -48,7 +48,7 @@ def test_ship_keeps_the_better_policy(tmp_path, monkeypatch):
     assert shipped["evaluations"]["rotate-z"]["bins"], "the shipped manifest carries its report"
     Policy.load(run)  # loadable, hash checked
     # an equally good candidate with a larger error is not shipped: make the comparison decide
-    import trainer.ship as ship_mod
+    import trainer.evaluation.ship as ship_mod
 
     _as_candidate(run, seed=2)
     results = {first["candidate"]["sha256"]: (0.5, 0.3)}
@@ -78,7 +78,7 @@ def test_a_second_ship_reuses_the_recorded_evaluation(tmp_path, monkeypatch):
     run = tmp_path / "rotate-z"
     _as_candidate(run, seed=1)
     ship(run, episodes=3)
-    import trainer.ship as ship_mod
+    import trainer.evaluation.ship as ship_mod
 
     def boom(*a, **k):
         raise AssertionError("measured again although the record matches")

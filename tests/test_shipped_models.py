@@ -2,7 +2,7 @@
 and the service comes up ready on them.
 
 The success figure is measured here on 20 fixed evaluation seeds (the first 20
-of ``trainer.evaluate``'s held-out range), never read from a manifest.
+of ``trainer.evaluation.held_out``'s held-out range), never read from a manifest.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.config import Settings
-from trainer.checkpoint import Policy, read_manifest
-from trainer.evaluate import evaluate_policy
+from trainer.evaluation.held_out import evaluate_policy
+from trainer.policy import Policy, read_manifest
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 SHIPPED = sorted(p.parent for p in MODELS.glob("*/manifest.json"))

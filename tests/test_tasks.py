@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import gymnasium
 import gymnasium_robotics
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import trainer  # noqa: F401  (registers the tasks)
-from trainer.rotations import angle_between, quat_from_axis_angle, quat_mul
-from trainer.tasks import TASKS, make_env
+import trainer.hand.registration  # noqa: F401  (registers the tasks)
+from trainer.hand.constants import TASKS
+from trainer.hand.env import make_env
+from trainer.rotation.quaternion import angle_between, quat_from_axis_angle, quat_mul
 
 gymnasium.register_envs(gymnasium_robotics)
 
@@ -116,7 +121,7 @@ def test_unknown_task_names_the_known_ones():
 
 
 def test_fast_success_test_agrees_with_the_angle():
-    from trainer.rotations import SUCCESS_THRESHOLD, within_threshold
+    from trainer.rotation.quaternion import SUCCESS_THRESHOLD, within_threshold
 
     rng = np.random.default_rng(2)
     base = rng.normal(size=(2000, 4))
@@ -129,3 +134,13 @@ def test_fast_success_test_agrees_with_the_angle():
     theta = angle_between(base, other)
     far = np.abs(theta - SUCCESS_THRESHOLD) > 1e-9
     assert np.array_equal(within_threshold(base, other)[far], (theta < SUCCESS_THRESHOLD)[far])
+
+
+def test_the_ids_need_only_the_registration_module_in_a_fresh_interpreter():
+    """Gymnasium 1.x reads no plugin entry points; its "module:id" form imports the module."""
+    code = ("import gymnasium, sys; "
+            "env = gymnasium.make('trainer.hand.registration:HandManipulateBlockRotateX-v1'); "
+            "env.reset(seed=0); print(env.spec.id, 'torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, env={**os.environ, "PYTHONWARNINGS": "ignore"}).stdout
+    assert out.split() == ["HandManipulateBlockRotateX-v1", "False"]

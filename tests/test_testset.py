@@ -7,9 +7,7 @@ import collections
 import numpy as np
 import pytest
 
-from trainer.decompose import PROPER_SEQUENCES, decompose
-from trainer.rotations import angle_between
-from trainer.testset import (
+from trainer.evaluation.testset import (
     COUNTS,
     MARGIN,
     _arrays,
@@ -19,6 +17,8 @@ from trainer.testset import (
     read_arrays,
     subset,
 )
+from trainer.rotation.decompose import PROPER_SEQUENCES, decompose
+from trainer.rotation.quaternion import angle_between
 
 
 @pytest.fixture(scope="module")

@@ -8,17 +8,14 @@ same config on the default local process pool.
 
 from __future__ import annotations
 
-import csv
-import json
 import os
 import signal
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
+from run_records import assert_same_run, run_record
 
-from trainer.buffer_store import BufferMismatch, BufferStore
 from trainer.cli import main
 
 try:
@@ -27,38 +24,17 @@ except ImportError:  # pragma: no cover - depends on the install
     pytest.skip("ray is not installed (optional extra: pip install '.[ray]')",
                 allow_module_level=True)
 
-from trainer.ray_pool import RayWorkerPool
+from trainer.her.ray_pool import RayWorkerPool
 
 FLAGS = ["--task", "rotate-z", "--n-cycles", "2", "--n-batches", "2", "--batch-size", "32",
          "--hidden", "32", "--n-test-episodes", "2", "--buffer-size", "2000", "--no-progress",
          "--n-workers", "2", "--envs", "2"]
 STEPS = ["--steps", "800"]  # 2 epochs: a test round and a worker-state save in between
-ROW_KEYS = ("epoch", "env_steps", "test_success", "test_angle_error", "train_success",
-            "critic_loss", "actor_loss", "buffer_episodes")
 
 
 def train(out: Path, *extra: str) -> dict[str, Any]:
-    """Run the CLI into ``out``; what the run produced that must not depend on the backend."""
-    assert main(["train", "--out", str(out), *FLAGS, *extra]) == 0
-    state = json.loads((out / "resume" / "state.json").read_text())
-    buffer = BufferStore(state["run_id"]).load(state["env_steps"], state["buffer_n_stored"])
-    assert not isinstance(buffer, BufferMismatch), buffer
-    with (out / "progress.csv").open() as f:
-        rows = [{k: r[k] for k in ROW_KEYS} for r in csv.DictReader(f)]
-    return {"buffer": buffer, "rows": rows, "rng": state["rng"],
-            "worker_rng": state["worker_rng"],
-            "policy": (out / "candidate" / "policy.safetensors").read_bytes()}
-
-
-def assert_same_run(got: dict[str, Any], want: dict[str, Any]) -> None:
-    assert sorted(got["buffer"]) == sorted(want["buffer"])
-    for key, array in want["buffer"].items():
-        assert got["buffer"][key].dtype == array.dtype, key
-        assert np.array_equal(got["buffer"][key], array), f"buffer {key!r} differs"
-    assert int(got["buffer"]["n_stored"][0]) == 8  # 2 epochs x 2 cycles x 2 episodes
-    assert got["rows"] == want["rows"]
-    assert got["worker_rng"] == want["worker_rng"] and got["rng"] == want["rng"]
-    assert got["policy"] == want["policy"]
+    """Run the CLI into ``out`` with this module's flags (``run_records.run_record``)."""
+    return run_record(out, *FLAGS, *extra)
 
 
 @pytest.fixture(scope="module")
@@ -134,8 +110,8 @@ def test_an_actor_that_keeps_dying_stops_the_run(ray_instance, monkeypatch):
     """A worker that cannot even start (here: an unknown task) fails the run after
     MAX_RESTARTS replacements (1 here, to start fewer actors), with its own error as
     the cause, instead of looping."""
-    from trainer import ray_pool
-    from trainer.rollout import RolloutSpec
+    from trainer.her import ray_pool
+    from trainer.her.rollout import RolloutSpec
 
     monkeypatch.setattr(ray_pool, "MAX_RESTARTS", 1)
     spec = RolloutSpec("no-such-task", None, 1, 0, 10, 32, 3, 200.0, 5.0, 0.2, 0.3)

@@ -6,9 +6,10 @@ import csv
 import json
 
 import numpy as np
+from run_records import assert_same_run, run_record
 
-from trainer.checkpoint import Policy
 from trainer.cli import main
+from trainer.policy import Policy
 
 FLAGS = ["--task", "rotate-z", "--n-cycles", "2", "--n-batches", "2", "--batch-size", "32",
          "--hidden", "32", "--n-test-episodes", "2", "--buffer-size", "2000", "--no-progress"]
@@ -32,6 +33,15 @@ def test_two_cycles_then_resume(tmp_path):
     assert [int(r["env_steps"]) for r in rows] == [400, 800]
     state = json.loads((out / "resume" / "state.json").read_text())
     assert state["env_steps"] == 800 and state["buffer_n_stored"] == 8
+
+
+def test_an_interrupted_run_resumed_is_the_uninterrupted_run(tmp_path):
+    """Stopped after its first epoch and resumed: networks, optimisers, normaliser, buffer,
+    counters and every RNG come back, so the second epoch is the one it would have been."""
+    whole = run_record(tmp_path / "whole", "--steps", "800", *FLAGS)
+    halves = tmp_path / "halves"
+    assert main(["train", "--out", str(halves), "--steps", "400", *FLAGS]) == 0
+    assert_same_run(run_record(halves, "--steps", "800", "--resume", *FLAGS), whole)
 
 
 def test_same_seed_same_run(tmp_path):

@@ -24,8 +24,8 @@ from typing import Any
 import pytest
 
 from service.testing import RunningServer, serve, write_models
-from trainer.checkpoint import read_manifest
-from trainer.evaluate import record_evaluation
+from trainer.evaluation.held_out import record_evaluation
+from trainer.policy import read_manifest
 
 CHROMIUM = shutil.which("chromium")
 CHROMEDRIVER = shutil.which("chromedriver")

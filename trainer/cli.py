@@ -7,11 +7,12 @@ import dataclasses
 import json
 import logging
 import sys
-from pathlib import Path
 
 from trainer.backends import BACKENDS
-from trainer.config import TrainConfig
-from trainer.presets import PRESETS
+from trainer.evaluation.paper_tables import add_parser as add_tables
+from trainer.her.config import TrainConfig
+from trainer.her.presets import PRESETS
+from trainer.her.run_dir import STATE_JSON, RunDir
 
 
 def _add_config_flags(p: argparse.ArgumentParser) -> None:
@@ -34,14 +35,14 @@ def _add_config_flags(p: argparse.ArgumentParser) -> None:
 
 def cmd_train(args: argparse.Namespace) -> int:
     """A resumed run takes its saved config; flags given now override it."""
-    from trainer.train import train
+    from trainer.her.train import train
 
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
              if getattr(args, f.name, None) is not None}
     for flag, name in (("steps", "total_steps"), ("envs", "n_envs")):
         if getattr(args, flag) is not None:
             given[name] = getattr(args, flag)
-    state = Path(args.out) / "resume" / "state.json"
+    state = RunDir(args.out).state_dir / STATE_JSON
     if args.resume and args.preset is not None:
         raise ValueError("--preset starts a run; a resumed run keeps its saved config "
                          "(give single flags to change it)")
@@ -57,7 +58,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from trainer.evaluate import evaluate_policy, format_report, record_evaluation
+    from trainer.evaluation.held_out import evaluate_policy, format_report, record_evaluation
 
     result = evaluate_policy(args.model, episodes=args.episodes, workers=args.workers,
                              task=args.task)
@@ -71,7 +72,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_ship(args: argparse.Namespace) -> int:
-    from trainer.ship import describe, ship
+    from trainer.evaluation.ship import describe, ship
 
     result = ship(args.run, episodes=args.episodes, workers=args.workers)
     print(describe(result))
@@ -116,12 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=1)
     s.set_defaults(func=cmd_ship)
 
-    try:
-        from trainer.paper_tables import add_parser as add_tables
-    except ImportError:  # pragma: no cover - until the evaluation module exists
-        pass
-    else:
-        add_tables(sub)
+    add_tables(sub)
     return parser
 
 

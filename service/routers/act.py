@@ -36,7 +36,7 @@ async def act(body: ActRequest, state: ServiceDep) -> ActResponse:
             raise ApiError(422, "batch_too_large", f"batch of {rows} rows exceeds "
                            f"MAX_BATCH={state.settings.max_batch}", "observation")
     # Its own pool: a millisecond of inference never queues behind a video or an episode.
-    action = await state.act_pool.run(state.workers.act, body.model, body.observation,
+    action = await state.act_pool.run(state.jobs.act, body.model, body.observation,
                                       body.desired_goal)
     return ActResponse(model=body.model, sha256=policy.sha256, action=action,
                        elapsed_s=time.perf_counter() - start)

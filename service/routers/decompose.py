@@ -14,7 +14,7 @@ from fastapi import APIRouter
 from service.errors import responses
 from service.routers.common import invalid
 from service.schemas import DecomposeRequest, DecomposeResponse, axis_vectors
-from trainer import decompose as dec_lib
+from trainer.rotation import decompose as dec_lib
 
 router = APIRouter(tags=["decompose"])
 

@@ -19,7 +19,7 @@ from service.errors import ApiError, responses
 from service.render import RenderUnavailable
 from service.routers.common import invalid
 from service.schemas import EpisodeBody, EpisodeResponse, axis_vectors
-from trainer.executor import CHAIN_LENGTH, EpisodeRequest
+from trainer.chain.request import CHAIN_LENGTH, EpisodeRequest
 
 router = APIRouter(tags=["episode"])
 
@@ -49,7 +49,7 @@ def to_request(body: EpisodeBody, state: ServiceState, record: str | None = None
         record=record or body.record, budget=body.budget,
     )
     try:
-        state.workers.check(request)
+        state.jobs.check(request)
     except ValueError as exc:
         raise _invalid(exc, state) from None
     return request
@@ -77,7 +77,7 @@ async def episode(body: EpisodeBody, state: ServiceDep) -> EpisodeResponse:
     """Decompose the target, run every stage with its primitive, report how it went."""
     start = time.perf_counter()
     request = to_request(body, state)
-    record = await _run(state, state.workers.episode, request)
+    record = await _run(state, state.jobs.episode, request)
     state.metrics.observe_episode(body.policy, body.mode, record)
     record["trajectory"] = record["trajectory"] or None
     return EpisodeResponse(**record, elapsed_s=time.perf_counter() - start)
@@ -114,7 +114,7 @@ async def episode_video(
                        f"{settings.video_max_frames}", "max_frames")
     request = to_request(body, state, record="full")
     try:
-        gif, record = await _run(state, state.workers.video, request, size, max_frames,
+        gif, record = await _run(state, state.jobs.video, request, size, max_frames,
                                  gate=state.videos)
     except RenderUnavailable as exc:
         raise ApiError(503, "rendering_unavailable", str(exc)) from None

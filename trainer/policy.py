@@ -8,11 +8,9 @@ sizes, config, env steps, curve, evaluation, versions, sha256 of the weights).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import tempfile
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +20,10 @@ from safetensors import safe_open
 from safetensors.numpy import load_file as load_numpy
 from safetensors.numpy import save_file as save_numpy
 
-from trainer.networks import ACTION_DIM, GOAL_DIM, OBS_DIM, Actor, preprocess
+from trainer.files import sha256_file, versions, write_json
+from trainer.hand.constants import ACTION_DIM, GOAL_DIM, OBS_DIM, task_spec
+from trainer.her.config import TrainConfig
+from trainer.her.networks import Actor, preprocess
 
 WEIGHTS = "policy.safetensors"
 MANIFEST = "manifest.json"
@@ -33,43 +34,6 @@ INFERENCE_BLOCK = 16
 
 class CheckpointError(ValueError):
     """A checkpoint that is missing, tampered with, or of the wrong shape."""
-
-
-def versions() -> dict[str, str]:
-    """The versions that change results; every checkpoint records them."""
-    out = {}
-    for pkg in ("mujoco", "gymnasium", "gymnasium-robotics", "torch", "numpy"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = "absent"
-    return out
-
-
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write via a temp file and rename, so an interrupted save never leaves half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600: a container's non-root user must read models
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def write_json(path: Path, data: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode())
 
 
 def save_policy(
@@ -268,9 +232,6 @@ def save_untrained(out_dir: str | Path, task: str, hidden: int = 32, layers: int
     Tests and demos of the executor and the service need a model file before
     any trained one exists; this goes through exactly the same save path.
     """
-    from trainer.config import TrainConfig
-    from trainer.tasks import task_spec
-
     spec = task_spec(task)
     cfg = TrainConfig(task=task, seed=seed, hidden=hidden, layers=layers)
     torch.manual_seed(seed)
@@ -278,7 +239,8 @@ def save_untrained(out_dir: str | Path, task: str, hidden: int = 32, layers: int
     stats = {"o_mean": np.zeros(OBS_DIM), "o_std": np.ones(OBS_DIM),
              "g_mean": np.zeros(GOAL_DIM), "g_std": np.ones(GOAL_DIM)}
     weights = {k: v.detach().numpy() for k, v in actor.state_dict().items()}
-    manifest = {"name": Path(out_dir).name, "task": task, "axis": spec.axis, "start": spec.start,
-                "config": cfg.to_dict(), "env_steps": 0, "epochs": 0, "wall_s": 0.0,
-                "curve": {"env_steps": [], "test_success": []}, "untrained": True}
+    manifest: dict[str, Any] = {
+        "name": Path(out_dir).name, "task": task, "axis": spec.axis, "start": spec.start,
+        "config": cfg.to_dict(), "env_steps": 0, "epochs": 0, "wall_s": 0.0,
+        "curve": {"env_steps": [], "test_success": []}, "untrained": True}
     return save_policy(out_dir, weights, stats, manifest)

@@ -1,6 +1,6 @@
 """Training's Ray backend: the env workers as Ray actors, the learner in this process.
 
-Each actor hosts an ``EnvWorker`` (``trainer.rollout``), the same one the local
+Each actor hosts an ``EnvWorker`` (``trainer.her.rollout``), the same one the local
 process pool runs, so a seed and worker count give the same run on either
 backend. Weights and normaliser stats go into the object store once per
 broadcast (every actor reads the one copy); episodes come back as numpy arrays.
@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from trainer.backends import RAY_LOCAL_CPUS, connect_ray
-from trainer.rollout import REPLY_TIMEOUT_S, EnvWorker, Pool, RolloutSpec, worker_spec
+from trainer.her.rollout import REPLY_TIMEOUT_S, EnvWorker, Pool, RolloutSpec, worker_spec
 
 log = logging.getLogger("trainer")
 

@@ -18,18 +18,30 @@ gimbal lock. scipy's ``as_euler``/``as_davenport`` are not used: they warn and
 pick their own convention at gimbal lock, and we need the choice between the
 two equivalent angle triples to follow our stage-count rule.
 
-Quaternions are (w, x, y, z), as in :mod:`trainer.rotations`.
+Quaternions are (w, x, y, z), as in :mod:`trainer.rotation.quaternion`. A bad argument
+raises :class:`~trainer.rotation.validation.RequestError` naming it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Final
 
 import numpy as np
 
-from trainer.rotations import AXES, canonical, quat_from_axis_angle, quat_mul
+from trainer.rotation.quaternion import (
+    AXES,
+    Quat,
+    Vec3,
+    angle_between,
+    as_tuple,
+    as_vec3,
+    canonical,
+    quat_from_axis_angle,
+    quat_mul,
+)
+from trainer.rotation.validation import RequestError, check_quaternion, davenport_axes
 
 PROPER_SEQUENCES: tuple[str, ...] = ("zxz", "zyz", "xyx", "xzx", "yxy", "yzy")
 TAIT_BRYAN_SEQUENCES: tuple[str, ...] = ("xyz", "xzy", "yxz", "yzx", "zxy", "zyx")
@@ -46,13 +58,6 @@ dropped) into a stage under ANGLE_TOL, so < 3 * ANGLE_TOL; otherwise < 1e-9.
 The ``angles`` field keeps the exact values, so it always recomposes exactly.
 """
 
-ORTHO_TOL = 1e-9
-"""Largest ``|a1 . a2|`` / ``|a2 . a3|`` (unit axes) accepted as orthogonal.
-
-The solver relies on exact orthogonality; any skew shows up one-to-one as
-recomposition error, so it is kept at the precision we promise.
-"""
-
 _NOISE = 1e-12
 """Angles this close to 0 or +-pi are float noise and snapped (error <= 1e-12)."""
 
@@ -66,8 +71,8 @@ _TIE = 1e-12
 """Total rotations closer than this count as equal (then the first option wins)."""
 
 Quaternion = np.ndarray
-Vec3 = tuple[float, float, float]
-Quat4 = tuple[float, float, float, float]
+SequenceRule = Callable[[Any, Any, Sequence[str]], str]
+"""(target, initial, candidates) -> the chosen candidate: what ``sequence="auto"`` asks."""
 
 
 @dataclass(frozen=True)
@@ -77,7 +82,7 @@ class Stage:
     axis: str
     axis_vector: Vec3
     angle: float
-    goal: Quat4
+    goal: Quat
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -95,9 +100,9 @@ class Decomposition:
     sequence: str
     axes: tuple[Vec3, ...]
     angles: tuple[float, float, float]
-    initial: Quat4
-    target: Quat4
-    relative: Quat4
+    initial: Quat
+    target: Quat
+    relative: Quat
     stages: tuple[Stage, ...]
     recomposition_error: float
 
@@ -123,56 +128,24 @@ class Decomposition:
 # ---------------------------------------------------------------- validation
 
 
-def _as_quat(q: Any, name: str) -> Quaternion:
-    """A canonical unit quaternion, or ValueError saying what is wrong with ``q``."""
-    arr = np.asarray(q, dtype=np.float64)
-    if arr.shape != (4,):
-        raise ValueError(f"{name} quaternion must have shape (4,) (w, x, y, z), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} quaternion has non-finite values: {arr.tolist()}")
-    if np.linalg.norm(arr) < 1e-12:
-        raise ValueError(f"{name} quaternion has zero norm: {arr.tolist()}")
-    return canonical(arr)
-
-
-def _as_axis(v: Any, name: str) -> np.ndarray:
-    arr = np.asarray(v, dtype=np.float64)
-    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be a finite 3-vector, got {v!r}")
-    norm = np.linalg.norm(arr)
-    if norm < 1e-12:
-        raise ValueError(f"{name} has zero length")
-    return arr / norm
-
-
-def _davenport_axes(axes: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Unit axes (a1, a2, a3); ValueError unless a2 is orthogonal to a1 and a3.
-
-    Orthogonality is what makes three extrinsic rotations reach every
-    orientation (and what the solver's reduction needs).
-    """
-    if axes is None or len(axes) != 3:
-        raise ValueError("sequence='davenport' needs axes=(a1, a2, a3), three 3-vectors")
-    a1, a2, a3 = (_as_axis(v, f"Davenport axis a{i + 1}") for i, v in enumerate(axes))
-    for name, other in (("a1", a1), ("a3", a3)):
-        dot = float(np.dot(other, a2))
-        if abs(dot) > ORTHO_TOL:
-            raise ValueError(
-                f"Davenport axes must have the middle axis a2 orthogonal to {name}: "
-                f"|{name} . a2| = {abs(dot):.3g} > {ORTHO_TOL:g}"
-            )
-    return a1, a2, a3
+def _as_quat(q: Any, name: str) -> np.ndarray:
+    """A canonical unit quaternion, or RequestError saying what is wrong with ``q``."""
+    return canonical(check_quaternion(q, name))
 
 
 def _resolve_axes(sequence: str, axes: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if sequence == "davenport":
-        return _davenport_axes(axes)
+        if axes is None:
+            raise RequestError("axes", "sequence='davenport' needs axes=(a1, a2, a3), "
+                                       "three 3-vectors")
+        return davenport_axes(axes)
     if axes is not None:
-        raise ValueError(f"axes are only used with sequence='davenport', not {sequence!r}")
+        raise RequestError("axes", f"axes are only used with sequence='davenport', "
+                                   f"not {sequence!r}")
     if sequence not in SEQUENCES:
         upper = sequence.isupper()
         hint = " (upper case is intrinsic; only extrinsic is supported)" if upper else ""
-        raise ValueError(
+        raise RequestError("sequence",
             f"unknown sequence {sequence!r}{hint}; expected one of {', '.join(SEQUENCES)}, "
             "'auto' or 'davenport'"
         )
@@ -264,7 +237,8 @@ def axis_name(v: np.ndarray) -> str:
     return "[" + ", ".join(repr(round(float(c), 6)) for c in v) + "]"
 
 
-def _plan(axes: Sequence[np.ndarray], angles: Sequence[float]) -> list[tuple[np.ndarray, float]]:
+def _merge_stages(axes: Sequence[np.ndarray], angles: Sequence[float]
+                  ) -> list[tuple[np.ndarray, float]]:
     """(axis, angle) stages: drop |angle| < ANGLE_TOL, merge neighbours on one axis.
 
     Merging only happens once a stage between them was dropped (e.g. the middle
@@ -290,27 +264,17 @@ def _stages(initial: Quaternion, plan: Sequence[tuple[np.ndarray, float]]) -> tu
     return tuple(
         Stage(
             axis=axis_name(axis),
-            axis_vector=_vec(axis),
+            axis_vector=as_vec3(axis),
             angle=float(angle),
-            goal=_vec(goal),
+            goal=as_tuple(goal),
         )
         for (axis, angle), goal in zip(plan, goals, strict=True)
     )
 
 
-def _vec(v: np.ndarray) -> tuple[float, ...]:
-    return tuple(float(c) for c in v)
-
-
-def _error(q1: Quaternion, q2: Quaternion) -> float:
-    """Sign-invariant angle between two unit quaternions, accurate near 0.
-
-    ``rotations.angle_between`` goes through arccos, whose resolution near 0 is
-    about 1e-8 rad: too coarse to check 1e-9. atan2 of the relative
-    quaternion's vector and scalar parts is exact to rounding.
-    """
-    rel = quat_mul(np.asarray(q1, float) * np.array([1.0, -1.0, -1.0, -1.0]), q2)
-    return float(2.0 * np.arctan2(np.linalg.norm(rel[1:]), abs(rel[0])))
+def _error(reached: Quaternion, target: Quaternion) -> float:
+    """The recomposition error: the sign-invariant angle, exact near 0 (``angle_between``)."""
+    return float(angle_between(reached, target))
 
 
 def _total(plan: Sequence[tuple[np.ndarray, float]]) -> float:
@@ -335,7 +299,7 @@ def decompose(
     axes: Any = None,
     split_large: bool = False,
     candidates: Sequence[str] = PROPER_SEQUENCES,
-    rule: Callable[[Any, Any, Sequence[str]], str] | None = None,
+    rule: SequenceRule | None = None,
 ) -> Decomposition:
     """Split ``target`` (reached from ``initial``) into extrinsic one-axis stages.
 
@@ -355,20 +319,21 @@ def decompose(
         sequence = choose_sequence(q_target, q_initial, candidates, rule)
     a1, a2, a3 = _resolve_axes(sequence, axes)
     relative = canonical(quat_mul(q_target, q_initial * np.array([1.0, -1.0, -1.0, -1.0])))
-    best_angles, best_plan = None, None
-    for angles in _angle_triples(relative, a1, a2, a3):
-        plan = _plan((a1, a2, a3), angles)
-        if best_plan is None or _better(plan, best_plan):
+    triples = _angle_triples(relative, a1, a2, a3)
+    best_angles, best_plan = triples[0], _merge_stages((a1, a2, a3), triples[0])
+    for angles in triples[1:]:
+        plan = _merge_stages((a1, a2, a3), angles)
+        if _better(plan, best_plan):
             best_angles, best_plan = angles, plan
     stages = _stages(q_initial, best_plan)
     reached = np.asarray(stages[-1].goal) if stages else q_initial
     dec = Decomposition(
         sequence=sequence,
-        axes=(_vec(a1), _vec(a2), _vec(a3)),
-        angles=tuple(float(t) for t in best_angles),
-        initial=_vec(q_initial),
-        target=_vec(q_target),
-        relative=_vec(relative),
+        axes=(as_vec3(a1), as_vec3(a2), as_vec3(a3)),
+        angles=(float(best_angles[0]), float(best_angles[1]), float(best_angles[2])),
+        initial=as_tuple(q_initial),
+        target=as_tuple(q_target),
+        relative=as_tuple(relative),
         stages=stages,
         recomposition_error=_error(reached, q_target),
     )
@@ -419,25 +384,25 @@ def fewest_stages_rule(target: Any, initial: Any, candidates: Sequence[str]) -> 
     return best_name
 
 
-DEFAULT_RULE: Callable[[Any, Any, Sequence[str]], str] = fewest_stages_rule
-"""Rule behind ``sequence="auto"``; replace it (e.g. by one learned from
-evaluation results) by assigning this name or passing ``rule=``."""
+DEFAULT_RULE: Final[SequenceRule] = fewest_stages_rule
+"""The rule behind ``sequence="auto"`` when none is passed. A constant: the service runs
+decompositions on many threads at once, so another rule (one learned from evaluation
+results, say) is passed per call as ``rule=`` (the executor takes one too), never
+assigned here."""
 
 
 def choose_sequence(
     target: Any,
     initial: Any = None,
     candidates: Sequence[str] = PROPER_SEQUENCES,
-    rule: Callable[[Any, Any, Sequence[str]], str] | None = None,
+    rule: SequenceRule | None = None,
 ) -> str:
-    """The sequence ``sequence="auto"`` uses: ``rule`` (default DEFAULT_RULE) over candidates.
-
-    DEFAULT_RULE is looked up at call time, so reassigning it changes "auto".
-    """
+    """The sequence ``sequence="auto"`` uses: ``rule`` (default DEFAULT_RULE) over candidates."""
     candidates = tuple(candidates)
     for name in candidates:
         if name not in SEQUENCES:
-            raise ValueError(f"unknown candidate sequence {name!r}; expected some of {SEQUENCES}")
+            raise RequestError("sequence", f"unknown candidate sequence {name!r}; expected "
+                                           f"some of {SEQUENCES}")
     if not candidates:
         raise ValueError("choose_sequence needs at least one candidate sequence")
     q_target = _as_quat(target, "target")

@@ -7,7 +7,7 @@ a seed and worker count.
 
 One worker implementation, ``EnvWorker``, runs behind every backend: a spawned
 process and a pipe here (``WorkerPool``, the default), or a Ray actor
-(``trainer.ray_pool.RayWorkerPool``, ``--backend ray``). Both pools take the same
+(``trainer.her.ray_pool.RayWorkerPool``, ``--backend ray``). Both pools take the same
 commands through ``EnvWorker.handle``, so a seed and worker count give the same
 episodes whatever the backend (``tests/test_train_ray.py``).
 """
@@ -16,13 +16,15 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from multiprocessing.connection import Connection
 from typing import Any
 
 import numpy as np
 
-from trainer.rotations import angle_between
+from trainer.hand.constants import ACTION_DIM, GOAL_DIM, GOAL_QUAT
+from trainer.rotation.quaternion import angle_between
 
 
 @dataclass
@@ -40,16 +42,21 @@ class RolloutSpec:
     random_eps: float
 
 
-def run_episodes(envs: list, actor_fn, T: int, explore_fn=None,
-                 seeds=None) -> dict[str, np.ndarray]:
+Actor = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""A batch policy: (observations (B, 61), goals (B, 7)) -> actions (B, 20)."""
+
+
+def run_episodes(envs: Sequence[Any], actor_fn: Actor, T: int,
+                 explore_fn: Callable[[np.ndarray], np.ndarray] | None = None,
+                 seeds: Sequence[int] | None = None) -> dict[str, np.ndarray]:
     """Run one episode per env side by side; actions for all envs come from one batch call."""
     n = len(envs)
     obs = [env.reset(seed=None if seeds is None else int(seeds[i]))[0]
            for i, env in enumerate(envs)]
     o = np.zeros((n, T + 1, obs[0]["observation"].shape[0]), np.float64)
-    ag = np.zeros((n, T + 1, 7), np.float64)
-    g = np.zeros((n, T, 7), np.float64)
-    u = np.zeros((n, T, 20), np.float64)
+    ag = np.zeros((n, T + 1, GOAL_DIM), np.float64)
+    g = np.zeros((n, T, GOAL_DIM), np.float64)
+    u = np.zeros((n, T, ACTION_DIM), np.float64)
     success = np.zeros(n)
     for i, ob in enumerate(obs):
         o[i, 0], ag[i, 0] = ob["observation"], ob["achieved_goal"]
@@ -64,9 +71,9 @@ def run_episodes(envs: list, actor_fn, T: int, explore_fn=None,
             success[i] = info["is_success"]
         g[:, t] = goals
         u[:, t] = act
-    err = angle_between(ag[:, T, 3:], goals[:, 3:])
+    err = angle_between(ag[:, T, GOAL_QUAT], goals[:, GOAL_QUAT])
     # the rotation the episode asked for, from the settled start to the goal
-    goal_angle = angle_between(ag[:, 0, 3:], goals[:, 3:])
+    goal_angle = angle_between(ag[:, 0, GOAL_QUAT], goals[:, GOAL_QUAT])
     dropped = np.array([bool(getattr(env, "cube_dropped", lambda: False)()) for env in envs])
     return {"o": o.astype(np.float32), "ag": ag.astype(np.float32), "g": g.astype(np.float32),
             "u": u.astype(np.float32), "success": success, "angle_error": err,
@@ -95,8 +102,8 @@ class EnvWorker:
         os.environ.setdefault("OMP_NUM_THREADS", "1")
         import torch
 
-        from trainer.networks import Actor
-        from trainer.tasks import make_env
+        from trainer.hand.env import make_env
+        from trainer.her.networks import Actor
 
         torch.set_num_threads(1)
         self.spec = spec
@@ -110,12 +117,11 @@ class EnvWorker:
         self.rng = np.random.default_rng([spec.seed, 77, index])
         self.actor = Actor(spec.hidden, spec.layers)
 
-    def policy(self, weights: dict[str, np.ndarray],
-               stats: dict[str, np.ndarray]) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    def policy(self, weights: dict[str, np.ndarray], stats: dict[str, np.ndarray]) -> Actor:
         """The actor with these weights and normaliser stats, as a batch (o, g) -> u."""
         import torch
 
-        from trainer.networks import preprocess
+        from trainer.her.networks import preprocess
 
         spec = self.spec
         self.actor.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
@@ -177,7 +183,7 @@ class EnvWorker:
         raise ValueError(f"unknown worker command {cmd!r}")
 
 
-def _worker_main(conn, spec: RolloutSpec, index: int) -> None:
+def _worker_main(conn: Connection, spec: RolloutSpec, index: int) -> None:
     worker = EnvWorker(spec, index)
     while True:
         cmd, payload = conn.recv()
@@ -268,7 +274,7 @@ def make_pool(spec: RolloutSpec, n_workers: int, backend: str = "local",
 
     check_backend(backend, address)
     if backend == "ray":
-        from trainer.ray_pool import RayWorkerPool
+        from trainer.her.ray_pool import RayWorkerPool
 
         return RayWorkerPool(spec, n_workers, address)
     return WorkerPool(spec, n_workers)

@@ -10,7 +10,8 @@ import numpy as np
 import torch
 from torch import nn
 
-OBS_DIM, GOAL_DIM, ACTION_DIM = 61, 7, 20
+from trainer.hand.constants import ACTION_DIM, GOAL_DIM, OBS_DIM
+from trainer.her.normalizer import normalize
 
 
 def mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
@@ -26,8 +27,8 @@ def mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
 class Actor(nn.Module):
     """pi(o, g) in [-1, 1]^20 (tanh output, max_u = 1)."""
 
-    def __init__(self, hidden: int = 256, layers: int = 3,
-                 obs_dim: int = OBS_DIM, goal_dim: int = GOAL_DIM, act_dim: int = ACTION_DIM):
+    def __init__(self, hidden: int = 256, layers: int = 3, obs_dim: int = OBS_DIM,
+                 goal_dim: int = GOAL_DIM, act_dim: int = ACTION_DIM) -> None:
         super().__init__()
         self.net = mlp(obs_dim + goal_dim, act_dim, hidden, layers)
 
@@ -38,8 +39,8 @@ class Actor(nn.Module):
 class Critic(nn.Module):
     """Q(o, g, u); the learner clips its targets to [-1/(1-gamma), 0]."""
 
-    def __init__(self, hidden: int = 256, layers: int = 3,
-                 obs_dim: int = OBS_DIM, goal_dim: int = GOAL_DIM, act_dim: int = ACTION_DIM):
+    def __init__(self, hidden: int = 256, layers: int = 3, obs_dim: int = OBS_DIM,
+                 goal_dim: int = GOAL_DIM, act_dim: int = ACTION_DIM) -> None:
         super().__init__()
         self.net = mlp(obs_dim + goal_dim + act_dim, 1, hidden, layers)
 
@@ -53,6 +54,6 @@ def preprocess(
     """Clip raw inputs, normalise o and g with their own stats, concatenate (float32)."""
     o = np.clip(o, -clip_obs, clip_obs)
     g = np.clip(g, -clip_obs, clip_obs)
-    on = np.clip((o - stats["o_mean"]) / stats["o_std"], -clip_norm, clip_norm)
-    gn = np.clip((g - stats["g_mean"]) / stats["g_std"], -clip_norm, clip_norm)
+    on = normalize(o, stats["o_mean"], stats["o_std"], clip_norm)
+    gn = normalize(g, stats["g_mean"], stats["g_std"], clip_norm)
     return np.concatenate([on, gn], axis=-1).astype(np.float32)

@@ -4,9 +4,9 @@ All tasks keep gymnasium-robotics' ``MujocoHandBlockEnv`` dynamics unchanged
 (same XML, 20 substeps, 100-step episodes, sparse reward, position ignored).
 What differs from upstream, and why:
 
-- success and reward use the sign-invariant angle (``rotations.angle_between``):
+- success and reward use the sign-invariant angle (``trainer.rotation.quaternion.angle_between``):
   upstream scores q and -q as 2 pi apart, so ~18% of random-policy steps are
-  mislabelled (FACTS: sign bug);
+  mislabelled;
 - the observation is read through precomputed qpos/qvel indices instead of 48
   name look-ups per step (bitwise identical, see ``tests/test_tasks.py``);
 - ``step`` skips upstream's per-step re-derivation of the actuator ranges;
@@ -24,10 +24,8 @@ Start poses for RotateX/RotateY (``start=``), a choice that matters for chaining
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
-import gymnasium
 import mujoco
 import numpy as np
 
@@ -39,44 +37,20 @@ except ImportError:  # pragma: no cover
     pass
 from gymnasium_robotics.envs.shadow_dexterous_hand.manipulate_block import MujocoHandBlockEnv
 
-from trainer.rotations import quat_from_axis_angle, quat_mul, within_threshold
-
-GoalMode = Literal["x", "y", "z", "parallel", "xyz"]
-StartMode = Literal["identity", "yaw", "quarter", "upstream"]
-
-EPISODE_STEPS = 100
-DROP_HEIGHT = 0.1
-"""World z (m) of the cube's centre under which it has left the palm (on the palm ~0.16+)."""
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    """A named task: which goals it draws and where the cube starts."""
-
-    name: str
-    goal: GoalMode
-    start: StartMode
-    axis: str | None
-    gym_id: str
-
-
-TASKS: dict[str, TaskSpec] = {
-    "rotate-x": TaskSpec("rotate-x", "x", "yaw", "x", "HandManipulateBlockRotateX-v1"),
-    "rotate-y": TaskSpec("rotate-y", "y", "yaw", "y", "HandManipulateBlockRotateY-v1"),
-    "rotate-z": TaskSpec("rotate-z", "z", "upstream", "z", "DavenportRotateZ-v1"),
-    "rotate-parallel": TaskSpec(
-        "rotate-parallel", "parallel", "upstream", None, "DavenportRotateParallel-v1"
-    ),
-    "rotate-xyz": TaskSpec("rotate-xyz", "xyz", "upstream", None, "DavenportRotateXYZ-v1"),
-}
-
-
-def task_spec(name: str) -> TaskSpec:
-    """Look a task up by name, naming the known ones when it is unknown."""
-    try:
-        return TASKS[name]
-    except KeyError:
-        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}") from None
+from trainer.hand.constants import (
+    ACTION_DIM,
+    CUBE_POSE,
+    CUBE_POSITION,
+    DROP_HEIGHT,
+    GOAL_QUAT,
+    JOINT_QPOS,
+    ON_PALM_HEIGHT,
+    SETTLE_STEPS,
+    GoalMode,
+    StartMode,
+    task_spec,
+)
+from trainer.rotation.quaternion import quat_from_axis_angle, quat_mul, within_threshold
 
 
 class HandRotateEnv(MujocoHandBlockEnv):
@@ -152,24 +126,27 @@ class HandRotateEnv(MujocoHandBlockEnv):
         ctrl = self._ctrl_center + action * self._ctrl_half
         self.data.ctrl[:] = np.clip(ctrl, self._ctrl_lo, self._ctrl_hi)
 
-    def step(self, action: np.ndarray) -> tuple[dict, float, bool, bool, dict[str, Any]]:
+    def step(self, action: np.ndarray
+             ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         action = np.asarray(action, dtype=np.float64)
-        if action.shape != (20,):
-            raise ValueError(f"action must have shape (20,), got {action.shape}")
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
         self._set_action(np.clip(action, -1.0, 1.0))
         mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
         if self.render_mode == "human":
             self.render()
         obs = self._get_obs()
-        success = float(within_threshold(obs["achieved_goal"][3:], self.goal[3:]))
+        success = float(within_threshold(obs["achieved_goal"][GOAL_QUAT], self.goal[GOAL_QUAT]))
         info = {"is_success": success}
         return obs, success - 1.0, False, False, info
 
     # ------------------------------------------------------------ goal and metric
     def _is_success(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
-        return within_threshold(achieved_goal[..., 3:], desired_goal[..., 3:]).astype(np.float32)
+        return within_threshold(achieved_goal[..., GOAL_QUAT],
+                                desired_goal[..., GOAL_QUAT]).astype(np.float32)
 
-    def compute_reward(self, achieved_goal, goal, info) -> np.ndarray:
+    def compute_reward(self, achieved_goal: np.ndarray, goal: np.ndarray,
+                       info: Any) -> np.ndarray:
         """Sparse reward, 0 on success else -1, vectorised over leading axes (HER uses it)."""
         return self._is_success(achieved_goal, goal) - 1.0
 
@@ -194,11 +171,15 @@ class HandRotateEnv(MujocoHandBlockEnv):
         pos += self.np_random.normal(size=3, scale=0.005)
         self._start_quat = quat / np.linalg.norm(quat)
         self.data.qpos[self._obj_qpos] = np.concatenate([pos, self._start_quat])
-        for _ in range(10):
-            self._set_action(np.zeros(20))
+        self._settle()
+        return bool(self.data.site_xpos[self._center_site, 2] > ON_PALM_HEIGHT)
+
+    def _settle(self) -> None:
+        """SETTLE_STEPS steps with the hand at rest, so a newly placed cube lies still."""
+        for _ in range(SETTLE_STEPS):
+            self._set_action(np.zeros(ACTION_DIM))
             mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
         mujoco.mj_forward(self.model, self.data)
-        return bool(self.data.site_xpos[self._center_site, 2] > 0.04)
 
     def _sample_goal(self) -> np.ndarray:
         if self.goal_mode not in ("x", "y"):
@@ -227,10 +208,22 @@ class HandRotateEnv(MujocoHandBlockEnv):
         q = np.asarray(quat, dtype=np.float64)
         self.data.qpos[self._obj_qpos.start + 3 : self._obj_qpos.stop] = q / np.linalg.norm(q)
         self.data.qvel[self._obj_qvel] = 0.0
-        for _ in range(10):
-            self._set_action(np.zeros(20))
-            mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
-        mujoco.mj_forward(self.model, self.data)
+        self._settle()
+
+    def bind_render_context(self) -> None:
+        """Make this env's offscreen GL context current on the calling thread (an EGL
+        context belongs to the thread that made it current; the service renders on its
+        pool threads). Needs ``render_mode="rgb_array"``."""
+        self.mujoco_renderer._get_viewer("rgb_array").make_context_current()
+
+    def show_observation(self, observation: np.ndarray, goal_quat: np.ndarray) -> None:
+        """Pose the hand and the cube as a recorded observation has them, the goal marker at
+        ``goal_quat`` beside the cube: a kinematic replay (nothing is simulated) for
+        rendering a recorded episode."""
+        obs = np.asarray(observation, dtype=np.float64)
+        self.data.qpos[self._robot_qpos_idx] = obs[JOINT_QPOS]
+        self.data.qpos[self._obj_qpos] = obs[CUBE_POSE]
+        self.goal = np.concatenate([obs[CUBE_POSITION], np.asarray(goal_quat, np.float64)])
 
 
 def make_env(task: str, render_mode: str | None = None, **kwargs: Any) -> HandRotateEnv:
@@ -239,15 +232,3 @@ def make_env(task: str, render_mode: str | None = None, **kwargs: Any) -> HandRo
     start = kwargs.pop("start", spec.start)
     return HandRotateEnv(goal_mode=spec.goal, start=start, render_mode=render_mode, **kwargs)
 
-
-def register() -> None:
-    """Register every task with gymnasium (idempotent); ``import trainer`` calls it."""
-    for spec in TASKS.values():
-        if spec.gym_id in gymnasium.registry:
-            continue
-        gymnasium.register(
-            id=spec.gym_id,
-            entry_point="trainer.tasks:HandRotateEnv",
-            kwargs={"goal_mode": spec.goal, "start": spec.start},
-            max_episode_steps=EPISODE_STEPS,
-        )

@@ -7,7 +7,8 @@ test success is the best so far, the shipped policy. Every
 ``checkpoint_every_s`` (and at the end) the full training state is written
 under ``<out>/resume/`` so ``--resume`` continues the run, on this machine or
 another; the replay buffer goes to the user's cache, keyed by the run's id
-(``trainer.buffer_store``), never into the work tree.
+(``trainer.her.buffer_store``), never into the work tree. What the files are, and
+where, is ``trainer.her.run_dir``; this module is the loop.
 
 The best policy by test success goes to ``<out>/candidate/``, not to ``<out>``
 itself: ten or twenty test episodes an epoch are too few to ship on, so
@@ -17,8 +18,6 @@ replaces the shipped policy in ``<out>`` only when it is better.
 
 from __future__ import annotations
 
-import csv
-import json
 import logging
 import signal
 import threading
@@ -28,27 +27,20 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file as load_torch
-from safetensors.torch import save_file as save_torch
 
 from trainer.backends import check_backend
-from trainer.buffer_store import BufferMismatch, BufferStore, new_run_id
-from trainer.checkpoint import MANIFEST, save_policy, versions, write_json
-from trainer.config import TrainConfig
-from trainer.ddpg import DDPGLearner
-from trainer.networks import ACTION_DIM, GOAL_DIM, OBS_DIM
-from trainer.presets import preset_name
-from trainer.replay import EpisodeBuffer, sample_her
-from trainer.rollout import Pool, RolloutSpec, make_pool
-from trainer.tasks import make_env, task_spec
+from trainer.files import versions
+from trainer.hand.constants import ACTION_DIM, GOAL_DIM, OBS_DIM, task_spec
+from trainer.hand.env import make_env
+from trainer.her.buffer_store import BufferMismatch, new_run_id
+from trainer.her.config import TrainConfig
+from trainer.her.ddpg import DDPGLearner
+from trainer.her.presets import preset_name
+from trainer.her.replay import EpisodeBuffer, sample_her
+from trainer.her.rollout import Pool, RolloutSpec, make_pool
+from trainer.her.run_dir import SMOOTH, RunDir
 
 log = logging.getLogger("trainer")
-
-PROGRESS_FIELDS = ["epoch", "env_steps", "wall_s", "test_success", "test_angle_error",
-                   "train_success", "critic_loss", "actor_loss", "steps_per_s", "buffer_episodes"]
-SMOOTH = 3  # epochs averaged to pick the best checkpoint; 10 tests an epoch are noisy
-CANDIDATE = "candidate"  # <out>/candidate: the run's best policy, not yet shipped
-SNAPSHOTS = "snapshots"  # <out>/snapshots/<env_steps>: the policy every snapshot_every steps
 
 
 class _Progress:
@@ -98,39 +90,6 @@ class _StopRequest:
             signal.signal(sig, old)
 
 
-def _read_progress(path: Path) -> list[dict[str, float]]:
-    if not path.is_file():
-        return []
-    with path.open() as f:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
-
-
-def plot_curve(progress_csv: Path, out_png: Path, title: str) -> None:
-    """Test success against env steps, the paper's Figure 2 view of a run."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = _read_progress(progress_csv)
-    if not rows:
-        return
-    steps = np.array([r["env_steps"] for r in rows]) / 1e6
-    succ = np.array([r["test_success"] for r in rows])
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=110)
-    ax.plot(steps, succ, color="tab:blue", alpha=0.35, lw=1, label="test success (epoch)")
-    if len(succ) >= SMOOTH:
-        k = np.convolve(succ, np.ones(SMOOTH) / SMOOTH, mode="valid")
-        ax.plot(steps[SMOOTH - 1:], k, color="tab:blue", lw=2, label=f"mean of {SMOOTH}")
-    ax.set(xlabel="env steps (millions)", ylabel="success rate", ylim=(-0.02, 1.02), title=title)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_png)
-    plt.close(fig)
-
-
 class Trainer:
     """One run: the learner here, the env workers on ``backend``.
 
@@ -147,9 +106,8 @@ class Trainer:
         check_backend(backend, address)
         self.backend, self.address = backend, address
         self.cfg = cfg
-        self.out = Path(out_dir)
-        self.state_dir = self.out / "resume"
-        self.progress_csv = self.out / "progress.csv"
+        self.run_dir = RunDir(out_dir, buffer_root)
+        self.out = self.run_dir.out
         self.progress_enabled = progress
         self.keep_buffer = keep_buffer
         self.spec = task_spec(cfg.task)
@@ -164,13 +122,12 @@ class Trainer:
         self.env_steps = 0
         self.wall_s = 0.0
         self.best = -1.0
-        self.worker_rng: list[dict] | None = None
-        self.buffer_root = buffer_root
+        self.worker_rng: list[dict[str, Any]] | None = None
         self.run_id = new_run_id(cfg.task, cfg.seed)
         self.legacy_replay: Path | None = None
         if resume:
             self._load_state()
-        elif self.progress_csv.exists():
+        elif self.run_dir.holds_run():
             raise FileExistsError(
                 f"{self.out} already holds a run; pass --resume to continue it "
                 "or pick another --out"
@@ -196,7 +153,7 @@ class Trainer:
                 self.wall_s += time.monotonic() - t0
                 row.update(epoch=self.epoch, env_steps=self.env_steps, wall_s=round(self.wall_s, 2),
                            steps_per_s=round(cfg.steps_per_epoch / (time.monotonic() - t0), 1))
-                self._append_progress(row)
+                self.run_dir.append_progress(row)
                 self._maybe_save_best()
                 bar.update(cfg.steps_per_epoch, test=f"{row['test_success']:.2f}",
                            sps=f"{row['steps_per_s']:.0f}", best=f"{self.best:.2f}")
@@ -215,25 +172,29 @@ class Trainer:
             stop.restore()
             bar.close()
             pool.close()
-        plot_curve(self.progress_csv, self.out / "curve.png", f"{cfg.task} (HER+DDPG)")
+        self.run_dir.plot(self._title())
         return {"epoch": self.epoch, "env_steps": self.env_steps, "best_success": self.best,
                 "wall_s": self.wall_s}
 
-    def _stats(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    def _title(self) -> str:
+        return f"{self.cfg.task} (HER+DDPG)"
+
+    def _actor_and_stats(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        """The actor's weights and a copy of the normaliser stats: the policy as it is now."""
         stats = {k: v.copy() for k, v in self.learner.norm_stats().items()}
         return self.learner.actor_weights(), stats
 
     def _epoch(self, pool: Pool) -> dict[str, Any]:
         cfg = self.cfg
         closs, aloss, train_succ = [], [], []
-        pool.broadcast("rollout", self._stats())
+        pool.broadcast("rollout", self._actor_and_stats())
         for cycle in range(cfg.n_cycles):
             episodes = pool.gather_episodes()
             self._store(episodes)
             train_succ.append(float(episodes["success"].mean()))
             last = cycle == cfg.n_cycles - 1
             if cfg.overlap and not last:
-                pool.broadcast("rollout", self._stats())
+                pool.broadcast("rollout", self._actor_and_stats())
             for _ in range(cfg.n_batches):
                 batch = self.buffer.sample(cfg.batch_size, self.rng, self.reward_env.compute_reward,
                                            self.future_p)
@@ -242,10 +203,10 @@ class Trainer:
                 aloss.append(a)
             self.learner.update_targets()
             if not cfg.overlap and not last:
-                pool.broadcast("rollout", self._stats())
+                pool.broadcast("rollout", self._actor_and_stats())
         self.epoch += 1
         per = cfg.n_test_episodes // cfg.n_workers
-        pool.broadcast("test", (*self._stats(), per))
+        pool.broadcast("test", (*self._actor_and_stats(), per))
         parts = pool.gather()
         succ = np.concatenate([p["success"] for p in parts])
         err = np.concatenate([p["angle_error"] for p in parts])
@@ -263,18 +224,9 @@ class Trainer:
         self.learner.o_norm.update(np.clip(sample["o"], -self.cfg.clip_obs, self.cfg.clip_obs))
         self.learner.g_norm.update(np.clip(sample["g"], -self.cfg.clip_obs, self.cfg.clip_obs))
 
-    # --------------------------------------------------------------- persistence
-    def _append_progress(self, row: dict[str, Any]) -> None:
-        new = not self.progress_csv.exists()
-        self.out.mkdir(parents=True, exist_ok=True)
-        with self.progress_csv.open("a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=PROGRESS_FIELDS)
-            if new:
-                w.writeheader()
-            w.writerow({k: row[k] for k in PROGRESS_FIELDS})
-
+    # ------------------------------------------------------ what goes into the run dir
     def _manifest(self) -> dict[str, Any]:
-        rows = _read_progress(self.progress_csv)
+        rows = self.run_dir.progress()
         return {
             "name": self.out.name,
             "run_id": self.run_id,
@@ -293,17 +245,17 @@ class Trainer:
         }
 
     def _maybe_save_best(self) -> None:
-        rows = _read_progress(self.progress_csv)
+        rows = self.run_dir.progress()
         recent = [r["test_success"] for r in rows[-SMOOTH:]]
         score = float(np.mean(recent))
         if score >= self.best:
             self.best = score
-            actor, stats = self._stats()
+            actor, stats = self._actor_and_stats()
             manifest = self._manifest()
             manifest["selection"] = {"smoothed_test_success": score, "epochs_averaged": len(recent),
                                      "episodes_per_epoch": self.cfg.n_test_episodes}
             # keep a previous measured evaluation out: it belonged to other weights
-            save_policy(self.out / CANDIDATE, actor, stats, manifest)
+            self.run_dir.save_candidate(actor, stats, manifest)
 
     def _maybe_snapshot(self) -> None:
         """Keep the policy at every multiple of ``snapshot_every`` env steps (~0.6 MB each),
@@ -311,75 +263,47 @@ class Trainer:
         every, epoch = self.cfg.snapshot_every, self.cfg.steps_per_epoch
         if not every or self.env_steps // every == (self.env_steps - epoch) // every:
             return
-        actor, stats = self._stats()
-        save_policy(self.out / SNAPSHOTS / f"{self.env_steps:09d}", actor, stats,
-                    {**self._manifest(), "snapshot": True})
+        actor, stats = self._actor_and_stats()
+        self.run_dir.save_snapshot(self.env_steps, actor, stats,
+                                   {**self._manifest(), "snapshot": True})
 
     def _save_state(self, pool: Pool) -> None:
         pool.broadcast("get_rng")
         worker_rng = pool.gather()
-        self.state_dir.mkdir(parents=True, exist_ok=True)
-        tensors = self.learner.state_tensors()
-        save_torch(tensors, str(self.state_dir / "state.safetensors.tmp"))
-        (self.state_dir / "state.safetensors.tmp").replace(self.state_dir / "state.safetensors")
+        self.run_dir.save_state(self.learner.state_tensors())
         if self.keep_buffer:
-            self._buffer_store().save(self.buffer.arrays(), self.env_steps)
+            self.run_dir.buffer_store(self.run_id).save(self.buffer.arrays(), self.env_steps)
             if self.legacy_replay is not None:  # moved to the cache: out of the work tree
                 self.legacy_replay.unlink(missing_ok=True)
                 self.legacy_replay = None
-        write_json(self.state_dir / "state.json", {
+        self.run_dir.save_state_json({
             "run_id": self.run_id,
             "config": self.cfg.to_dict(), "epoch": self.epoch, "env_steps": self.env_steps,
             "wall_s": self.wall_s, "best": self.best, "rng": self.rng.bit_generator.state,
             "worker_rng": worker_rng, "buffer_n_stored": self.buffer.n_stored,
             "versions": versions(), "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         })
-        plot_curve(self.progress_csv, self.out / "curve.png", f"{self.cfg.task} (HER+DDPG)")
-        self._mark_run()
-
-    def _buffer_store(self) -> BufferStore:
-        return BufferStore(self.run_id, self.buffer_root)
-
-    def _mark_run(self) -> None:
-        """Tell this run's candidate and shipped manifests how far the run has got."""
-        for path in (self.out / CANDIDATE / MANIFEST, self.out / MANIFEST):
-            if not path.is_file():
-                continue
-            manifest = json.loads(path.read_text())
-            if manifest.get("run_id") != self.run_id:
-                continue  # shipped from an earlier run: its own record stays
-            manifest["run"] = self._run_info()
-            write_json(path, manifest)
+        self.run_dir.plot(self._title())
+        self.run_dir.mark_run(self.run_id, self._run_info())
 
     def _run_info(self) -> dict[str, Any]:
         return {"env_steps": self.env_steps, "total_steps": self.cfg.total_steps,
                 "finished": self.env_steps >= self.cfg.total_steps, "wall_s": round(self.wall_s, 1)}
 
     def _load_state(self) -> None:
-        path = self.state_dir / "state.json"
-        if not path.is_file():
-            raise FileNotFoundError(f"--resume: no training state at {path}")
-        state = json.loads(path.read_text())
+        state = self.run_dir.load_state()
         saved = TrainConfig.from_dict(state["config"])
         for key in ("task", "start", "n_envs", "n_workers", "hidden", "layers", "seed"):
             if getattr(saved, key) != getattr(self.cfg, key):
                 raise ValueError(f"--resume: {key} is {getattr(saved, key)!r} in the saved run, "
                                  f"{getattr(self.cfg, key)!r} now; they must match")
-        self.learner.load_state_tensors(load_torch(str(self.state_dir / "state.safetensors")))
+        self.learner.load_state_tensors(self.run_dir.load_state_tensors())
         self.epoch, self.env_steps = int(state["epoch"]), int(state["env_steps"])
         self.wall_s, self.best = float(state["wall_s"]), float(state["best"])
         self.rng.bit_generator.state = state["rng"]
         self.worker_rng = state["worker_rng"]
         self._load_buffer(state)
-        # Drop progress rows written after the saved state (an interrupted epoch's rows).
-        rows = [r for r in _read_progress(self.progress_csv) if r["epoch"] <= self.epoch]
-        if self.progress_csv.exists():
-            self.progress_csv.unlink()
-            ints = ("epoch", "env_steps", "buffer_episodes")
-            for r in rows:
-                self._append_progress(
-                    {k: int(r[k]) if k in ints else r[k] for k in PROGRESS_FIELDS})
-
+        self.run_dir.truncate_progress(self.epoch)
 
     def _load_buffer(self, state: dict[str, Any]) -> None:
         """The saved episodes if they belong to this run at this step, else an empty buffer.
@@ -388,19 +312,14 @@ class Trainer:
         a state saved before run ids existed finds its buffer beside it, once.
         """
         n_stored = int(state["buffer_n_stored"])
+        found: dict[str, np.ndarray] | BufferMismatch
         if "run_id" in state:
             self.run_id = str(state["run_id"])
-            found = self._buffer_store().load(self.env_steps, n_stored)
+            found = self.run_dir.buffer_store(self.run_id).load(self.env_steps, n_stored)
         else:
-            legacy = self.state_dir / "replay.npz"
-            found = BufferMismatch(f"no replay buffer at {legacy}")
-            if legacy.is_file():
-                with np.load(legacy, allow_pickle=False) as data:
-                    arrays = {k: data[k] for k in data.files}
-                found = arrays if int(arrays["n_stored"][0]) == n_stored else BufferMismatch(
-                    f"{legacy} is from another save ({int(arrays['n_stored'][0])} episodes "
-                    f"stored, the state says {n_stored})")
-                self.legacy_replay = legacy
+            found = self.run_dir.load_legacy_buffer(n_stored)
+            if self.run_dir.legacy_replay.is_file():
+                self.legacy_replay = self.run_dir.legacy_replay
         if isinstance(found, BufferMismatch):
             log.warning("%s: resuming with an EMPTY replay buffer (the networks, optimisers "
                         "and normaliser are restored; early updates see only new episodes)",

@@ -1,4 +1,7 @@
-"""Measured success of a policy on its own task, with seeds training never draws.
+"""Measured success of a policy on held-out episodes of its own task (``trainer evaluate``).
+
+What ``trainer ship`` compares a candidate by, and what a manifest records under
+``evaluations``; the paper's tables are the other evaluation (``paper_tables``).
 
 Training envs are seeded from small integers; evaluation episodes are reset
 with seeds from ``EVAL_SEED_BASE`` on, one per episode, so a result names
@@ -16,9 +19,11 @@ from typing import Any
 
 import numpy as np
 
-from trainer.checkpoint import MANIFEST, Policy, read_manifest, write_json
-from trainer.rollout import run_episodes
-from trainer.tasks import EPISODE_STEPS, make_env
+from trainer.files import write_json
+from trainer.hand.constants import EPISODE_STEPS
+from trainer.hand.env import make_env
+from trainer.her.rollout import run_episodes
+from trainer.policy import MANIFEST, Policy, read_manifest
 
 EVAL_SEED_BASE = 1_000_000
 BATCH = 10  # episodes stepped side by side, the policy queried once per step for all

@@ -4,13 +4,13 @@ Runs the chained method (open loop, each of the six proper sequences on its own
 cases; optionally the large-rotation split and closed loop) and the end-to-end
 baselines (the rotate-xyz model on the xyz suite, rotate-parallel on the
 parallel suite, with the chain's budget of 3 stages and with one stage's) on
-the stored test set (``trainer.testset``), then writes into ``--out``:
+the stored test set (``trainer.evaluation.testset``), then writes into ``--out``:
 
 - ``paper_tables.md``: Tables II and III, our success beside the paper's;
 - ``paper_tables.json``: the tables, run metadata and every per-case record;
 - ``paper_tables.png``: a grouped bar plot of the same.
 
-The core, ``evaluate``, takes an *episode runner* (``backends.Runner``: a
+The core, ``run_jobs``, takes an *episode runner* (``runners.Runner``: a
 callable ``list[EpisodeRequest] -> list[dict]``) and calls it on chunks of
 requests from a few threads, so worker processes, Ray actors or an HTTP client
 (on the service side; ``trainer`` imports nothing from ``service``) all plug
@@ -26,7 +26,6 @@ cases of each cell) for anything short of the real run.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import logging
 import time
@@ -36,9 +35,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from trainer.backends import BACKENDS, Runner, available_models, default_workers, make_runner
-from trainer.executor import CHAINED, EpisodeRequest
-from trainer.testset import DEFAULT_PATH, PROPER, Case, load_testset
+from trainer.backends import BACKENDS, default_workers
+from trainer.chain.request import CHAINED, EpisodeRequest
+from trainer.evaluation.runners import Runner, available_models, make_runner
+from trainer.evaluation.testset import DEFAULT_PATH, PROPER, Case, load_testset
+from trainer.files import sha256_file, versions
+from trainer.hand.constants import PRIMITIVE_AXES
 
 log = logging.getLogger(__name__)
 
@@ -58,7 +60,6 @@ PAPER: dict[str, dict[str, tuple[float, float, float]]] = {
 TABLE_TITLE = {"xyz": "Table II: comparable to RotateXYZ",
                "parallel": "Table III: comparable to RotateParallel"}
 SUITE_E2E_TASK = {"xyz": "rotate-xyz", "parallel": "rotate-parallel"}
-PRIMITIVE_AXIS = {"rotate-x": "x", "rotate-y": "y", "rotate-z": "z"}
 DEFAULT_CHUNK = 32
 """Episodes per runner call: stepped side by side, one batched actor call per step."""
 
@@ -125,7 +126,7 @@ def _e2e_model(models: dict[str, dict[str, Any]], suite: str) -> str | None:
 def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dict[str, Any]],
                steps_per_stage: int = 100) -> tuple[list[Job], list[str]]:
     """Every (variant, case) the loaded models can run, and notes on what they cannot."""
-    axes = {PRIMITIVE_AXIS[m["task"]] for m in models.values() if m["task"] in PRIMITIVE_AXIS}
+    axes = {PRIMITIVE_AXES[m["task"]] for m in models.values() if m["task"] in PRIMITIVE_AXES}
     jobs, notes = [], []
     for variant in variants:
         for suite in sorted({c.suite for c in cases}):
@@ -163,7 +164,7 @@ def _row(job: Job, record: dict[str, Any]) -> dict[str, Any]:
             "dropped": record["dropped"], "stages": stages}
 
 
-def evaluate(jobs: list[Job], runner: Runner, parallel: int = 1, chunk: int = DEFAULT_CHUNK,
+def run_jobs(jobs: list[Job], runner: Runner, parallel: int = 1, chunk: int = DEFAULT_CHUNK,
              progress: bool = True) -> list[dict[str, Any]]:
     """Run every job through ``runner``, ``parallel`` chunks at a time; rows sorted by key."""
     from tqdm import tqdm
@@ -279,10 +280,6 @@ def plot(tables: dict[str, list[dict[str, Any]]], path: Path) -> None:
     plt.close(fig)
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir: str | Path, *,
                      parallel: int = 1, testset: str | Path | None = None,
                      limit: int | None = None, variants: list[Variant] | None = None,
@@ -301,9 +298,9 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     for note in notes:
         log.warning(note)
     t0 = time.monotonic()
-    rows = evaluate(jobs, runner, parallel, chunk, progress)
+    rows = run_jobs(jobs, runner, parallel, chunk, progress)
     tables = summarize(rows, variants, steps_per_stage)
-    meta = {"testset": path.name, "testset_sha256": _sha256(path), "cases": len(cases),
+    meta = {"testset": path.name, "testset_sha256": sha256_file(path), "cases": len(cases),
             "limit": limit, "steps_per_stage": steps_per_stage,
             "variants": [v.name for v in variants], "models": models, "notes": notes,
             "episodes": len(rows), "env_steps": sum(r["steps"] for r in rows),
@@ -321,8 +318,6 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
 def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any] | None = None
                      ) -> int:
     """The CLI entry; ``runner_factory`` (same signature as ``make_runner``) swaps the backend."""
-    from trainer.checkpoint import versions
-
     if args.limit is not None and args.limit < 1:
         raise ValueError("--limit must be positive")
     if args.workers < 1:
@@ -345,7 +340,7 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``paper-tables`` (``trainer.cli`` calls this when the module exists)."""
+    """Register ``paper-tables`` on ``trainer.cli``'s parser (``service paper-tables`` too)."""
     p = subparsers.add_parser("paper-tables", help="reproduce the paper's Tables II and III",
                               description=__doc__.split("\n\n")[0])
     p.add_argument("--models", default="models", help="directory of model directories")

@@ -1,4 +1,4 @@
-"""Quaternion helpers shared by the tasks, the decomposition and the executor.
+"""Quaternion helpers shared by the tasks, the decomposition and the executor (numpy only).
 
 Quaternions are (w, x, y, z) everywhere, as in MuJoCo's qpos and
 gymnasium-robotics' ``utils/rotations.py``.
@@ -7,6 +7,10 @@ gymnasium-robotics' ``utils/rotations.py``.
 from __future__ import annotations
 
 import numpy as np
+
+Quat = tuple[float, float, float, float]
+"""A quaternion (w, x, y, z) as plain floats, the form records and JSON carry."""
+Vec3 = tuple[float, float, float]
 
 SUCCESS_THRESHOLD = 0.1
 """Angle (rad) under which an orientation counts as reached (the paper's bar)."""
@@ -26,7 +30,8 @@ def angle_between(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     one orientation, as 0 rather than 2 pi. Computed as
     4 atan2(|q1 - s q2|, |q1 + s q2|) with s = sign <q1, q2>, which equals the
     formula for unit quaternions but keeps full precision near 0, where arccos
-    cannot resolve angles below ~3e-8. Works on (..., 4) arrays.
+    cannot resolve angles below ~3e-8 (so the decomposition's 1e-9 recomposition
+    bound is checked with it too). Inputs of any non-zero norm; (..., 4) arrays.
     """
     q1 = np.asarray(q1, dtype=np.float64)
     q2 = np.asarray(q2, dtype=np.float64)
@@ -82,3 +87,15 @@ def canonical(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     return np.where(q[..., :1] < 0, -q, q)
+
+
+def as_tuple(q: np.ndarray) -> Quat:
+    """A (4,) quaternion array as plain Python floats."""
+    w, x, y, z = (float(v) for v in q)
+    return w, x, y, z
+
+
+def as_vec3(v: np.ndarray) -> Vec3:
+    """A (3,) array as plain Python floats."""
+    x, y, z = (float(c) for c in v)
+    return x, y, z

@@ -14,9 +14,10 @@ from collections.abc import Iterable
 import numpy as np
 import torch
 
-from trainer.config import TrainConfig
-from trainer.networks import ACTION_DIM, GOAL_DIM, OBS_DIM, Actor, Critic, preprocess
-from trainer.normalizer import Normalizer
+from trainer.hand.constants import ACTION_DIM, GOAL_DIM, OBS_DIM
+from trainer.her.config import TrainConfig
+from trainer.her.networks import Actor, Critic, preprocess
+from trainer.her.normalizer import Normalizer
 
 
 def _adam(params: Iterable[torch.nn.Parameter], lr: float, impl: str) -> torch.optim.Adam:
@@ -25,12 +26,18 @@ def _adam(params: Iterable[torch.nn.Parameter], lr: float, impl: str) -> torch.o
     'single' is torch's per-tensor loop; 'foreach' batches the 8 small tensors of a
     3x256 net into a few multi-tensor ops; 'fused' is one kernel per step.
     """
-    flags = {"foreach": {"foreach": True}, "fused": {"fused": True},
-             "single": {"foreach": False}}[impl]
-    return torch.optim.Adam(params, lr=lr, **flags)
+    if impl == "fused":
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    if impl == "foreach":
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+    if impl == "single":
+        return torch.optim.Adam(params, lr=lr, foreach=False)
+    raise ValueError(f"unknown Adam kernel {impl!r}")
 
 
 class DDPGLearner:
+    """Actor, critic, their targets and optimisers, and the o/g normalisers of one run."""
+
     def __init__(self, cfg: TrainConfig) -> None:
         self.cfg = cfg
         torch.manual_seed(cfg.seed)
@@ -48,7 +55,7 @@ class DDPGLearner:
         self.gamma = gamma
         self.clip_return = 1.0 / (1.0 - gamma) if cfg.clip_return else np.inf
 
-    def _autocast(self) -> contextlib.AbstractContextManager:
+    def _autocast(self) -> contextlib.AbstractContextManager[object]:
         """bf16 runs the matrix products in bfloat16 (AMX on recent x86); weights, Adam's
         moments, targets and losses stay float32. Off, nothing changes."""
         if self.cfg.bf16:

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from trainer.config import TrainConfig
+from trainer.her.config import TrainConfig
 
 PRESETS: dict[str, dict[str, Any]] = {
     "faithful": {},

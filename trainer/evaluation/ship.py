@@ -17,9 +17,15 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from trainer.checkpoint import MANIFEST, WEIGHTS, atomic_write_bytes, read_manifest, write_json
-from trainer.evaluate import EVAL_SEED_BASE, evaluate_policy, record_evaluation
-from trainer.train import CANDIDATE
+from trainer.evaluation.held_out import (
+    EVAL_SEED_BASE,
+    evaluate_policy,
+    format_report,
+    record_evaluation,
+)
+from trainer.files import atomic_write_bytes, write_json
+from trainer.her.run_dir import CANDIDATE
+from trainer.policy import MANIFEST, WEIGHTS, read_manifest
 
 log = logging.getLogger("trainer")
 
@@ -78,8 +84,6 @@ def ship(run_dir: str | Path, episodes: int = 200, workers: int = 1,
 
 
 def describe(result: dict[str, Any]) -> str:
-    from trainer.evaluate import format_report
-
     new, old = result["candidate"], result["previous"]
     lines = [f"candidate {new['sha256'][:12]}: {new['success_rate']:.1%} over "
              f"{new['episodes']} held-out episodes (seeds {new['seeds'][0]}..{new['seeds'][1]})",

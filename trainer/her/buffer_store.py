@@ -67,7 +67,7 @@ class BufferStore:
         with an old or half-written buffer."""
         self.dir.mkdir(parents=True, exist_ok=True)
         tmp = self.dir / f".{BUFFER_FILE}.tmp.npz"
-        np.savez(tmp, **arrays)
+        np.savez(tmp, allow_pickle=False, **arrays)
         (self.dir / INFO_FILE).unlink(missing_ok=True)
         tmp.replace(self.path)
         info = {"run_id": self.run_id, "env_steps": int(env_steps),

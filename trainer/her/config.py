@@ -1,7 +1,7 @@
 """One dataclass for every training knob; the defaults are OpenAI baselines' HER.
 
-Baselines' values (FACTS): 3x256 ReLU nets with tanh output, lr 1e-3 for both,
-buffer 1e6 transitions, polyak 0.95 applied once per cycle, action L2 1.0,
+Baselines' values (its ``her/experiment/config.py``): 3x256 ReLU nets with tanh
+output, lr 1e-3 for both, buffer 1e6 transitions, polyak 0.95 applied once per cycle, action L2 1.0,
 observations clipped to 200, gamma = 1 - 1/T, target clipped to
 [-1/(1-gamma), 0], 50 cycles x 2 episodes x 40 batches of 256 per epoch,
 random_eps 0.3, noise_eps 0.2, 'future' replay with k=4, normaliser eps 0.01
@@ -19,7 +19,7 @@ ADAM_IMPLS = ("foreach", "fused", "single")
 
 @dataclass
 class TrainConfig:
-    task: str = field(default="rotate-z", metadata={"help": "task name (trainer.tasks.TASKS)"})
+    task: str = field(default="rotate-z", metadata={"help": "task name (trainer.hand.env.TASKS)"})
     start: str | None = field(default=None, metadata={"help": "start pose for x/y tasks"})
     seed: int = field(default=0, metadata={"help": "seed of networks, envs and sampling"})
     total_steps: int = field(default=2_000_000, metadata={"help": "env steps to train"})

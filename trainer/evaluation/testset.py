@@ -1,4 +1,4 @@
-"""The paper's test set (Table I), as ``shared/FACTS.md`` reads it, stored in ``data/testset.npz``.
+"""The paper's test set (Table I), stored beside this module in ``testset.npz`` (package data).
 
 Layout. For each of the six proper sequences a-b-a and each suite, poses that
 need 1, 2 or 3 extrinsic rotations of that sequence (1 = about a; 2 = a then
@@ -34,7 +34,7 @@ Choices the paper leaves open, and what this module does:
   rotations in this suite (e.g. x-y-x with 3 rotations: 8); the starts differ.
 - **Seeds.** Every case has its own env seed, ``SEED_BASE + 100_000 * seed +
   index`` in the file's order, far from the seeds training (small integers) and
-  ``trainer.evaluate`` (1,000,000 on) use.
+  ``trainer.evaluation.held_out`` (1,000,000 on) use.
 - **Random streams.** Each (suite, sequence, n) cell draws from its own
   ``default_rng([seed, suite, sequence, n])``, so a cell's cases do not depend
   on the other cells' counts.
@@ -56,8 +56,8 @@ from pathlib import Path
 
 import numpy as np
 
-from trainer.decompose import PROPER_SEQUENCES as PROPER
-from trainer.rotations import AXES, quat_mul
+from trainer.rotation.decompose import PROPER_SEQUENCES as PROPER
+from trainer.rotation.quaternion import AXES, Quat, as_tuple, quat_mul
 
 SUITES = ("xyz", "parallel")
 COUNTS: dict[str, tuple[int, int, int]] = {"xyz": (600, 2000, 4000), "parallel": (200, 1000, 2000)}
@@ -66,9 +66,7 @@ MARGIN = 0.2
 SEED_BASE = 2_000_000
 SEED_STRIDE = 100_000
 FORMAT = 1
-DEFAULT_PATH = Path(__file__).resolve().parent.parent / "data" / "testset.npz"
-
-Quat = tuple[float, float, float, float]
+DEFAULT_PATH = Path(__file__).resolve().parent / "testset.npz"
 
 
 @dataclass(frozen=True)
@@ -149,12 +147,13 @@ def _cases(arrays: dict[str, np.ndarray]) -> list[Case]:
     for i in range(len(arrays["seed"])):
         suite, sequence = suites[arrays["suite"][i]], sequences[arrays["sequence"][i]]
         n = int(arrays["n_rotations"][i])
+        a1, a2, a3 = arrays["angles"][i]
         cases.append(Case(
             case_id=f"{suite}-{sequence}-{n}-{int(arrays['index'][i]):04d}", suite=suite,
             sequence=sequence, n_rotations=n,
-            angles=tuple(float(a) for a in arrays["angles"][i]),  # type: ignore[arg-type]
+            angles=(float(a1), float(a2), float(a3)),
             seed=int(arrays["seed"][i]),
-            rotation=tuple(float(c) for c in rotations[i]),  # type: ignore[arg-type]
+            rotation=as_tuple(rotations[i]),
         ))
     return cases
 
@@ -168,7 +167,7 @@ def save_testset(path: str | Path = DEFAULT_PATH, seed: int = 0) -> Path:
     """Write the inputs of ``generate_testset(seed)`` as compressed .npz (no pickle)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(path, **_arrays(seed))
+    np.savez_compressed(path, allow_pickle=False, **_arrays(seed))
     return path
 
 
@@ -176,7 +175,8 @@ def read_arrays(path: str | Path | None = None) -> dict[str, np.ndarray]:
     """The stored arrays, checked for format; ``allow_pickle=False`` always."""
     path = Path(path) if path is not None else DEFAULT_PATH
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no test set (python -m trainer.testset writes it)")
+        raise FileNotFoundError(f"{path}: no test set "
+                                "(python -m trainer.evaluation.testset writes it)")
     with np.load(path, allow_pickle=False) as data:
         arrays = {k: data[k] for k in data.files}
     meta = json.loads(str(arrays.get("meta", "{}")))
@@ -202,11 +202,11 @@ def subset(cases: list[Case], limit: int | None) -> list[Case]:
 
 
 def load_testset(path: str | Path | None = None, limit: int | None = None) -> list[Case]:
-    """The stored test set (``data/testset.npz`` by default), optionally its ``limit`` subset."""
+    """The stored test set (``testset.npz`` here by default), optionally its ``limit`` subset."""
     return subset(_cases(read_arrays(path)), limit)
 
 
-if __name__ == "__main__":  # python -m trainer.testset [path]: (re)write the stored file
+if __name__ == "__main__":  # python -m trainer.evaluation.testset [path]: (re)write the stored file
     import sys
 
     print(save_testset(sys.argv[1] if len(sys.argv) > 1 else DEFAULT_PATH))

@@ -1,0 +1,140 @@
+"""The executor's pieces on their own: the planner with some primitives missing, and the
+lockstep driver; no MuJoCo, no torch (policies here are stand-ins with the same fields)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from trainer.chain.driver import drive
+from trainer.chain.planner import MIN_STAGE_ANGLE, Planner, kept, select_primitives
+from trainer.chain.request import EpisodeRecord, EpisodeRequest
+from trainer.rotation.quaternion import quat_from_axis_angle, quat_mul
+from trainer.rotation.validation import RequestError
+
+IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+YAW = quat_from_axis_angle("z", 0.6)
+TILT = quat_from_axis_angle("x", 0.8)
+
+
+@dataclass(eq=False)
+class Stub:
+    """What the planner and driver read of a policy; ``act`` logs its batch sizes."""
+
+    name: str
+    task: str
+    axis: str | None = None
+    sha256: str = "0" * 64
+    calls: list[int] = field(default_factory=list)
+
+    def act(self, observation: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
+        self.calls.append(len(observation))
+        return observation[:, :1] + 1.0
+
+
+def planner(*axes: str) -> Planner:
+    models = {f"rotate-{a}": Stub(f"rotate-{a}", f"rotate-{a}", a) for a in axes}
+    return Planner(select_primitives(models))
+
+
+def test_the_rotation_core_and_the_planner_load_no_simulator_no_torch():
+    light = ("trainer.rotation.decompose", "trainer.rotation.validation",
+             "trainer.hand.constants", "trainer.chain.request", "trainer.chain.planner")
+    code = (f"import sys, {', '.join(light)}; "
+            "print([m for m in ('mujoco', 'torch', 'gymnasium') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_primitives_are_found_by_task_and_a_choice_is_honoured():
+    models = {"rotate-z": Stub("rotate-z", "rotate-z", "z"),
+              "rotate-z-v2": Stub("rotate-z-v2", "rotate-z", "z"),
+              "rotate-xyz": Stub("rotate-xyz", "rotate-xyz")}
+    assert select_primitives(models)["z"].name == "rotate-z"  # the one named after its task
+    assert select_primitives(models, {"z": "rotate-z-v2"})["z"].name == "rotate-z-v2"
+    with pytest.raises(ValueError, match="not a loaded rotate-x model"):
+        select_primitives(models, {"x": "rotate-z"})
+    del models["rotate-z"]
+    models["rotate-z-v3"] = Stub("rotate-z-v3", "rotate-z", "z")
+    with pytest.raises(ValueError, match="two primitives for axis z"):
+        select_primitives(models)
+
+
+def test_candidates_are_the_sequences_every_axis_of_which_has_a_primitive():
+    assert planner("z").candidates == ()
+    assert planner("x", "z").candidates == ("zxz", "xzx")
+    assert planner("x", "y", "z").candidates == ("zxz", "zyz", "xyx", "xzx", "yxy", "yzy")
+
+
+def test_with_one_primitive_auto_takes_a_sequence_this_goal_needs_nothing_else_for():
+    only_z = planner("z")
+    req = EpisodeRequest(target=YAW)
+    assert only_z.covered(YAW, IDENTITY, False) == ("zxz", "zyz", "xzx", "yzy")  # z alone
+    sequence, stages = only_z.plan(YAW, IDENTITY, req)
+    assert sequence == "zxz" and [s.axis for s in stages] == ["z"]
+    assert stages[0].angle == pytest.approx(0.6)
+    assert only_z.primitive(stages[0]).name == "rotate-z"
+
+
+@pytest.mark.parametrize(("sequence", "field", "words"), [
+    ("zxz", "sequence", "sequence: this target needs a stage about x"),
+    ("auto", "sequence", "sequence: no proper sequence reaches this target"),
+])
+def test_a_plan_that_needs_a_missing_primitive_is_refused_naming_the_field(sequence, field, words):
+    with pytest.raises(RequestError, match=words) as info:
+        planner("z").plan(quat_mul(YAW, TILT), IDENTITY, EpisodeRequest(target=YAW,
+                                                                         sequence=sequence))
+    assert info.value.field == field and "z (rotate-z)" in str(info.value)
+
+
+def test_check_refuses_only_what_no_start_pose_could_run():
+    only_z = planner("z")
+    only_z.check(EpisodeRequest(target=TILT, sequence="zxz"))  # a yaw goal would run
+    with pytest.raises(RequestError, match="no primitive for any of its axes") as info:
+        only_z.check(EpisodeRequest(target=TILT, sequence="xyx"))
+    assert info.value.field == "sequence"
+    with pytest.raises(RequestError, match="axes: no primitive for axis x") as info:
+        only_z.check(EpisodeRequest(target=TILT, axes=("z", "x", "z")))
+    assert info.value.field == "axes"
+
+
+def test_a_re_plan_drops_small_stages_before_it_asks_for_primitives():
+    """The palm's settling tilts the cube by a few hundredths: a re-plan must not need x."""
+    only_z = planner("z")
+    target = quat_mul(YAW, TILT)
+    current = quat_from_axis_angle("x", 0.82)  # 0.02 rad of tilt left, 0.6 of yaw
+    req = EpisodeRequest(target=target, mode="closed_loop")
+    with pytest.raises(RequestError):
+        only_z.plan(target, current, req)  # every stage counts: the tilt needs x
+    _, stages = only_z.plan(target, current, req, MIN_STAGE_ANGLE)
+    assert [s.axis for s in stages] == ["z"] and abs(stages[0].angle) > 0.5
+
+
+def test_kept_keeps_the_largest_stage_when_every_one_is_small():
+    stages = planner("x", "y", "z").plan(quat_from_axis_angle("y", 0.03), IDENTITY,
+                                         EpisodeRequest(target=YAW, sequence="zyz"))[1]
+    assert [s.axis for s in kept(stages, MIN_STAGE_ANGLE)] == ["y"]
+    assert kept([], MIN_STAGE_ANGLE) == []
+
+
+def _episode(policy: Stub, steps: int, tag: float):
+    """A stand-in episode: ``steps`` actions from ``policy``, the last one its record."""
+    action = None
+    for _ in range(steps):
+        action = yield policy, np.array([tag]), np.zeros(7)
+    return EpisodeRecord(success=True, angle_error=float(action[0]), steps=steps,
+                         dropped=False, seed=0, sequence="zxz", target=(1.0, 0.0, 0.0, 0.0),
+                         initial=(1.0, 0.0, 0.0, 0.0))
+
+
+def test_the_driver_batches_each_step_by_policy_and_keeps_the_order():
+    a, b = Stub("a", "rotate-x", "x"), Stub("b", "rotate-z", "z")
+    records = drive([_episode(a, 3, 10.0), _episode(b, 1, 20.0), _episode(a, 2, 30.0)])
+    assert [r.steps for r in records] == [3, 1, 2]
+    assert [r.angle_error for r in records] == [11.0, 21.0, 31.0]  # each got its own action
+    assert a.calls == [2, 2, 1] and b.calls == [1]  # one call per policy and step

@@ -1,0 +1,106 @@
+"""Seeded ``/episode`` and ``/decompose`` answers, pinned by hash across refactors.
+
+Untrained checkpoints built here from fixed seeds (nothing read from ``models/``), a
+handful of episodes that between them take every path of the executor (open and closed
+loop, split, auto, an explicit Davenport triple, an absolute target from a set start,
+end-to-end, and a closed-loop re-plan that needs a primitive not loaded), each answer
+with its ``elapsed_s`` left out, hashed as canonical JSON. The hash was recorded before
+``trainer/`` was reorganised by concern (issue 10), so equality proves that the move
+changed no bit of any answer. One number is left out: ``/decompose``'s
+``recomposition_error``, which that change computes with the one sign-invariant metric
+(``angle_between``) instead of a second formula of its own, so its value (~1e-16) moved in
+its last digits; ``tests/test_decompose.py`` bounds it.
+
+Floating point is only reproducible on the build it was recorded with: torch picks its
+CPU kernels by instruction set, and one rounding difference changes a trajectory. The
+test therefore runs where the recorded platform matches and says why it skips elsewhere;
+re-record ``PINNED`` (``print(_answers_hash(...))``) only for a deliberate change.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.config import Settings
+
+PLATFORM = {"torch": "2.13.0+cpu", "mujoco": "3.11.0", "numpy": "2.4.6", "cpu": "AVX512"}
+"""What the hash below was recorded on."""
+PINNED = "90749de78e8ae63e1b8c0cf36773849e05bef1109385e4b546674901c84d9dc5"
+
+EULER = {"euler": {"sequence": "zxz", "angles": [0.4, 0.6, -0.3]}}
+EPISODES: list[dict[str, Any]] = [
+    {"rotation": EULER, "sequence": "zxz", "steps_per_stage": 6, "seed": 7, "record": "full"},
+    {"rotation": {"rotvec": [0.3, -2.0, 0.5]}, "mode": "closed_loop", "split_large": True,
+     "steps_per_stage": 5, "seed": 3},
+    {"rotation": EULER, "axes": ["z", [0.0, 1.0, 0.0], "x"], "steps_per_stage": 4, "seed": 11,
+     "record": "summary"},
+    {"target": {"quaternion": [0.9, 0.1, -0.3, 0.2]}, "initial": {"quaternion": [1, 0, 0, 0]},
+     "sequence": "xyx", "steps_per_stage": 4, "seed": 5},
+    {"rotation": EULER, "policy": "rotate-xyz", "steps_per_stage": 3, "budget": 9, "seed": 2,
+     "record": "full"},
+]
+Z_ONLY_EPISODES: list[dict[str, Any]] = [
+    # seed 0: the first re-plan needs an x stage, so the episode ends with a reason
+    {"rotation": {"quaternion": [math.cos(0.3), 0.0, 0.0, math.sin(0.3)]},
+     "mode": "closed_loop", "steps_per_stage": 10, "seed": 0, "record": "summary"},
+]
+DECOMPOSITIONS: list[dict[str, Any]] = [
+    {"target": EULER, "sequence": "auto", "split_large": True},
+    {"target": {"quaternion": [0.2, 0.5, -0.7, 0.1]}, "axes": [[1, 1, 0], [0, 0, 1], "x"]},
+]
+
+
+def _platform() -> dict[str, str]:
+    return {"torch": torch.__version__, "mujoco": metadata.version("mujoco"),
+            "numpy": metadata.version("numpy"), "cpu": torch.backends.cpu.get_cpu_capability()}
+
+
+def _models(root: Path, tasks: tuple[str, ...], seed: int) -> Path:
+    from trainer.policy import save_untrained
+
+    for i, task in enumerate(tasks):
+        save_untrained(root / task, task, hidden=16, layers=2, seed=seed + i)
+    return root
+
+
+def _answers(models_dir: Path, episodes: list[dict[str, Any]],
+             decompositions: list[dict[str, Any]]) -> list[Any]:
+    settings = Settings(models_dir=models_dir, pool_threads=1, max_steps_per_stage=20)
+    out: list[Any] = []
+    with TestClient(create_app(settings)) as client:
+        for path, bodies in (("/episode", episodes), ("/decompose", decompositions)):
+            for body in bodies:
+                response = client.post(path, json=body)
+                assert response.status_code == 200, response.text
+                answer = response.json()
+                answer.pop("elapsed_s")
+                answer.pop("recomposition_error", None)  # /decompose's: see the docstring
+                out.append(answer)
+    return out
+
+
+def _answers_hash(tmp_path: Path) -> str:
+    full = _models(tmp_path / "all", ("rotate-x", "rotate-y", "rotate-z", "rotate-xyz"),
+                   seed=100)
+    z_only = _models(tmp_path / "z", ("rotate-z",), seed=0)
+    answers = [*_answers(full, EPISODES, DECOMPOSITIONS), *_answers(z_only, Z_ONLY_EPISODES, [])]
+    assert answers[-1]["reason"].startswith("re-plan after stage 1")  # the partial path ran
+    text = json.dumps(answers, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def test_seeded_episode_answers_are_bit_for_bit_the_pinned_ones(tmp_path):
+    here = _platform()
+    if here != PLATFORM:
+        pytest.skip(f"answers pinned on {PLATFORM}, this is {here}")
+    assert _answers_hash(tmp_path) == PINNED

@@ -1,0 +1,221 @@
+"""One episode of each kind, as a generator the driver steps: end-to-end, open loop, closed loop.
+
+An episode is reset with its request's seed, so a request names its episode completely
+and the same request gives the same record bit for bit. Its start pose is the *settled*
+cube quaternion after the reset (and after ``set_cube_orientation(initial)`` when
+given): the palm tilts the cube by 0.10-0.15 rad while it settles, so decomposing from
+the requested pose instead would bake that error into every stage goal.
+
+- ``open_loop`` is the paper's method: every stage gets its whole budget
+  (``steps_per_stage``) and success is read at its end, the cube carried over and the
+  goal switched with ``env.set_goal``.
+- ``closed_loop`` is the paper's future work ("iteratively decompose"): after every
+  stage the *remaining* rotation, from the cube's actual orientation to the final
+  target, is planned again and the first stage of that plan runs next (see
+  ``trainer.chain.planner`` for what a re-plan drops and refuses). The episode stops
+  once the target is reached at a stage's end. A pass (``attempt``) ends after as many
+  stages as its plan had; an unsuccessful pass starts another while budget is left, at
+  most ``MAX_ATTEMPTS`` passes. With ``sequence="auto"`` every re-plan chooses again
+  (the record names the first). A re-plan that needs a primitive that is not loaded
+  ends the episode as a failure with a ``reason``: its steps are spent, never an error
+  after work.
+- ``end_to_end``: a multi-axis model runs as one stage aimed at the final target.
+
+Closed loop and end-to-end get ``total_budget`` steps (``CHAIN_LENGTH`` stage budgets,
+a full chain's, unless the request says otherwise), so the comparison with the open
+loop chain is fair. A drop (``env.cube_dropped()``) ends the episode as a failure and
+is recorded: upstream never checks, so a cube on the floor at the right orientation
+would otherwise count as a success.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from trainer.chain.driver import EpisodeGen, StepRequest
+from trainer.chain.planner import MIN_STAGE_ANGLE, Planner
+from trainer.chain.request import (
+    CHAINED,
+    END_TO_END,
+    EpisodeRecord,
+    EpisodeRequest,
+    StageRecord,
+    unit_quaternion,
+)
+from trainer.hand.constants import ACTION_DIM
+from trainer.rotation.quaternion import SUCCESS_THRESHOLD, angle_between, as_tuple, quat_mul
+
+if TYPE_CHECKING:
+    from trainer.hand.env import HandRotateEnv
+    from trainer.policy import Policy
+
+MAX_ATTEMPTS = 3
+"""Closed-loop passes at most; the budget usually ends an episode first."""
+
+Outcome = tuple[str, bool, "str | None"]
+"""How an episode kind ended: (sequence, dropped, reason)."""
+Steps = Generator[StepRequest, np.ndarray, Outcome]
+
+
+class Trace:
+    """What an episode records step by step, by the request's ``record`` level."""
+
+    def __init__(self, level: str) -> None:
+        self.level = level
+        self.quat: list[np.ndarray] = []
+        self.pos: list[np.ndarray] = []
+        self.obs: list[np.ndarray] = []
+        self.act: list[np.ndarray] = []
+
+    def observe(self, env: HandRotateEnv, observation: np.ndarray) -> None:
+        if self.level == "summary":
+            return
+        pose = env.cube_pose()
+        self.pos.append(pose[:3])
+        self.quat.append(pose[3:])
+        if self.level == "full":
+            self.obs.append(np.asarray(observation, np.float64).copy())
+
+    def action(self, action: np.ndarray) -> None:
+        if self.level == "full":
+            self.act.append(np.asarray(action, np.float64).copy())
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        if self.level == "summary":
+            return {}
+        out = {"quaternion": np.array(self.quat).reshape(-1, 4),
+               "position": np.array(self.pos).reshape(-1, 3)}
+        if self.level == "full":
+            out["action"] = np.array(self.act).reshape(-1, ACTION_DIM)
+            out["observation"] = np.array(self.obs).reshape(len(self.obs), -1)
+        return out
+
+
+@dataclass
+class Run:
+    """One episode's env and what it has recorded so far."""
+
+    env: HandRotateEnv
+    trace: Trace
+    records: list[StageRecord] = field(default_factory=list)
+    used: dict[str, str] = field(default_factory=dict)
+
+    def stage(self, policy: Policy, goal: np.ndarray, steps: int, obs: np.ndarray
+              ) -> Generator[StepRequest, np.ndarray, tuple[int, bool, np.ndarray]]:
+        """Up to ``steps`` env steps towards ``goal``; returns (steps used, dropped, obs)."""
+        env = self.env
+        env.set_goal(goal)
+        for t in range(steps):
+            action = yield policy, obs, env.goal.copy()
+            self.trace.action(action)
+            obs = env.step(action)[0]["observation"]
+            self.trace.observe(env, obs)
+            if env.cube_dropped():
+                return t + 1, True, obs
+        return steps, False, obs
+
+    def finish(self, policy: Policy, axis: str | None, angle: float, goal: np.ndarray,
+               steps: int, attempt: int) -> None:
+        """Record a stage that just ended: its error to its own goal, read now."""
+        err = float(angle_between(self.env.cube_pose()[3:], goal))
+        self.used[policy.name] = policy.sha256
+        self.records.append(StageRecord(axis, float(angle), as_tuple(goal), policy.name, steps,
+                                        bool(err < SUCCESS_THRESHOLD), err, attempt))
+
+
+def end_to_end(run: Run, policy: Policy, target: np.ndarray, start: np.ndarray,
+               budget: int, obs: np.ndarray) -> Steps:
+    """The whole budget as one stage aimed at the target."""
+    steps, dropped, obs = yield from run.stage(policy, target, budget, obs)
+    run.finish(policy, None, float(angle_between(start, target)), target, steps, 0)
+    return END_TO_END, dropped, None
+
+
+def open_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray,
+              start: np.ndarray, obs: np.ndarray) -> Steps:
+    """The plan from the settled start, every stage its whole ``steps_per_stage``."""
+    sequence, stages = planner.plan(target, start, req)
+    for stage in stages:
+        policy = planner.primitive(stage)
+        goal = np.asarray(stage.goal, np.float64)
+        steps, dropped, obs = yield from run.stage(policy, goal, req.steps_per_stage, obs)
+        run.finish(policy, stage.axis, stage.angle, goal, steps, 0)
+        if dropped:
+            return sequence, True, None
+    return sequence, False, None
+
+
+def closed_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray,
+                start: np.ndarray, obs: np.ndarray) -> Steps:
+    """Re-plan from the actual orientation after every stage; retry passes on budget.
+
+    The first plan's refusal is a RequestError (nothing has run yet); a re-plan that
+    cannot be run ends the episode as a failure with a ``reason``: the steps are spent,
+    and the other episodes of a batch go on.
+    """
+    sequence, plan = planner.plan(target, start, req, MIN_STAGE_ANGLE)
+    budget = req.total_budget
+    attempt, in_pass, pass_len = 0, 0, len(plan)
+    while plan and budget > 0:
+        stage = plan[0]
+        policy = planner.primitive(stage)
+        goal = np.asarray(stage.goal, np.float64)
+        steps, dropped, obs = yield from run.stage(
+            policy, goal, min(req.steps_per_stage, budget), obs)
+        run.finish(policy, stage.axis, stage.angle, goal, steps, attempt)
+        budget -= steps
+        if dropped:
+            return sequence, True, None
+        current = run.env.cube_pose()[3:]
+        if angle_between(current, target) < SUCCESS_THRESHOLD:
+            break
+        in_pass += 1
+        try:
+            _, plan = planner.plan(target, current, req, MIN_STAGE_ANGLE)
+        except ValueError as exc:
+            return sequence, False, f"re-plan after stage {len(run.records)}: {exc}"
+        if in_pass >= pass_len:
+            attempt += 1
+            if attempt >= MAX_ATTEMPTS:
+                break
+            in_pass, pass_len = 0, len(plan)
+    return sequence, False, None
+
+
+def episode(env: HandRotateEnv, req: EpisodeRequest, planner: Planner,
+            model: Policy | None = None) -> EpisodeGen:
+    """One episode as a generator: yields step requests, returns its record.
+
+    ``model`` is the end-to-end policy of a request whose ``policy`` is not "chained".
+    """
+    obs = env.reset(seed=int(req.seed))[0]["observation"]
+    if req.initial is not None:
+        env.set_cube_orientation(unit_quaternion(req.initial, "initial"))
+        obs = env.observation()["observation"]
+    start = env.cube_pose()[3:]
+    if req.target is not None:
+        target = unit_quaternion(req.target, "target")
+    else:
+        target = quat_mul(unit_quaternion(req.rotation, "rotation"), start)
+        target /= np.linalg.norm(target)
+    run = Run(env, Trace(req.record))
+    run.trace.observe(env, obs)
+    if req.policy != CHAINED:
+        if model is None:
+            raise ValueError(f"episode: no end-to-end model given for policy {req.policy!r}")
+        outcome = yield from end_to_end(run, model, target, start, req.total_budget, obs)
+    elif req.mode == "open_loop":
+        outcome = yield from open_loop(run, planner, req, target, start, obs)
+    else:
+        outcome = yield from closed_loop(run, planner, req, target, start, obs)
+    sequence, dropped, reason = outcome
+    final = float(angle_between(env.cube_pose()[3:], target))
+    return EpisodeRecord(
+        success=bool(final < SUCCESS_THRESHOLD and not dropped), angle_error=final,
+        steps=sum(r.steps for r in run.records), dropped=bool(dropped), seed=int(req.seed),
+        sequence=sequence, target=as_tuple(target), initial=as_tuple(start),
+        stages=run.records, trajectory=run.trace.arrays(), models=run.used, reason=reason)

@@ -1,0 +1,123 @@
+"""The chained executor: runs episode requests with the primitives and end-to-end models it holds.
+
+Every episode runs in a ``rotate-z`` env (the test set's starts are RotateZ's seeded
+random starts). What an episode does is ``trainer.chain.episodes``; which stages it
+runs, ``trainer.chain.planner``; how a batch is stepped, ``trainer.chain.driver``.
+Here: the models, the check of a request before anything runs, and the envs, pooled
+and reused (a reset restores all a trajectory depends on); each call takes its own,
+so one executor may serve several threads.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Mapping
+from typing import TYPE_CHECKING
+
+from trainer.chain.driver import drive
+from trainer.chain.episodes import episode
+from trainer.chain.planner import Planner, select_primitives
+from trainer.chain.request import CHAINED, EpisodeRecord, EpisodeRequest
+from trainer.hand.constants import CHAIN_ENV_TASK, PRIMITIVE_AXES
+from trainer.hand.env import HandRotateEnv, make_env
+from trainer.rotation.decompose import SequenceRule
+from trainer.rotation.validation import RequestError
+
+if TYPE_CHECKING:
+    from trainer.policy import Policy
+
+
+class Executor:
+    """Runs episode requests with the primitives and end-to-end models it was given.
+
+    Primitives are the models whose task is rotate-x/-y/-z, found by ``policy.axis``;
+    end-to-end models are found by their key in ``models`` (or their task name, e.g.
+    "rotate-xyz").
+    """
+
+    def __init__(self, models: Mapping[str, Policy], max_batch: int = 64,
+                 primitives: Mapping[str, str] | None = None,
+                 rule: SequenceRule | None = None) -> None:
+        """``primitives`` (axis -> model name), when given, says which models chain which
+        axes, and no other model does; else each axis's primitive is found by its task.
+        ``rule`` is the "auto" sequence rule (the default one when None)."""
+        if max_batch < 1:
+            raise ValueError("max_batch must be positive")
+        self.models = dict(models)
+        self.max_batch = max_batch
+        self.planner = Planner(select_primitives(self.models, primitives), rule)
+        self._free_envs: list[HandRotateEnv] = []
+        self._lock = threading.Lock()
+
+    @property
+    def primitives(self) -> dict[str, Policy]:
+        """axis -> the model that chains it."""
+        return self.planner.primitives
+
+    @property
+    def candidates(self) -> tuple[str, ...]:
+        """The proper sequences "auto" prefers: those whose every axis has a primitive."""
+        return self.planner.candidates
+
+    # ------------------------------------------------------------------ public
+    def run(self, request: EpisodeRequest) -> EpisodeRecord:
+        """One episode (the same as ``run_batch([request])[0]``)."""
+        return self.run_batch([request])[0]
+
+    def run_batch(self, requests: list[EpisodeRequest]) -> list[EpisodeRecord]:
+        """Many episodes in lockstep, one ``Policy.act`` per policy and step, bitwise as ``run``.
+
+        All requests are checked before any runs, so a bad one costs nothing.
+        """
+        for req in requests:
+            self.check(req)
+        out: list[EpisodeRecord] = []
+        for i in range(0, len(requests), self.max_batch):
+            chunk = requests[i:i + self.max_batch]
+            envs = self._take_envs(len(chunk))
+            try:
+                out += drive([episode(env, req, self.planner, self._model_for(req))
+                              for env, req in zip(envs, chunk, strict=True)])
+            finally:
+                with self._lock:
+                    self._free_envs += envs
+        return out
+
+    def check(self, request: EpisodeRequest) -> None:
+        """Check a request against this executor's models (RequestError names the field)."""
+        request.validate()
+        if request.policy != CHAINED:
+            self.end_to_end(request.policy)
+            return
+        self.planner.check(request)
+
+    def end_to_end(self, name: str) -> Policy:
+        """The end-to-end model a request's ``policy`` names (its key, task or name)."""
+        policy = self.models.get(name)
+        if policy is None:
+            hits = [p for p in self.models.values() if name in (p.task, p.name)]
+            policy = hits[0] if len(hits) == 1 else None
+        if policy is None:
+            known = sorted(n for n, p in self.models.items() if p.task not in PRIMITIVE_AXES)
+            listed = ", ".join(known) or "(no end-to-end models loaded)"
+            raise RequestError("policy", f"policy: unknown model {name!r}; 'chained' or one "
+                                         f"of: {listed}")
+        return policy
+
+    # ---------------------------------------------------------------- plumbing
+    def _model_for(self, request: EpisodeRequest) -> Policy | None:
+        return None if request.policy == CHAINED else self.end_to_end(request.policy)
+
+    def _take_envs(self, n: int) -> list[HandRotateEnv]:
+        """Envs for one batch, reused across calls; concurrent calls (threads) get their own.
+
+        Reuse is safe: a reset restores everything a trajectory depends on
+        (``tests/test_executor.py`` runs a request before and after another).
+        """
+        with self._lock:
+            k = min(n, len(self._free_envs))
+            envs = [self._free_envs.pop() for _ in range(k)]
+        return envs + [make_env(CHAIN_ENV_TASK) for _ in range(n - k)]
+
+
+__all__ = ["Executor"]

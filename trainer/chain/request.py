@@ -1,0 +1,160 @@
+"""What an episode request asks for, how it is checked, and what a finished episode records.
+
+Light: numpy and the rotation core only, so a planner of evaluations (the paper
+tables, an HTTP client) builds and checks requests without MuJoCo or torch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from trainer.rotation.decompose import SEQUENCES
+from trainer.rotation.quaternion import Quat
+from trainer.rotation.validation import RequestError, check_quaternion, davenport_axes
+
+MODES = ("open_loop", "closed_loop")
+RECORDS = ("summary", "trajectory", "full")
+CHAINED = "chained"
+DAVENPORT = "davenport"
+END_TO_END = "end-to-end"
+"""``EpisodeRecord.sequence`` of an episode run by an end-to-end model."""
+
+CHAIN_LENGTH = 3
+"""Stages of a full Davenport chain; closed loop and end-to-end get this many stage budgets."""
+MAX_STEPS_PER_STAGE = 1000
+MAX_BUDGET = CHAIN_LENGTH * MAX_STEPS_PER_STAGE
+MAX_SEED = 2**63 - 1
+
+
+def unit_quaternion(value: Any, field: str) -> np.ndarray:
+    """A request field's quaternion, checked (RequestError names the field) and normalised."""
+    q = check_quaternion(value, field)
+    return q / np.linalg.norm(q)
+
+
+def _integer(value: Any, name: str, lo: int, hi: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise RequestError(name, f"{name} must be an integer, got {value!r}")
+    if not lo <= value <= hi:
+        raise RequestError(name, f"{name} must be in {lo}..{hi}, got {value}")
+
+
+@dataclass
+class EpisodeRequest:
+    """One episode to run; every field is checked by ``validate`` (errors name the field)."""
+
+    target: Sequence[float] | None = None
+    """Absolute world-frame target quaternion (w, x, y, z)."""
+    rotation: Sequence[float] | None = None
+    """Or a rotation relative to the settled start: target = rotation * start."""
+    initial: Sequence[float] | None = None
+    """Start orientation; None keeps the RotateZ task's seeded random start."""
+    sequence: str = "auto"
+    """A name in ``decompose.SEQUENCES`` or "auto" (or "davenport" with ``axes``)."""
+    axes: Sequence[Any] | None = None
+    """Davenport axes triple (names or vectors); then the sequence is "davenport"."""
+    policy: str = CHAINED
+    """"chained", or the name of an end-to-end model the executor holds."""
+    mode: str = "open_loop"
+    split_large: bool = False
+    steps_per_stage: int = 100
+    seed: int = 0
+    record: str = "trajectory"
+    """"summary" (no trajectory), "trajectory" (cube poses) or "full" (+ actions, observations)."""
+    budget: int | None = None
+    """Total steps for closed loop and end-to-end; None = CHAIN_LENGTH * steps_per_stage."""
+
+    def validate(self) -> None:
+        """Refuse anything that would be unbounded work or an ambiguous episode."""
+        if (self.target is None) == (self.rotation is None):
+            raise RequestError(None, "give exactly one of target and rotation")
+        for name in ("target", "rotation", "initial"):
+            value = getattr(self, name)
+            if value is not None:
+                check_quaternion(value, name)
+        _integer(self.steps_per_stage, "steps_per_stage", 1, MAX_STEPS_PER_STAGE)
+        if self.budget is not None:
+            _integer(self.budget, "budget", 1, MAX_BUDGET)
+        _integer(self.seed, "seed", 0, MAX_SEED)
+        if self.mode not in MODES:
+            raise RequestError("mode", f"mode must be one of {', '.join(MODES)}, "
+                                       f"not {self.mode!r}")
+        if self.record not in RECORDS:
+            raise RequestError("record", f"record must be one of {', '.join(RECORDS)}, "
+                                         f"not {self.record!r}")
+        if not isinstance(self.split_large, bool):
+            raise RequestError("split_large", f"split_large must be true or false, "
+                                              f"got {self.split_large!r}")
+        if self.axes is not None:
+            if self.sequence not in ("auto", DAVENPORT):
+                raise RequestError("sequence", f"sequence must be 'davenport' (or 'auto') when "
+                                               f"axes are given, not {self.sequence!r}")
+            davenport_axes(self.axes)  # names, vectors and orthogonality, before any step
+        elif self.sequence not in (*SEQUENCES, "auto"):
+            raise RequestError("sequence", f"sequence must be 'auto' or one of "
+                                           f"{', '.join(SEQUENCES)}, not {self.sequence!r}")
+        if not isinstance(self.policy, str) or not self.policy:
+            raise RequestError("policy", "policy must be 'chained' or the name of an "
+                                         "end-to-end model")
+
+    @property
+    def total_budget(self) -> int:
+        """Steps a closed-loop or end-to-end episode may use."""
+        return self.budget if self.budget is not None else CHAIN_LENGTH * self.steps_per_stage
+
+    @property
+    def resolved_sequence(self) -> str:
+        return DAVENPORT if self.axes is not None else self.sequence
+
+    def axis_vectors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The Davenport triple as unit vectors (None without ``axes``)."""
+        return None if self.axes is None else davenport_axes(self.axes)
+
+
+@dataclass
+class StageRecord:
+    """One stage as it ran: what it aimed at, with which model, and where it ended."""
+
+    axis: str | None
+    """The primitive's axis; None for an end-to-end model's single stage."""
+    angle: float
+    goal: Quat
+    model: str
+    steps: int
+    success: bool
+    """theta < SUCCESS_THRESHOLD to this stage's goal at the stage's end."""
+    angle_error: float
+    attempt: int
+
+
+@dataclass
+class EpisodeRecord:
+    """A finished episode; ``to_dict`` is JSON-ready."""
+
+    success: bool
+    angle_error: float
+    steps: int
+    dropped: bool
+    seed: int
+    sequence: str
+    target: Quat
+    initial: Quat
+    """The settled start orientation the decomposition started from."""
+    stages: list[StageRecord] = field(default_factory=list)
+    trajectory: dict[str, np.ndarray] = field(default_factory=dict)
+    models: dict[str, str] = field(default_factory=dict)
+    reason: str | None = None
+    """Why the episode stopped before its plan or budget did: a closed-loop re-plan asked
+    for a stage that no loaded primitive can run. None when it ran its course."""
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out["target"], out["initial"] = list(self.target), list(self.initial)
+        out["stages"] = [{**asdict(s), "goal": list(s.goal)} for s in self.stages]
+        out["trajectory"] = {k: v.tolist() for k, v in self.trajectory.items()}
+        out["models"] = dict(self.models)
+        return out

@@ -1,0 +1,198 @@
+"""Episode runners: where an evaluation's episodes run (this process, worker processes, Ray).
+
+A runner is any callable ``list[EpisodeRequest] -> list[dict]`` (``EpisodeRecord.to_dict()``
+per request, in order). The evaluation core (``trainer.evaluation.paper_tables``) only ever calls a
+runner from several threads at once, so the same core drives:
+
+- ``InProcessRunner``: an ``Executor`` here (one worker);
+- ``ProcessRunner``: a ``ProcessPoolExecutor`` whose workers each load the models once;
+- ``RayRunner``: Ray actors, each loading the models once from the manifest-checked
+  files, on a local Ray instance or an existing cluster (``address``; through
+  ``trainer.backends.connect_ray``, which training's Ray backend shares);
+- an HTTP runner on the service side, which ``trainer`` never imports.
+
+Every worker runs torch with one thread and ``Executor.run_batch``; since
+``Policy.act`` pads to fixed blocks, a record does not depend on which worker ran it
+or with which neighbours, so results are identical whatever the backend and number
+of workers (``tests/test_ray_backend.py``, ``tests/test_paper_tables.py``).
+
+Ray is optional (``pip install .[ray]``) and imported only when a Ray runner is made.
+Models reach Ray actors as file bytes through the object store, not as paths, so a
+remote cluster needs no copy of ``models/``; ``Policy.load`` then checks each file's
+sha256 and shapes against its manifest on the worker, as it does here.
+"""
+
+from __future__ import annotations
+
+import queue
+import tempfile
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from trainer.backends import check_backend, connect_ray
+from trainer.policy import MANIFEST, read_manifest
+
+Runner = Callable[[list[Any]], list[dict[str, Any]]]
+
+
+def model_dirs(models_dir: str | Path) -> dict[str, Path]:
+    """Every sub-directory of ``models_dir`` that holds a manifest, by name (sorted)."""
+    root = Path(models_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no models directory")
+    return {d.name: d for d in sorted(root.iterdir()) if (d / MANIFEST).is_file()}
+
+
+def available_models(models_dir: str | Path) -> dict[str, dict[str, Any]]:
+    """name -> {task, sha256} from the manifests only (no torch), for planning."""
+    out = {}
+    for name, d in model_dirs(models_dir).items():
+        m = read_manifest(d)
+        out[name] = {"task": m["task"], "sha256": m["sha256"],
+                     "untrained": bool(m.get("untrained", False))}
+    return out
+
+
+def load_models(models_dir: str | Path) -> dict[str, Any]:
+    """Every model under ``models_dir`` through ``Policy.load`` (hash and shapes checked)."""
+    from trainer.policy import Policy
+
+    return {name: Policy.load(d) for name, d in model_dirs(models_dir).items()}
+
+
+def _single_thread_torch() -> None:
+    """One torch thread per worker: two workers on two cores, no oversubscription."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
+class InProcessRunner:
+    """Runs requests with an ``Executor`` in this process (the one-worker backend)."""
+
+    def __init__(self, models_dir: str | Path) -> None:
+        from trainer.chain.executor import Executor
+
+        _single_thread_torch()
+        self.executor = Executor(load_models(models_dir))
+
+    def __call__(self, requests: list[Any]) -> list[dict[str, Any]]:
+        return [r.to_dict() for r in self.executor.run_batch(requests)]
+
+
+_WORKER_EXECUTOR: Any = None
+
+
+def _init_worker(models_dir: str) -> None:
+    global _WORKER_EXECUTOR
+    from trainer.chain.executor import Executor
+
+    _single_thread_torch()
+    _WORKER_EXECUTOR = Executor(load_models(models_dir))
+
+
+def _run_in_worker(requests: list[Any]) -> list[dict[str, Any]]:
+    return [r.to_dict() for r in _WORKER_EXECUTOR.run_batch(requests)]
+
+
+class ProcessRunner:
+    """``workers`` spawned processes, each loading the models once (its initializer)."""
+
+    def __init__(self, models_dir: str | Path, workers: int) -> None:
+        import multiprocessing as mp
+
+        self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
+                                        initializer=_init_worker, initargs=(str(models_dir),))
+
+    def __call__(self, requests: list[Any]) -> list[dict[str, Any]]:
+        return self.pool.submit(_run_in_worker, requests).result()
+
+    def close(self) -> None:
+        self.pool.shutdown(cancel_futures=True)
+
+
+def model_files(models_dir: str | Path) -> dict[str, dict[str, bytes]]:
+    """name -> {file name: bytes} of each model's manifest and weights, to ship to workers."""
+    out = {}
+    for name, d in model_dirs(models_dir).items():
+        weights = read_manifest(d)["weights"]
+        out[name] = {MANIFEST: (d / MANIFEST).read_bytes(), weights: (d / weights).read_bytes()}
+    return out
+
+
+class _RayWorker:
+    """The body of a Ray actor: models from shipped bytes, then an ``Executor``."""
+
+    def __init__(self, files: dict[str, dict[str, bytes]]) -> None:
+        from trainer.chain.executor import Executor
+
+        _single_thread_torch()
+        self._dir = tempfile.TemporaryDirectory(prefix="davenport-models-")
+        for name, parts in files.items():
+            d = Path(self._dir.name) / name
+            d.mkdir()
+            for filename, data in parts.items():
+                if Path(filename).name != filename:
+                    raise ValueError(f"model {name}: bad file name {filename!r}")
+                (d / filename).write_bytes(data)
+        self.executor = Executor(load_models(self._dir.name))
+
+    def run(self, requests: list[Any]) -> list[dict[str, Any]]:
+        return [r.to_dict() for r in self.executor.run_batch(requests)]
+
+
+class RayRunner:
+    """``workers`` Ray actors; each call takes an idle actor, so calls run side by side.
+
+    Unless Ray is already initialised, ``address`` None starts a local instance
+    (``num_cpus=2``, no dashboard) that ``close`` shuts down; an address joins that
+    cluster and leaves it up. Each actor asks for one CPU.
+    """
+
+    def __init__(self, models_dir: str | Path, workers: int, address: str | None = None) -> None:
+        self.ray, self.started = connect_ray(address, workers)
+        ray = self.ray
+        files = ray.put(model_files(models_dir))
+        actor = ray.remote(num_cpus=1)(_RayWorker)
+        self.actors = [actor.remote(files) for _ in range(workers)]
+        self.idle: queue.Queue = queue.Queue()
+        for a in self.actors:
+            self.idle.put(a)
+
+    def __call__(self, requests: list[Any]) -> list[dict[str, Any]]:
+        actor = self.idle.get()
+        try:
+            return self.ray.get(actor.run.remote(requests))
+        finally:
+            self.idle.put(actor)
+
+    def close(self) -> None:
+        for a in self.actors:
+            self.ray.kill(a)
+        if self.started:
+            self.ray.shutdown()
+
+
+@contextmanager
+def make_runner(backend: str, models_dir: str | Path, workers: int = 1,
+                address: str | None = None) -> Iterator[tuple[Runner, int]]:
+    """(runner, how many calls it can run at once), closed on exit."""
+    check_backend(backend, address)
+    if workers < 1:
+        raise ValueError(f"workers must be positive, got {workers}")
+    runner: Any
+    if backend == "ray":
+        runner = RayRunner(models_dir, workers, address)
+    elif workers == 1:
+        runner = InProcessRunner(models_dir)
+    else:
+        runner = ProcessRunner(models_dir, workers)
+    try:
+        yield runner, workers
+    finally:
+        close = getattr(runner, "close", None)
+        if close is not None:
+            close()
