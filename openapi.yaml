@@ -660,6 +660,7 @@ components:
           enum:
           - open_loop
           - closed_loop
+          - converge
           title: Mode
           default: open_loop
         split_large:

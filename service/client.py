@@ -251,7 +251,7 @@ class Client:
     def episode(self, target: RotationLike | None = None, *, rotation: RotationLike | None = None,
                 initial: RotationLike | None = None, sequence: str = "auto",
                 axes: Sequence[Any] | None = None, policy: str = "chained",
-                mode: Literal["open_loop", "closed_loop"] = "open_loop",
+                mode: Literal["open_loop", "closed_loop", "converge"] = "open_loop",
                 split_large: bool = False, steps_per_stage: int = 100, budget: int | None = None,
                 seed: int = 0, record: Literal["summary", "trajectory", "full"] = "trajectory",
                 timeout: float | None = None) -> EpisodeResult:

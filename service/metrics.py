@@ -49,6 +49,7 @@ from prometheus_client.registry import Collector
 from starlette.routing import compile_path
 
 from service.metrics_dir import MULTIPROC_ENV
+from trainer.chain.request import MODES
 from trainer.rotation.quaternion import SUCCESS_THRESHOLD
 
 log = logging.getLogger("service.metrics")
@@ -61,7 +62,6 @@ OTHER = "other"
 UNMATCHED = "unmatched"
 """The route label of a path that is no route template."""
 CHAINED = "chained"
-MODES = ("open_loop", "closed_loop")
 AXES = ("x", "y", "z")
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0)

@@ -235,7 +235,7 @@ class EpisodeBody(Strict):
     policy: str = Field("chained", min_length=1, max_length=200,
                         description="'chained' or the name of an end-to-end model.",
                         examples=["chained", "rotate-xyz"])
-    mode: Literal["open_loop", "closed_loop"] = "open_loop"
+    mode: Literal["open_loop", "closed_loop", "converge"] = "open_loop"
     split_large: bool = False
     steps_per_stage: int = Field(100, ge=1, description="Capped by MAX_STEPS_PER_STAGE.")
     budget: Annotated[int, Field(ge=1)] | SkipJsonSchema[None] = Field(

@@ -11,8 +11,17 @@ import numpy as np
 import pytest
 
 from trainer.chain.driver import drive
-from trainer.chain.planner import MIN_STAGE_ANGLE, Planner, kept, select_primitives
+from trainer.chain.planner import (
+    MIN_STAGE_ANGLE,
+    UNMEASURED_SUCCESS,
+    Planner,
+    kept,
+    likeliest_rule,
+    select_primitives,
+    success_by_angle,
+)
 from trainer.chain.request import EpisodeRecord, EpisodeRequest
+from trainer.rotation.decompose import PROPER_SEQUENCES, decompose
 from trainer.rotation.quaternion import quat_from_axis_angle, quat_mul
 from trainer.rotation.validation import RequestError
 
@@ -29,6 +38,7 @@ class Stub:
     task: str
     axis: str | None = None
     sha256: str = "0" * 64
+    manifest: dict = field(default_factory=dict)
     calls: list[int] = field(default_factory=list)
 
     def act(self, observation: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
@@ -138,3 +148,52 @@ def test_the_driver_batches_each_step_by_policy_and_keeps_the_order():
     assert [r.steps for r in records] == [3, 1, 2]
     assert [r.angle_error for r in records] == [11.0, 21.0, 31.0]  # each got its own action
     assert a.calls == [2, 2, 1] and b.calls == [1]  # one call per policy and step
+
+
+def _measured(axis: str, rates: tuple[float, float, float, float], sha: str = "0" * 64) -> Stub:
+    """A primitive whose manifest holds a binned held-out evaluation of its own weights."""
+    edges = np.linspace(0.0, np.pi, 5).round(4)
+    bins = [{"goal_angle": [float(lo), float(hi)], "episodes": 50, "success_rate": r}
+            for lo, hi, r in zip(edges[:-1], edges[1:], rates, strict=True)]
+    task = f"rotate-{axis}"
+    return Stub(task, task, axis, manifest={"evaluations": {task: {"sha256": sha, "bins": bins}}})
+
+
+def test_success_by_angle_reads_only_an_evaluation_of_these_weights():
+    stub = _measured("x", (0.9, 0.8, 0.7, 0.6))
+    assert [r for *_, r in success_by_angle(stub)] == [0.9, 0.8, 0.7, 0.6]
+    stale = _measured("x", (0.9, 0.8, 0.7, 0.6), sha="1" * 64)
+    assert success_by_angle(stale) == []
+
+
+def test_the_likeliest_rule_picks_the_plan_with_the_best_product_of_measured_success():
+    # x is reliable only over small angles, z over all: the rule must weigh each stage's
+    # own angle, which fewest-stages never looks at.
+    prims = {"x": _measured("x", (0.95, 0.6, 0.2, 0.05)), "z": _measured("z", (0.9,) * 4)}
+    rule = likeliest_rule(prims)
+    rates = {"x": (0.95, 0.6, 0.2, 0.05), "z": (0.9,) * 4}
+
+    def score(seq: str, target: np.ndarray) -> float:
+        out = 1.0
+        for st in decompose(target, IDENTITY, seq).stages:
+            a = abs(st.angle)
+            if a >= MIN_STAGE_ANGLE:
+                out *= rates[st.axis][min(3, int(a // (np.pi / 4)))]
+        return out
+
+    rng = np.random.default_rng(4)
+    candidates = ("zxz", "xzx")
+    for _ in range(20):
+        q = rng.normal(size=4)
+        target = q / np.linalg.norm(q)
+        chosen = rule(target, IDENTITY, candidates)
+        assert score(chosen, target) == pytest.approx(max(score(s, target) for s in candidates))
+
+
+def test_unmeasured_primitives_make_the_likeliest_rule_prefer_fewer_stages():
+    prims = {a: Stub(f"rotate-{a}", f"rotate-{a}", a) for a in "xyz"}
+    rule = likeliest_rule(prims)
+    target = quat_mul(quat_from_axis_angle("x", 0.7), quat_from_axis_angle("z", 0.9))
+    chosen = rule(target, IDENTITY, PROPER_SEQUENCES)
+    n = len([s for s in decompose(target, IDENTITY, chosen).stages if abs(s.angle) >= 0.05])
+    assert n == 2 and UNMEASURED_SUCCESS < 1.0  # x-z-x does it in two, a-b-a others in three

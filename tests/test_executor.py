@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from trainer.chain.episodes import MAX_ATTEMPTS
+from trainer.chain.episodes import HOLD_STEPS, MAX_ATTEMPTS, Run, Trace
 from trainer.chain.executor import Executor
 from trainer.chain.planner import MIN_STAGE_ANGLE
 from trainer.chain.request import EpisodeRecord, EpisodeRequest
@@ -217,6 +217,55 @@ def test_closed_loop_re_decomposes_from_the_actual_pose(executor):
     if not (long.success or long.dropped):
         assert long.stages[-1].attempt >= 1
         assert long.steps == 36 or long.stages[-1].attempt == MAX_ATTEMPTS - 1
+
+
+def test_converge_re_plans_with_the_likeliest_sequence_and_spends_the_budget(executor):
+    req = EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS, seed=3,
+                         mode="converge")
+    rec = executor.run(req)
+    assert rec.sequence == "zxz"  # the first plan is the request's
+    assert rec.stages[0].goal == decompose(rec.target, rec.initial, "zxz").stages[0].goal
+    assert all(s.steps <= SPS for s in rec.stages)
+    assert rec.steps == sum(s.steps for s in rec.stages) <= 3 * SPS
+    if not (rec.success or rec.dropped):
+        assert rec.steps == 3 * SPS  # no passes: it runs until the budget is spent
+    quat = rec.trajectory["quaternion"]
+    rule = executor.planner.likeliest_rule
+    t = 0
+    for k, (prev, stage) in enumerate(zip(rec.stages, rec.stages[1:], strict=False)):
+        t += prev.steps
+        seq = rule(rec.target, quat[t], executor.candidates)
+        plan = [s for s in decompose(rec.target, quat[t], seq).stages
+                if abs(s.angle) >= MIN_STAGE_ANGLE]
+        assert stage.goal == plan[0].goal and stage.axis == plan[0].axis
+        assert stage.attempt == k + 1
+    again = executor.run(req)
+    assert _same(rec, again)
+
+
+def test_a_stage_with_hold_ends_once_its_goal_has_held(models):
+    env = make_env("rotate-z")
+    obs = env.reset(seed=0)[0]["observation"]
+    here = env.cube_pose()[3:]
+    policy = models["rotate-z"]
+    run = Run(env, Trace("summary"))
+
+    def drive(stage):
+        request = next(stage)
+        try:
+            while True:
+                p, o, g = request
+                request = stage.send(p.act(o[None], g[None])[0])
+        except StopIteration as done:
+            return done.value[:2]
+
+    # already at its goal: it ends after three steps held
+    assert drive(run.stage(policy, here, 50, obs, hold=HOLD_STEPS)) == (HOLD_STEPS, False)
+    far = quat_mul(quat_from_axis_angle("z", 2.5), here)
+    obs = env.observation()["observation"]
+    # an untrained policy never holds a goal 2.5 rad away: every step is spent
+    assert drive(run.stage(policy, far, 20, obs, hold=HOLD_STEPS)) == (20, False)
+    env.close()
 
 
 def test_split_large_runs_quarter_turns(executor):

@@ -34,3 +34,14 @@ def test_the_schemas_name_the_sequences_the_trainer_and_scipy_know():
     assert get_args(SequenceName) == (*SEQUENCES, "auto", "davenport")
     triples = tuple(a + b + c for a in "xyz" for b in "xyz" for c in "xyz" if a != b != c)
     assert get_args(EulerSequence) == (*triples, *(t.upper() for t in triples))
+
+
+def test_the_episode_schema_names_the_modes_and_records_the_executor_runs():
+    from typing import get_args
+
+    from service.schemas import EpisodeBody
+    from trainer.chain.request import MODES, RECORDS
+
+    fields = EpisodeBody.model_fields
+    assert get_args(fields["mode"].annotation) == MODES
+    assert get_args(fields["record"].annotation) == RECORDS

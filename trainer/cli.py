@@ -9,7 +9,9 @@ import logging
 import sys
 
 from trainer.backends import BACKENDS
+from trainer.evaluation.budget_curves import add_parser as add_budget_curves
 from trainer.evaluation.paper_tables import add_parser as add_tables
+from trainer.evaluation.start_poses import add_parser as add_start_poses
 from trainer.her.config import TrainConfig
 from trainer.her.presets import PRESETS
 from trainer.her.run_dir import STATE_JSON, RunDir
@@ -118,6 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_ship)
 
     add_tables(sub)
+    add_budget_curves(sub)
+    add_start_poses(sub)
     return parser
 
 

@@ -19,6 +19,9 @@ the requested pose instead would bake that error into every stage goal.
   (the record names the first). A re-plan that needs a primitive that is not loaded
   ends the episode as a failure with a ``reason``: its steps are spent, never an error
   after work.
+- ``converge`` closes the loop to convergence: stages end once their goal holds,
+  re-plans pick the sequence the primitives do best, and the budget goes to
+  corrections until the target holds (see ``converge``).
 - ``end_to_end``: a multi-axis model runs as one stage aimed at the final target.
 
 Closed loop and end-to-end get ``total_budget`` steps (``CHAIN_LENGTH`` stage budgets,
@@ -31,7 +34,7 @@ would otherwise count as a success.
 from __future__ import annotations
 
 from collections.abc import Generator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -55,6 +58,10 @@ if TYPE_CHECKING:
 
 MAX_ATTEMPTS = 3
 """Closed-loop passes at most; the budget usually ends an episode first."""
+HOLD_STEPS = 3
+"""A converging stage ends once its goal has held within the success bar this many steps:
+long enough that a cube swinging through the goal does not count, short enough to leave
+most of a quick stage's budget to the next."""
 
 Outcome = tuple[str, bool, "str | None"]
 """How an episode kind ended: (sequence, dropped, reason)."""
@@ -104,11 +111,17 @@ class Run:
     records: list[StageRecord] = field(default_factory=list)
     used: dict[str, str] = field(default_factory=dict)
 
-    def stage(self, policy: Policy, goal: np.ndarray, steps: int, obs: np.ndarray
+    def stage(self, policy: Policy, goal: np.ndarray, steps: int, obs: np.ndarray,
+              hold: int | None = None
               ) -> Generator[StepRequest, np.ndarray, tuple[int, bool, np.ndarray]]:
-        """Up to ``steps`` env steps towards ``goal``; returns (steps used, dropped, obs)."""
+        """Up to ``steps`` env steps towards ``goal``; returns (steps used, dropped, obs).
+
+        With ``hold``, the stage also ends once the cube has been within the success bar
+        of ``goal`` for ``hold`` consecutive steps (the rest of its steps are not spent).
+        """
         env = self.env
         env.set_goal(goal)
+        held = 0
         for t in range(steps):
             action = yield policy, obs, env.goal.copy()
             self.trace.action(action)
@@ -116,6 +129,11 @@ class Run:
             self.trace.observe(env, obs)
             if env.cube_dropped():
                 return t + 1, True, obs
+            if hold is not None:
+                held = held + 1 if angle_between(env.cube_pose()[3:], goal) < SUCCESS_THRESHOLD \
+                    else 0
+                if held >= hold:
+                    return t + 1, False, obs
         return steps, False, obs
 
     def finish(self, policy: Policy, axis: str | None, angle: float, goal: np.ndarray,
@@ -186,6 +204,48 @@ def closed_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndar
     return sequence, False, None
 
 
+def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray,
+             start: np.ndarray, obs: np.ndarray) -> Steps:
+    """Closed loop that spends its budget where it pays, until the target holds.
+
+    The first plan is the request's (its sequence, so table rows stay per sequence);
+    then, unlike ``closed_loop``:
+
+    - a stage ends as soon as its goal has held for ``HOLD_STEPS`` steps, so what a
+      quick stage leaves of its ``steps_per_stage`` goes to later stages;
+    - after every stage the rest is re-planned with the sequence the loaded primitives
+      most likely complete (``planner.likeliest_rule``: their measured success by
+      angle), not the request's, and small residuals become short corrective stages
+      (under ``MIN_STAGE_ANGLE`` dropped, as in closed loop);
+    - there are no passes: stages run while budget is left, and the episode ends once
+      the target has held at a stage's end.
+    """
+    sequence, plan = planner.plan(target, start, req, MIN_STAGE_ANGLE)
+    replan = req if req.axes is not None else replace(req, sequence="auto")
+    budget = req.total_budget
+    attempt = 0
+    while plan and budget > 0:
+        stage = plan[0]
+        policy = planner.primitive(stage)
+        goal = np.asarray(stage.goal, np.float64)
+        steps, dropped, obs = yield from run.stage(
+            policy, goal, min(req.steps_per_stage, budget), obs, hold=HOLD_STEPS)
+        run.finish(policy, stage.axis, stage.angle, goal, steps, attempt)
+        budget -= steps
+        if dropped:
+            return sequence, True, None
+        current = run.env.cube_pose()[3:]
+        if angle_between(current, target) < SUCCESS_THRESHOLD:
+            break
+        attempt += 1
+        try:
+            _, plan = planner.plan(target, current, replan, MIN_STAGE_ANGLE,
+                                   rule=planner.likeliest_rule)
+        except ValueError as exc:
+            return sequence, False, f"re-plan after stage {len(run.records)}: {exc}"
+    return sequence, False, None
+
+
 def episode(env: HandRotateEnv, req: EpisodeRequest, planner: Planner,
             model: Policy | None = None) -> EpisodeGen:
     """One episode as a generator: yields step requests, returns its record.
@@ -210,8 +270,10 @@ def episode(env: HandRotateEnv, req: EpisodeRequest, planner: Planner,
         outcome = yield from end_to_end(run, model, target, start, req.total_budget, obs)
     elif req.mode == "open_loop":
         outcome = yield from open_loop(run, planner, req, target, start, obs)
-    else:
+    elif req.mode == "closed_loop":
         outcome = yield from closed_loop(run, planner, req, target, start, obs)
+    else:
+        outcome = yield from converge(run, planner, req, target, start, obs)
     sequence, dropped, reason = outcome
     final = float(angle_between(env.cube_pose()[3:], target))
     return EpisodeRecord(

@@ -20,7 +20,14 @@ import numpy as np
 
 from trainer.chain.request import EpisodeRequest
 from trainer.hand.constants import PRIMITIVE_AXES
-from trainer.rotation.decompose import PROPER_SEQUENCES, SequenceRule, Stage, axis_name, decompose
+from trainer.rotation.decompose import (
+    ANGLE_TOL,
+    PROPER_SEQUENCES,
+    SequenceRule,
+    Stage,
+    axis_name,
+    decompose,
+)
 from trainer.rotation.validation import RequestError
 
 if TYPE_CHECKING:
@@ -70,6 +77,55 @@ def select_primitives(models: Mapping[str, Policy], chosen: Mapping[str, str] | 
     return out
 
 
+UNMEASURED_SUCCESS = 0.5
+"""A primitive's assumed success at any angle when its manifest has no held-out evaluation."""
+
+
+def success_by_angle(policy: Policy) -> list[tuple[float, float, float]]:
+    """(lo, hi, success) per |goal angle| bin of the policy's held-out evaluation on its task.
+
+    ``trainer ship`` and ``evaluate --record`` store them in the manifest; only an
+    evaluation of these very weights (same sha256) counts.
+    """
+    record = policy.manifest.get("evaluations", {}).get(policy.task, {})
+    if record.get("sha256") != policy.sha256:
+        return []
+    return [(float(b["goal_angle"][0]), float(b["goal_angle"][1]), float(b["success_rate"]))
+            for b in record.get("bins", []) if b.get("episodes")]
+
+
+def likeliest_rule(primitives: Mapping[str, Policy]) -> SequenceRule:
+    """An "auto" rule: the candidate whose plan the loaded primitives most likely complete.
+
+    A plan's score is the product over its stages of the stage's primitive's measured
+    success at that |angle| (its manifest's binned held-out evaluation); stages under
+    ``MIN_STAGE_ANGLE`` count as done. Measured from flat starts, so it ranks plans by
+    angle, not by the tilt a stage starts from. Ties keep the earlier candidate.
+    """
+    tables = {axis: success_by_angle(p) for axis, p in primitives.items()}
+
+    def p_stage(axis: str, angle: float) -> float:
+        a = abs(angle)
+        if a < MIN_STAGE_ANGLE:
+            return 1.0
+        for lo, hi, rate in tables.get(axis, []):
+            if lo <= a < hi or (a >= hi and hi >= np.pi - ANGLE_TOL):
+                return rate
+        return UNMEASURED_SUCCESS if axis in tables else 0.0
+
+    def rule(target: object, initial: object, candidates: Sequence[str]) -> str:
+        best, best_score = candidates[0], -1.0
+        for name in candidates:
+            score = 1.0
+            for stage in decompose(target, initial, name).stages:
+                score *= p_stage(stage.axis, stage.angle)
+            if score > best_score + 1e-12:
+                best, best_score = name, score
+        return best
+
+    return rule
+
+
 class Planner:
     """Plans chained episodes with the primitives it holds (axis -> policy).
 
@@ -80,6 +136,8 @@ class Planner:
                  ) -> None:
         self.primitives = dict(primitives)
         self.rule = rule
+        self.likeliest_rule = likeliest_rule(self.primitives)
+        """The rule ``converge`` re-plans with: the loaded primitives' measured success."""
 
     @property
     def candidates(self) -> tuple[str, ...]:
@@ -116,8 +174,11 @@ class Planner:
                                            f"loaded: {self.loaded()}")
 
     def plan(self, target: np.ndarray, current: np.ndarray, req: EpisodeRequest,
-             skip_below: float = 0.0) -> tuple[str, list[Stage]]:
+             skip_below: float = 0.0, rule: SequenceRule | None = None
+             ) -> tuple[str, list[Stage]]:
         """The stages from ``current`` to ``target`` and the sequence that gave them.
+
+        ``rule`` overrides the planner's own "auto" rule for this plan.
 
         Stages under ``skip_below`` are dropped first (all of them under it: the largest
         still runs, the target is not reached yet); then a stage without a primitive is a
@@ -131,7 +192,8 @@ class Planner:
                                                f"target with the loaded primitives "
                                                f"({self.loaded()})")
         dec = decompose(target, current, req.resolved_sequence, axes=req.axis_vectors(),
-                        split_large=req.split_large, candidates=candidates, rule=self.rule)
+                        split_large=req.split_large, candidates=candidates,
+                        rule=rule or self.rule)
         # Small stages go first: a re-plan's stage under the tolerance is skipped anyway, so
         # it must not make the plan ask for a primitive (the palm's settling tilt does).
         stages = kept(dec.stages, skip_below)

@@ -16,7 +16,7 @@ from trainer.rotation.decompose import SEQUENCES
 from trainer.rotation.quaternion import Quat
 from trainer.rotation.validation import RequestError, check_quaternion, davenport_axes
 
-MODES = ("open_loop", "closed_loop")
+MODES = ("open_loop", "closed_loop", "converge")
 RECORDS = ("summary", "trajectory", "full")
 CHAINED = "chained"
 DAVENPORT = "davenport"

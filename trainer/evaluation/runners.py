@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import queue
 import tempfile
-from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -36,6 +36,38 @@ from trainer.backends import check_backend, connect_ray
 from trainer.policy import MANIFEST, read_manifest
 
 Runner = Callable[[list[Any]], list[dict[str, Any]]]
+
+
+def run_requests(requests: Sequence[Any], runner: Runner, parallel: int = 1, chunk: int = 16,
+                 progress: bool = True, desc: str = "episodes") -> list[dict[str, Any]]:
+    """Every request through ``runner``, ``parallel`` chunks at a time; records in order.
+
+    A runner answers one call at a time per worker, so ``parallel`` (the runner's
+    worker count) calls in flight keep every worker busy.
+    """
+    from tqdm import tqdm
+
+    starts = range(0, len(requests), chunk)
+    out: list[list[dict[str, Any]]] = [[] for _ in starts]
+    bar = tqdm(total=len(requests), unit="ep", disable=not progress, desc=desc)
+    with ThreadPoolExecutor(max(1, parallel)) as pool:
+        futures = {pool.submit(runner, list(requests[i:i + chunk])): k
+                   for k, i in enumerate(starts)}
+        try:
+            for future in as_completed(futures):
+                k = futures[future]
+                records = future.result()
+                expected = len(requests[k * chunk:(k + 1) * chunk])
+                if len(records) != expected:
+                    raise RuntimeError(f"runner returned {len(records)} records "
+                                       f"for {expected} requests")
+                out[k] = records
+                bar.update(expected)
+        finally:
+            for f in futures:
+                f.cancel()
+            bar.close()
+    return [r for part in out for r in part]
 
 
 def model_dirs(models_dir: str | Path) -> dict[str, Path]:

@@ -20,14 +20,18 @@ are exactly the poses the paper's method hands to each stage.
 
 from __future__ import annotations
 
+import argparse
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from trainer.hand.constants import CUBE_QVEL
+from trainer.backends import BACKENDS
+from trainer.evaluation.runners import Runner, available_models, make_runner, run_requests
+from trainer.evaluation.testset import Case, load_testset
+from trainer.hand.constants import CUBE_QVEL, PRIMITIVE_AXES
 from trainer.rotation.quaternion import angle_between
 
 QUANTITIES = ("tilt", "offset", "spin")
@@ -148,22 +152,90 @@ def write(summary: dict[str, Any], meta: dict[str, Any], out_dir: str | Path) ->
     return out
 
 
-def measure(cases: list[Any], runner: Any, chunk: int = 16) -> dict[str, list[dict[str, Any]]]:
-    """Run ``cases`` open loop (full records) and group stage starts by sequence and stage.
+def measure(cases: Sequence[Case], runner: Runner, parallel: int = 1, chunk: int = 16,
+            progress: bool = True) -> dict[str, list[dict[str, Any]]]:
+    """Run ``cases`` open loop (full records) and group stage starts by suite, sequence, stage.
 
-    Group names read ``"<suite> <sequence> stage <k> (<axis>)"``; only cases needing all
-    three rotations are meant here (their third stage is the one the paper blames), but
-    any case runs.
+    Group names read ``"<suite> <sequence> stage <k> (<axis>)"``.
     """
     from trainer.chain.request import EpisodeRequest
 
+    requests = [EpisodeRequest(rotation=c.rotation, seed=c.seed, sequence=c.sequence,
+                               mode="open_loop", record="full") for c in cases]
+    records = run_requests(requests, runner, parallel, chunk, progress, desc="start-poses")
     groups: dict[str, list[dict[str, Any]]] = {}
-    for i in range(0, len(cases), chunk):
-        part = cases[i:i + chunk]
-        requests = [EpisodeRequest(rotation=c.rotation, seed=c.seed, sequence=c.sequence,
-                                   mode="open_loop", record="full") for c in part]
-        for case, record in zip(part, runner(requests), strict=True):
-            for row in stage_starts(record):
-                key = f"{case.suite} {case.sequence} stage {row['stage']} ({row['axis']})"
-                groups.setdefault(key, []).append(row)
+    for case, record in zip(cases, records, strict=True):
+        for row in stage_starts(record):
+            key = f"{case.suite} {case.sequence} stage {row['stage']} ({row['axis']})"
+            groups.setdefault(key, []).append(row)
     return dict(sorted(groups.items()))
+
+
+def run_start_poses(models_dir: str | Path, sequences: Sequence[str], out_dir: str | Path, *,
+                    suites: Sequence[str] = ("xyz",), n_rotations: int = 3,
+                    limit: int | None = 100, training_episodes: int = 200,
+                    backend: str = "local", workers: int = 1, address: str | None = None,
+                    testset: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
+    """Measure chained stage starts of ``sequences`` and the primitives' training starts."""
+    models = available_models(models_dir)
+    cases = [c for c in load_testset(testset, limit) if c.sequence in sequences
+             and c.suite in suites and c.n_rotations == n_rotations]
+    if not cases:
+        raise ValueError(f"no test cases for sequences {list(sequences)}, suites "
+                         f"{list(suites)}, {n_rotations} rotations")
+    with make_runner(backend, models_dir, workers, address) as (runner, parallel):
+        groups = measure(cases, runner, parallel, progress=progress)
+    for task in sorted({m["task"] for m in models.values() if m["task"] in PRIMITIVE_AXES}):
+        groups[f"{task} training start"] = training_starts(task, training_episodes)
+    summary = summarize(groups)
+    meta = {"command": "python -m trainer start-poses " + " ".join(
+                [f"--sequences {','.join(sequences)}", f"--suites {','.join(suites)}",
+                 f"--n-rotations {n_rotations}", f"--limit {limit}"]),
+            "cases": len(cases), "models": {k: v["sha256"] for k, v in models.items()},
+            "title": f"Stage starts of {n_rotations}-rotation goals "
+                     f"({', '.join(sequences)}), open loop, vs training starts"}
+    write(summary, meta, out_dir)
+    return {"meta": meta, "groups": summary}
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """One line per group: median and p90 of each quantity, and stage success."""
+    lines = [f"{'group':<34} {'n':>5} " + " ".join(f"{q + ' p50/p90':>16}" for q in QUANTITIES)
+             + "  stage ok"]
+    for name, entry in summary.items():
+        cells = " ".join(f"{entry[q]['median']:>7.2f}/{entry[q]['p90']:<8.2f}" for q in QUANTITIES)
+        ok = f"{100 * entry['stage_success']:7.1f}%" if "stage_success" in entry else ""
+        lines.append(f"{name:<34} {entry['tilt']['n']:>5} {cells} {ok}")
+    return "\n".join(lines)
+
+
+def cmd_start_poses(args: argparse.Namespace) -> int:
+    result = run_start_poses(
+        args.models, args.sequences.split(","), args.out, suites=args.suites.split(","),
+        n_rotations=args.n_rotations, limit=args.limit, training_episodes=args.training_episodes,
+        backend=args.backend, workers=args.workers, address=args.address,
+        testset=args.testset, progress=not args.no_progress)
+    print(format_summary(result["groups"]))
+    print(f"wrote {Path(args.out) / 'start_poses.json'} and .png")
+    return 0
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``start-poses`` on ``trainer.cli``'s parser."""
+    p = subparsers.add_parser("start-poses", help="where chained stages start vs training starts",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--models", default="models", help="directory of model directories")
+    p.add_argument("--sequences", default="zyz,zxz", help="comma-separated proper sequences")
+    p.add_argument("--suites", default="xyz", help="comma-separated: xyz, parallel")
+    p.add_argument("--n-rotations", type=int, choices=(1, 2, 3), default=3)
+    p.add_argument("--limit", type=int, default=100, help="first N cases of every cell")
+    p.add_argument("--training-episodes", type=int, default=200,
+                   help="resets of each primitive's training task to compare with")
+    p.add_argument("--workers", type=int, default=1, help="worker processes / Ray actors")
+    p.add_argument("--backend", choices=BACKENDS, default="local")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: start one)")
+    p.add_argument("--testset", default=None, help="test set file (default: the packaged one)")
+    p.add_argument("--out", default="results/start_poses", help="output directory")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_start_poses)
+    return p

@@ -1,0 +1,97 @@
+"""Stage-start measurement: the tilt metric, per-stage reading of real chained episodes, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from trainer.evaluation import start_poses as sp
+from trainer.rotation.quaternion import angle_between, quat_from_axis_angle, quat_mul
+
+
+@pytest.mark.parametrize(("quat", "expected"), [
+    (quat_from_axis_angle("x", 0.3), 0.3),
+    (quat_from_axis_angle("y", -0.7), 0.7),
+    (quat_from_axis_angle("x", np.pi / 4), np.pi / 4),
+    (quat_from_axis_angle("x", np.pi / 2), 0.0),  # another face flat
+    (quat_from_axis_angle("z", 2.0), 0.0),  # yaw keeps it flat
+    (quat_mul(quat_from_axis_angle("z", 1.0), quat_from_axis_angle("y", np.pi + 0.2)), 0.2),
+    # a body diagonal vertical: on a corner, the largest tilt there is
+    (quat_mul(quat_from_axis_angle("x", np.arctan(np.sqrt(0.5))),
+              quat_from_axis_angle("y", np.pi / 4)), np.arccos(1 / np.sqrt(3))),
+])
+def test_tilt_is_the_angle_to_the_nearest_face_down_pose(quat, expected):
+    assert sp.tilt(quat) == pytest.approx(expected, abs=1e-9)
+
+
+@pytest.fixture(scope="module")
+def zxz_record(tiny_models):
+    from trainer.chain.executor import Executor
+    from trainer.chain.request import EpisodeRequest
+    from trainer.evaluation.runners import load_models
+
+    rotation = quat_mul(quat_from_axis_angle("z", 0.6),
+                        quat_mul(quat_from_axis_angle("x", 0.9), quat_from_axis_angle("z", -0.5)))
+    request = EpisodeRequest(rotation=tuple(rotation), seed=3, sequence="zxz",
+                             record="full", steps_per_stage=20)
+    return Executor(load_models(tiny_models)).run(request).to_dict()
+
+
+def test_stage_starts_read_each_stage_where_the_previous_one_left_the_cube(zxz_record):
+    rows = sp.stage_starts(zxz_record)
+    stages = zxz_record["stages"]
+    assert [r["axis"] for r in rows] == [s["axis"] for s in stages] == ["z", "x", "z"]
+    quats = np.asarray(zxz_record["trajectory"]["quaternion"])
+    obs = np.asarray(zxz_record["trajectory"]["observation"])
+    t = 0
+    nominal = np.asarray(zxz_record["initial"])
+    for row, stage in zip(rows, stages, strict=True):
+        assert row["offset"] == pytest.approx(float(angle_between(quats[t], nominal)))
+        assert row["tilt"] == pytest.approx(sp.tilt(quats[t]))
+        assert row["spin"] == pytest.approx(float(np.linalg.norm(obs[t, 51:54])))
+        assert row["success"] == stage["success"]
+        t += stage["steps"]
+        nominal = np.asarray(stage["goal"])
+    assert rows[0]["offset"] < 1e-9  # the first stage starts where the plan started
+    assert rows[1]["offset"] > 0.0  # an untrained z stage does not reach its goal
+
+
+def test_stage_starts_need_observations(zxz_record):
+    slim = {**zxz_record, "trajectory": {"quaternion": zxz_record["trajectory"]["quaternion"]}}
+    with pytest.raises(ValueError, match="record='full'"):
+        sp.stage_starts(slim)
+
+
+def test_histogram_keeps_overflow_in_the_last_bin():
+    h = sp.histogram([0.0, 0.5, 7.0, 100.0], "spin")
+    assert sum(h["counts"]) == h["n"] == 4
+    assert h["counts"][-1] == 2 and h["counts"][0] == 1
+
+
+def test_cli_writes_histograms_for_every_stage_and_training_start(tiny_models, tmp_path, capsys):
+    from trainer.cli import main
+
+    out = tmp_path / "sp"
+    assert main(["start-poses", "--models", str(tiny_models), "--sequences", "zxz",
+                 "--limit", "2", "--training-episodes", "3", "--out", str(out),
+                 "--no-progress"]) == 0
+    data = json.loads((out / "start_poses.json").read_text())
+    assert (out / "start_poses.png").stat().st_size > 1000
+    groups = data["groups"]
+    assert set(groups) == {"xyz zxz stage 1 (z)", "xyz zxz stage 2 (x)", "xyz zxz stage 3 (z)",
+                           "rotate-x training start", "rotate-y training start",
+                           "rotate-z training start"}
+    assert all(g["tilt"]["n"] == 2 for k, g in groups.items() if "stage" in k)
+    assert groups["rotate-z training start"]["spin"]["n"] == 3
+    assert set(data["meta"]["models"]) == {"rotate-x", "rotate-y", "rotate-z"}
+    assert "stage 3 (z)" in capsys.readouterr().out
+
+
+def test_cli_refuses_a_selection_without_cases(tiny_models, tmp_path, capsys):
+    from trainer.cli import main
+
+    assert main(["start-poses", "--models", str(tiny_models), "--sequences", "abc",
+                 "--out", str(tmp_path)]) == 2
+    assert "no test cases" in capsys.readouterr().err
