@@ -42,6 +42,13 @@ def test_cli_writes_markdown_json_and_png(models_dir, tmp_path):
     assert all(r["steps"] == 3 * SPS or r["dropped"] for r in e2e)
     assert doc["tables"]["xyz"][0]["label"] == f"End-to-end HER ({3 * SPS} steps)"
     assert doc["meta"]["models"]["rotate-z"]["sha256"]
+    # where the chain loses: every chained cell, failures classified from the real records
+    assert "## Where the chain loses" in md
+    assert {(e["variant"], e["suite"], e["n_rotations"]) for e in doc["losses"]} == {
+        ("open", s, n) for s in ("xyz", "parallel") for n in (1, 2, 3)}
+    for e in doc["losses"]:
+        assert e["failures"] == e["episodes"] - round(e["success"] * e["episodes"])
+        assert sum(e["first_missed"].values()) == sum(e["final_error"].values()) == e["failures"]
     assert (out / "paper_tables.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

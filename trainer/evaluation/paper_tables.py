@@ -6,8 +6,11 @@ baselines (the rotate-xyz model on the xyz suite, rotate-parallel on the
 parallel suite, with the chain's budget of 3 stages and with one stage's) on
 the stored test set (``trainer.evaluation.testset``), then writes into ``--out``:
 
-- ``paper_tables.md``: Tables II and III, our success beside the paper's;
-- ``paper_tables.json``: the tables, run metadata and every per-case record;
+- ``paper_tables.md``: Tables II and III, our success beside the paper's, and where the
+  chain loses (``trainer.evaluation.losses``: the failures of the best and worst
+  sequence by stage);
+- ``paper_tables.json``: the tables, the loss breakdown, run metadata and every per-case
+  record;
 - ``paper_tables.png``: a grouped bar plot of the same.
 
 The core, ``run_jobs``, takes an *episode runner* (``runners.Runner``: a
@@ -37,6 +40,7 @@ from typing import Any
 
 from trainer.backends import BACKENDS, default_workers
 from trainer.chain.request import CHAINED, EpisodeRequest
+from trainer.evaluation import losses
 from trainer.evaluation.runners import Runner, available_models, make_runner
 from trainer.evaluation.testset import DEFAULT_PATH, PROPER, Case, load_testset
 from trainer.files import sha256_file, versions
@@ -165,13 +169,13 @@ def _row(job: Job, record: dict[str, Any]) -> dict[str, Any]:
 
 
 def run_jobs(jobs: list[Job], runner: Runner, parallel: int = 1, chunk: int = DEFAULT_CHUNK,
-             progress: bool = True) -> list[dict[str, Any]]:
+             progress: bool = True, desc: str = "paper-tables") -> list[dict[str, Any]]:
     """Run every job through ``runner``, ``parallel`` chunks at a time; rows sorted by key."""
     from tqdm import tqdm
 
     chunks = [jobs[i:i + chunk] for i in range(0, len(jobs), chunk)]
     rows: list[dict[str, Any]] = []
-    bar = tqdm(total=len(jobs), unit="ep", disable=not progress, desc="paper-tables")
+    bar = tqdm(total=len(jobs), unit="ep", disable=not progress, desc=desc)
     with ThreadPoolExecutor(max(1, parallel)) as pool:
         futures = {pool.submit(runner, [j.request for j in c]): c for c in chunks}
         try:
@@ -190,6 +194,13 @@ def run_jobs(jobs: list[Job], runner: Runner, parallel: int = 1, chunk: int = DE
     return sorted(rows, key=lambda r: (r["variant"], r["case_id"]))
 
 
+def cell(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Episodes, success rate (None without episodes) and drops of some per-case rows."""
+    return {"episodes": len(rows),
+            "success": (sum(r["success"] for r in rows) / len(rows)) if rows else None,
+            "dropped": sum(r["dropped"] for r in rows)}
+
+
 def summarize(rows: list[dict[str, Any]], variants: list[Variant],
               steps_per_stage: int) -> dict[str, list[dict[str, Any]]]:
     """Per suite, one table row per (variant, sequence) with success, episodes and drops by n."""
@@ -203,14 +214,7 @@ def summarize(rows: list[dict[str, Any]], variants: list[Variant],
                     and (seq == "end-to-end" or r["sequence"] == seq)]
             if not mine:
                 continue
-            cells = {}
-            for n in (1, 2, 3):
-                at_n = [r for r in mine if r["n_rotations"] == n]
-                cells[str(n)] = {
-                    "episodes": len(at_n),
-                    "success": (sum(r["success"] for r in at_n) / len(at_n)) if at_n else None,
-                    "dropped": sum(r["dropped"] for r in at_n),
-                }
+            cells = {str(n): cell([r for r in mine if r["n_rotations"] == n]) for n in (1, 2, 3)}
             out.append({"label": variant.label(seq, steps_per_stage), "variant": variant.name,
                         "sequence": seq, "cells": cells, "paper": list(PAPER[suite][seq])})
         if out:
@@ -222,7 +226,9 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f}%"
 
 
-def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any]) -> str:
+def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any],
+             loss_entries: list[dict[str, Any]] | None = None) -> str:
+    """Tables II and III (ours / paper's), then where the chain loses (``losses``)."""
     lines = ["# Paper tables, measured", ""]
     lines.append(f"Test set `{meta['testset']}` ({meta['cases']} cases"
                  + (f", first {meta['limit']} per cell" if meta["limit"] else "") + "), "
@@ -246,8 +252,9 @@ def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any]) -> s
             lines.append(f"| {row['label']} | {' | '.join(cells)} | {eps} | {drops} |")
     lines += ["", "Paper notes: its z-y-z 2-rotation 88.89% (Table II) is with the large-rotation "
               "split (67.05% without); the paper does not state the end-to-end step budget, "
-              "so its number stands beside both of ours.", ""]
-    return "\n".join(lines)
+              "so its number stands beside both of ours."]
+    section = losses.markdown(loss_entries or [], TABLE_TITLE)
+    return "\n".join([*lines, *([""] if section else []), *section, ""])
 
 
 def plot(tables: dict[str, list[dict[str, Any]]], path: Path) -> None:
@@ -300,30 +307,36 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     t0 = time.monotonic()
     rows = run_jobs(jobs, runner, parallel, chunk, progress)
     tables = summarize(rows, variants, steps_per_stage)
+    loss_entries = losses.breakdown(rows, [v.name for v in variants if v.policy == CHAINED])
     meta = {"testset": path.name, "testset_sha256": sha256_file(path), "cases": len(cases),
             "limit": limit, "steps_per_stage": steps_per_stage,
             "variants": [v.name for v in variants], "models": models, "notes": notes,
             "episodes": len(rows), "env_steps": sum(r["steps"] for r in rows),
             "wall_s": round(time.monotonic() - t0, 1), **(extra_meta or {})}
-    doc = {"meta": meta, "tables": tables, "cases": rows}
+    doc = {"meta": meta, "tables": tables, "losses": loss_entries, "cases": rows}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "paper_tables.json").write_text(json.dumps(doc, indent=1) + "\n")
-    (out / "paper_tables.md").write_text(markdown(tables, meta))
+    (out / "paper_tables.md").write_text(markdown(tables, meta, loss_entries))
     if tables:
         plot(tables, out / "paper_tables.png")
     return doc
 
 
-def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any] | None = None
-                     ) -> int:
-    """The CLI entry; ``runner_factory`` (same signature as ``make_runner``) swaps the backend."""
+def check_run_args(args: argparse.Namespace) -> None:
+    """Refuse non-positive ``--limit``, ``--workers`` or ``--chunk`` before any work."""
     if args.limit is not None and args.limit < 1:
         raise ValueError("--limit must be positive")
     if args.workers < 1:
         raise ValueError("--workers must be positive")
     if args.chunk < 1:
         raise ValueError("--chunk must be positive")
+
+
+def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any] | None = None
+                     ) -> int:
+    """The CLI entry; ``runner_factory`` (same signature as ``make_runner``) swaps the backend."""
+    check_run_args(args)
     models = available_models(args.models)
     variants = choose_variants(args.split_large, args.closed_loop, args.all_variants)
     factory = runner_factory or make_runner
@@ -339,19 +352,11 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
     return 0
 
 
-def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``paper-tables`` on ``trainer.cli``'s parser (``service paper-tables`` too)."""
-    p = subparsers.add_parser("paper-tables", help="reproduce the paper's Tables II and III",
-                              description=__doc__.split("\n\n")[0])
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """The options every test-set evaluation shares (``paper-tables``, ``budget-curves``)."""
     p.add_argument("--models", default="models", help="directory of model directories")
-    p.add_argument("--limit", type=int, default=None,
-                   help="first N cases of every (suite, sequence, n) cell")
     p.add_argument("--workers", type=int, default=default_workers(),
                    help="worker processes / Ray actors")
-    p.add_argument("--split-large", action="store_true", help="add the +-pi/2 split rows")
-    p.add_argument("--closed-loop", action="store_true", help="add the closed-loop rows")
-    p.add_argument("--all-variants", action="store_true",
-                   help="split, closed loop and both together")
     p.add_argument("--out", default="results", help="output directory")
     p.add_argument("--backend", choices=BACKENDS, default="local")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start one)")
@@ -359,5 +364,18 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="episodes per runner call")
     p.add_argument("--testset", default=None, help=f"test set file (default {DEFAULT_PATH.name})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``paper-tables`` on ``trainer.cli``'s parser (``service paper-tables`` too)."""
+    p = subparsers.add_parser("paper-tables", help="reproduce the paper's Tables II and III",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--limit", type=int, default=None,
+                   help="first N cases of every (suite, sequence, n) cell")
+    p.add_argument("--split-large", action="store_true", help="add the +-pi/2 split rows")
+    p.add_argument("--closed-loop", action="store_true", help="add the closed-loop rows")
+    p.add_argument("--all-variants", action="store_true",
+                   help="split, closed loop and both together")
+    add_run_arguments(p)
     p.set_defaults(func=cmd_paper_tables)
     return p
