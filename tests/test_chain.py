@@ -18,6 +18,7 @@ from trainer.chain.planner import (
     kept,
     likeliest_rule,
     select_primitives,
+    select_tilted,
     success_by_angle,
 )
 from trainer.chain.request import EpisodeRecord, EpisodeRequest
@@ -197,3 +198,25 @@ def test_unmeasured_primitives_make_the_likeliest_rule_prefer_fewer_stages():
     chosen = rule(target, IDENTITY, PROPER_SEQUENCES)
     n = len([s for s in decompose(target, IDENTITY, chosen).stages if abs(s.angle) >= 0.05])
     assert n == 2 and UNMEASURED_SUCCESS < 1.0  # x-z-x does it in two, a-b-a others in three
+
+
+def test_a_stage_that_starts_tilted_goes_to_the_chain_aware_variant():
+    models = {"rotate-x": Stub("rotate-x", "rotate-x", "x"),
+              "rotate-z": Stub("rotate-z", "rotate-z", "z"),
+              "rotate-z-tilted": Stub("rotate-z-tilted", "rotate-z-tilted", "z"),
+              "spare": Stub("spare", "rotate-z-tilted", "z")}
+    p = Planner(select_primitives(models), tilted=select_tilted(models))
+    assert set(p.primitives) == {"x", "z"} and p.primitives["z"].name == "rotate-z"
+    _, stages = p.plan(quat_mul(YAW, TILT), IDENTITY, EpisodeRequest(target=(1, 0, 0, 0),
+                                                                       sequence="zxz"))
+    z_stage = next(s for s in stages if s.axis == "z")
+    assert p.primitive(z_stage).name == "rotate-z"  # no pose given: the plain one
+    assert p.primitive(z_stage, IDENTITY).name == "rotate-z"
+    assert p.primitive(z_stage, quat_from_axis_angle("x", 0.2)).name == "rotate-z"
+    assert p.primitive(z_stage, TILT).name == "rotate-z-tilted"  # 0.8 rad on an edge
+    x_stage = next(s for s in stages if s.axis == "x")
+    assert p.primitive(x_stage, TILT).name == "rotate-x"  # no x variant loaded
+    # a variant alone does not make an axis chainable
+    alone = Planner(select_primitives({"rotate-x": models["rotate-x"]}),
+                    tilted=select_tilted(models))
+    assert alone.tilted == {} and alone.candidates == ()

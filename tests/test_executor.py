@@ -268,6 +268,27 @@ def test_a_stage_with_hold_ends_once_its_goal_has_held(models):
     env.close()
 
 
+def test_stages_that_start_tilted_run_on_the_chain_aware_variant(models, tmp_path):
+    from trainer.chain.planner import TILTED_ABOVE
+    from trainer.rotation.quaternion import tilt
+
+    save_untrained(tmp_path / "rotate-z-tilted", "rotate-z-tilted", hidden=32, seed=9)
+    variant = Policy.load(tmp_path / "rotate-z-tilted")
+    with_variant = Executor({**models, "rotate-z-tilted": variant})
+    on_edge = quat_from_axis_angle("x", 0.8)  # placed on an edge: the first z stage is tilted
+    rec = with_variant.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS,
+                                          seed=3, initial=tuple(on_edge)))
+    quat, t, used = rec.trajectory["quaternion"], 0, []
+    for stage in rec.stages:
+        expected = "rotate-z-tilted" if stage.axis == "z" and tilt(quat[t]) > TILTED_ABOVE \
+            else f"rotate-{stage.axis}"
+        assert stage.model == expected
+        used.append(stage.model)
+        t += stage.steps
+    assert used[0] == "rotate-z-tilted" and "rotate-x" in used
+    assert set(rec.models) == set(used)
+
+
 def test_split_large_runs_quarter_turns(executor):
     rot = quat_from_axis_angle("y", 2.6)
     rec = executor.run(EpisodeRequest(rotation=rot, sequence="zyz", split_large=True,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from trainer.evaluation import start_poses as sp
-from trainer.rotation.quaternion import angle_between, quat_from_axis_angle, quat_mul
+from trainer.rotation.quaternion import angle_between, quat_from_axis_angle, quat_mul, tilt
 
 
 @pytest.mark.parametrize(("quat", "expected"), [
@@ -23,7 +23,7 @@ from trainer.rotation.quaternion import angle_between, quat_from_axis_angle, qua
               quat_from_axis_angle("y", np.pi / 4)), np.arccos(1 / np.sqrt(3))),
 ])
 def test_tilt_is_the_angle_to_the_nearest_face_down_pose(quat, expected):
-    assert sp.tilt(quat) == pytest.approx(expected, abs=1e-9)
+    assert tilt(quat) == pytest.approx(expected, abs=1e-9)
 
 
 @pytest.fixture(scope="module")
@@ -49,7 +49,7 @@ def test_stage_starts_read_each_stage_where_the_previous_one_left_the_cube(zxz_r
     nominal = np.asarray(zxz_record["initial"])
     for row, stage in zip(rows, stages, strict=True):
         assert row["offset"] == pytest.approx(float(angle_between(quats[t], nominal)))
-        assert row["tilt"] == pytest.approx(sp.tilt(quats[t]))
+        assert row["tilt"] == pytest.approx(tilt(quats[t]))
         assert row["spin"] == pytest.approx(float(np.linalg.norm(obs[t, 51:54])))
         assert row["success"] == stage["success"]
         t += stage["steps"]

@@ -57,6 +57,27 @@ def test_xy_goal_is_a_rotation_about_the_world_axis_of_the_start(axis):
     assert np.allclose(rel[1:][[i for i in range(3) if "xyz"[i] != axis]], 0.0, atol=1e-12)
 
 
+def test_tilted_z_starts_where_a_third_stage_does_and_its_goal_is_a_yaw_of_that_start():
+    from trainer.rotation.quaternion import tilt
+
+    tilted, flat = make_env("rotate-z-tilted"), make_env("rotate-z")
+    tilts, flats = [], []
+    for seed in range(12):
+        obs, _ = tilted.reset(seed=seed)
+        start = tilted._start_quat
+        rel = quat_mul(obs["desired_goal"][3:], start * np.array([1, -1, -1, -1]))
+        assert np.allclose(rel[1:3], 0.0, atol=1e-12)  # a rotation about world z
+        tilts.append(tilt(tilted.cube_pose()[3:]))
+        flat.reset(seed=seed)
+        flats.append(tilt(flat.cube_pose()[3:]))
+    # settled where they were put: most on an edge, where RotateZ's own starts lie flat
+    assert np.median(tilts) > 0.3 > np.median(flats)
+    with pytest.raises(ValueError, match="z task only"):
+        make_env("rotate-x", start="tilted")
+    tilted.close()
+    flat.close()
+
+
 def test_fast_observations_are_bitwise_upstream():
     """Our RotateZ and upstream's, same seed and actions: identical observations, always."""
     ours = make_env("rotate-z")

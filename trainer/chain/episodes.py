@@ -158,7 +158,7 @@ def open_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarra
     """The plan from the settled start, every stage its whole ``steps_per_stage``."""
     sequence, stages = planner.plan(target, start, req)
     for stage in stages:
-        policy = planner.primitive(stage)
+        policy = planner.primitive(stage, run.env.cube_pose()[3:])
         goal = np.asarray(stage.goal, np.float64)
         steps, dropped, obs = yield from run.stage(policy, goal, req.steps_per_stage, obs)
         run.finish(policy, stage.axis, stage.angle, goal, steps, 0)
@@ -180,7 +180,7 @@ def closed_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndar
     attempt, in_pass, pass_len = 0, 0, len(plan)
     while plan and budget > 0:
         stage = plan[0]
-        policy = planner.primitive(stage)
+        policy = planner.primitive(stage, run.env.cube_pose()[3:])
         goal = np.asarray(stage.goal, np.float64)
         steps, dropped, obs = yield from run.stage(
             policy, goal, min(req.steps_per_stage, budget), obs)
@@ -226,7 +226,7 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
     attempt = 0
     while plan and budget > 0:
         stage = plan[0]
-        policy = planner.primitive(stage)
+        policy = planner.primitive(stage, run.env.cube_pose()[3:])
         goal = np.asarray(stage.goal, np.float64)
         steps, dropped, obs = yield from run.stage(
             policy, goal, min(req.steps_per_stage, budget), obs, hold=HOLD_STEPS)

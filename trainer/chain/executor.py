@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 from trainer.chain.driver import drive
 from trainer.chain.episodes import episode
-from trainer.chain.planner import Planner, select_primitives
+from trainer.chain.planner import Planner, select_primitives, select_tilted
 from trainer.chain.request import CHAINED, EpisodeRecord, EpisodeRequest
 from trainer.hand.constants import CHAIN_ENV_TASK, PRIMITIVE_AXES
 from trainer.hand.env import HandRotateEnv, make_env
@@ -45,7 +45,8 @@ class Executor:
             raise ValueError("max_batch must be positive")
         self.models = dict(models)
         self.max_batch = max_batch
-        self.planner = Planner(select_primitives(self.models, primitives), rule)
+        self.planner = Planner(select_primitives(self.models, primitives), rule,
+                               select_tilted(self.models))
         self._free_envs: list[HandRotateEnv] = []
         self._lock = threading.Lock()
 
@@ -98,7 +99,8 @@ class Executor:
             hits = [p for p in self.models.values() if name in (p.task, p.name)]
             policy = hits[0] if len(hits) == 1 else None
         if policy is None:
-            known = sorted(n for n, p in self.models.items() if p.task not in PRIMITIVE_AXES)
+            known = sorted(n for n, p in self.models.items()
+                           if p.axis is None and p.task not in PRIMITIVE_AXES)
             listed = ", ".join(known) or "(no end-to-end models loaded)"
             raise RequestError("policy", f"policy: unknown model {name!r}; 'chained' or one "
                                          f"of: {listed}")

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from trainer.chain.request import EpisodeRequest
-from trainer.hand.constants import PRIMITIVE_AXES
+from trainer.hand.constants import PRIMITIVE_AXES, TASKS
 from trainer.rotation.decompose import (
     ANGLE_TOL,
     PROPER_SEQUENCES,
@@ -28,6 +28,7 @@ from trainer.rotation.decompose import (
     axis_name,
     decompose,
 )
+from trainer.rotation.quaternion import tilt
 from trainer.rotation.validation import RequestError
 
 if TYPE_CHECKING:
@@ -74,6 +75,26 @@ def select_primitives(models: Mapping[str, Policy], chosen: Mapping[str, str] | 
                              f"name the one to use {policy.task!r}")
         if other is None or name == policy.task:
             out[axis] = policy
+    return out
+
+
+TILTED_ABOVE = 0.3
+"""Tilt (rad from face-down) over which a stage starts "tilted" and a chain-aware variant,
+when one is loaded, runs it: the primitives' own training starts stay under ~0.25 (p90),
+third stages of a-b-a chains start at ~0.5 (median; ``results/start_poses``)."""
+
+
+def select_tilted(models: Mapping[str, Policy]) -> dict[str, Policy]:
+    """axis -> the chain-aware variant (a task with the ``tilted`` start) that runs it.
+
+    Only the model named after its task counts (``rotate-z-tilted``), so a second copy
+    under another name never changes what the chain runs.
+    """
+    out: dict[str, Policy] = {}
+    for name, policy in sorted(models.items()):
+        spec = TASKS.get(policy.task)
+        if spec is not None and spec.start == "tilted" and spec.axis and name == policy.task:
+            out[spec.axis] = policy
     return out
 
 
@@ -132,9 +153,11 @@ class Planner:
     ``rule`` is the "auto" sequence rule (``decompose.DEFAULT_RULE`` when None).
     """
 
-    def __init__(self, primitives: Mapping[str, Policy], rule: SequenceRule | None = None
-                 ) -> None:
+    def __init__(self, primitives: Mapping[str, Policy], rule: SequenceRule | None = None,
+                 tilted: Mapping[str, Policy] | None = None) -> None:
         self.primitives = dict(primitives)
+        self.tilted = {a: p for a, p in (tilted or {}).items() if a in self.primitives}
+        """axis -> chain-aware variant for stages that start tilted (only beside a plain one)."""
         self.rule = rule
         self.likeliest_rule = likeliest_rule(self.primitives)
         """The rule ``converge`` re-plans with: the loaded primitives' measured success."""
@@ -205,8 +228,15 @@ class Planner:
                                       f"loaded: {self.loaded()}")
         return dec.sequence, stages
 
-    def primitive(self, stage: Stage) -> Policy:
-        """The policy that runs ``stage`` (``plan`` has refused plans without one)."""
+    def primitive(self, stage: Stage, current: np.ndarray | None = None) -> Policy:
+        """The policy that runs ``stage`` from the cube's ``current`` orientation.
+
+        A stage that starts tilted over ``TILTED_ABOVE`` goes to the axis's chain-aware
+        variant when one is loaded; every other stage to the plain primitive (``plan``
+        has refused plans without one).
+        """
+        if current is not None and stage.axis in self.tilted and tilt(current) > TILTED_ABOVE:
+            return self.tilted[stage.axis]
         policy = self.primitives.get(stage.axis)
         if policy is None:
             raise RequestError("axes", f"axes: no primitive for axis {stage.axis}; "

@@ -32,7 +32,7 @@ from trainer.backends import BACKENDS
 from trainer.evaluation.runners import Runner, available_models, make_runner, run_requests
 from trainer.evaluation.testset import Case, load_testset
 from trainer.hand.constants import CUBE_QVEL, PRIMITIVE_AXES
-from trainer.rotation.quaternion import angle_between
+from trainer.rotation.quaternion import angle_between, tilt
 
 QUANTITIES = ("tilt", "offset", "spin")
 BINS: dict[str, np.ndarray] = {
@@ -43,14 +43,6 @@ BINS: dict[str, np.ndarray] = {
 """Histogram edges per quantity; values past the last edge count in the last bin."""
 ANGULAR = slice(CUBE_QVEL.start + 3, CUBE_QVEL.stop)
 """The cube's angular velocity inside the observation (body frame; its norm is the speed)."""
-
-
-def tilt(q: np.ndarray) -> float:
-    """Angle (rad) between the cube's nearest-to-vertical body axis and the world's vertical."""
-    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-    # the third row of the rotation matrix: each body axis's world z component
-    row = np.array([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])
-    return float(np.arccos(np.clip(np.abs(row).max(), 0.0, 1.0)))
 
 
 def stage_starts(record: dict[str, Any]) -> list[dict[str, Any]]:

@@ -40,7 +40,7 @@ it only rejects a start that fell through or off, and keeping upstream's value k
 reset's random draws, and so every seeded start, what they were."""
 
 GoalMode = Literal["x", "y", "z", "parallel", "xyz"]
-StartMode = Literal["identity", "yaw", "quarter", "upstream"]
+StartMode = Literal["identity", "yaw", "quarter", "upstream", "tilted"]
 
 
 @dataclass(frozen=True)
@@ -59,6 +59,8 @@ TASKS: dict[str, TaskSpec] = {
     "rotate-x": TaskSpec("rotate-x", "x", "yaw", "x", "HandManipulateBlockRotateX-v1"),
     "rotate-y": TaskSpec("rotate-y", "y", "yaw", "y", "HandManipulateBlockRotateY-v1"),
     "rotate-z": TaskSpec("rotate-z", "z", "upstream", "z", "DavenportRotateZ-v1"),
+    "rotate-z-tilted": TaskSpec("rotate-z-tilted", "z", "tilted", "z",
+                                "DavenportRotateZTilted-v1"),
     "rotate-parallel": TaskSpec(
         "rotate-parallel", "parallel", "upstream", None, "DavenportRotateParallel-v1"
     ),
@@ -66,8 +68,10 @@ TASKS: dict[str, TaskSpec] = {
 }
 
 PRIMITIVE_AXES: dict[str, str] = {name: spec.axis for name, spec in TASKS.items()
-                                  if spec.axis is not None}
-"""Task name -> axis of the one-axis primitives the chained executor runs."""
+                                  if spec.axis is not None and spec.start != "tilted"}
+"""Task name -> axis of the one-axis primitives the chained executor runs. The chain-aware
+``rotate-z-tilted`` is one-axis too but not among them: it is meant for the stages that
+start tilted only, and the planner does not yet choose a primitive by the stage's start."""
 
 CHAIN_ENV_TASK = "rotate-z"
 """The task whose env every chained episode and the test set use: RotateZ's seeded starts."""

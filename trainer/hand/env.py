@@ -20,6 +20,12 @@ Start poses for RotateX/RotateY (``start=``), a choice that matters for chaining
                 set starts from RotateZ's start), begins from exactly this.
   ``quarter``   a random multiple of pi/2 about the task's axis, then a random yaw:
                 flat on any face, which covers stages after a +-pi/2 step.
+
+And for RotateZ, ``tilted`` (task ``rotate-z-tilted``, the chain-aware z primitive): a
+random yaw, then a uniform angle about world x or y, as the third stage of an a-b-a
+chain about z receives the cube; the goal is a uniform yaw of that start. Measured
+(``results/start_poses``): the plain z primitive, trained from flat starts only,
+completes 6% of such third stages.
 """
 
 from __future__ import annotations
@@ -66,18 +72,23 @@ class HandRotateEnv(MujocoHandBlockEnv):
     ) -> None:
         if goal_mode not in ("x", "y", "z", "parallel", "xyz"):
             raise ValueError(f"goal_mode must be x, y, z, parallel or xyz, not {goal_mode!r}")
-        if start not in ("identity", "yaw", "quarter", "upstream"):
-            raise ValueError(f"start must be identity, yaw, quarter or upstream, not {start!r}")
-        if start != "upstream" and goal_mode not in ("x", "y"):
-            raise ValueError("custom start poses are defined for the x and y tasks only")
+        if start not in ("identity", "yaw", "quarter", "upstream", "tilted"):
+            raise ValueError("start must be identity, yaw, quarter, upstream or tilted, "
+                             f"not {start!r}")
+        if start == "tilted" and goal_mode != "z":
+            raise ValueError("the tilted start is defined for the z task only")
+        if start not in ("upstream", "tilted") and goal_mode not in ("x", "y"):
+            raise ValueError("identity, yaw and quarter starts are for the x and y tasks only")
         if start == "upstream" and goal_mode in ("x", "y"):
             start = "yaw"
         self.goal_mode = goal_mode
         self.start = start
         self._start_quat = np.array([1.0, 0.0, 0.0, 0.0])
         # The parent only knows five rotation modes and hard-wires its start
-        # randomisation to yaw; x/y tasks pass 'z' and draw their own start and goal.
-        custom = goal_mode in ("x", "y")
+        # randomisation to yaw; x/y tasks and the tilted z task pass 'z' and draw
+        # their own start and goal.
+        custom = goal_mode in ("x", "y") or start == "tilted"
+        self._custom = custom
         super().__init__(
             target_position="ignore",
             target_rotation="z" if custom else goal_mode,
@@ -155,7 +166,7 @@ class HandRotateEnv(MujocoHandBlockEnv):
         return bool(self.data.site_xpos[self._center_site, 2] < DROP_HEIGHT)
 
     def _reset_sim(self) -> bool:
-        if self.goal_mode not in ("x", "y"):
+        if not self._custom:
             return super()._reset_sim()
         self.data.time = self.initial_time
         self.data.qpos[:] = self.initial_qpos
@@ -166,8 +177,12 @@ class HandRotateEnv(MujocoHandBlockEnv):
         if self.start == "quarter":
             k = int(self.np_random.integers(4))
             quat = quat_from_axis_angle(self.goal_mode, k * np.pi / 2)
-        if self.start in ("yaw", "quarter"):
+        if self.start in ("yaw", "quarter", "tilted"):
             quat = quat_mul(quat_from_axis_angle("z", self.np_random.uniform(-np.pi, np.pi)), quat)
+        if self.start == "tilted":  # what an x or y stage hands to the z stage after it
+            axis = "xy"[int(self.np_random.integers(2))]
+            quat = quat_mul(quat_from_axis_angle(axis, self.np_random.uniform(-np.pi, np.pi)),
+                            quat)
         pos += self.np_random.normal(size=3, scale=0.005)
         self._start_quat = quat / np.linalg.norm(quat)
         self.data.qpos[self._obj_qpos] = np.concatenate([pos, self._start_quat])
@@ -182,7 +197,7 @@ class HandRotateEnv(MujocoHandBlockEnv):
         mujoco.mj_forward(self.model, self.data)
 
     def _sample_goal(self) -> np.ndarray:
-        if self.goal_mode not in ("x", "y"):
+        if not self._custom:
             return super()._sample_goal()
         angle = self.np_random.uniform(-np.pi, np.pi)
         quat = quat_mul(quat_from_axis_angle(self.goal_mode, angle), self._start_quat)

@@ -43,6 +43,16 @@ def angle_between(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     return 4.0 * np.arctan2(diff, summ)
 
 
+def tilt(q: np.ndarray) -> float:
+    """Angle (rad) from the nearest face-down pose: 0 with a face flat on the palm, at most
+    arccos(1/sqrt 3) ~ 0.955 on a corner. The angle between the world vertical and the
+    cube's body axis nearest to it (the third row of the rotation matrix holds each body
+    axis's world z component)."""
+    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
+    row = np.array([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])
+    return float(np.arccos(np.clip(np.abs(row).max(), 0.0, 1.0)))
+
+
 _COS_HALF_THRESHOLD = float(np.cos(SUCCESS_THRESHOLD / 2.0))
 
 
