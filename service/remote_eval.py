@@ -85,7 +85,7 @@ def paper_tables_main(argv: Sequence[str]) -> int:
     import argparse
     import os
 
-    from trainer.evaluation.paper_tables import add_parser, choose_variants, run_paper_tables
+    from trainer.evaluation.paper_tables import add_parser, run_paper_tables, variants_from_args
 
     holder = argparse.ArgumentParser(prog="python -m service")
     parser = add_parser(holder.add_subparsers())
@@ -112,8 +112,7 @@ def paper_tables_main(argv: Sequence[str]) -> int:
         models = remote_models(runner.client)
         doc = run_paper_tables(
             models, runner, args.out, parallel=args.workers, testset=args.testset,
-            limit=args.limit, variants=choose_variants(args.split_large, args.closed_loop,
-                                                       args.all_variants),
+            limit=args.limit, variants=variants_from_args(args),
             steps_per_stage=args.steps_per_stage, chunk=args.chunk,
             progress=not args.no_progress,
             extra_meta={"backend": "http", "url": args.url, "workers": args.workers})

@@ -65,3 +65,14 @@ def test_results_do_not_depend_on_workers(models_dir, tmp_path):
     assert one["cases"] == two["cases"] and one["tables"] == two["tables"]
     assert (tmp_path / "one" / "paper_tables.md").read_text() == \
         (tmp_path / "two" / "paper_tables.md").read_text()
+
+
+def test_flags_choose_the_row_families_and_converge_rows_say_so():
+    from trainer.evaluation.paper_tables import CONVERGE, choose_variants
+
+    names = lambda **kw: [v.name for v in choose_variants(**kw)]  # noqa: E731
+    assert names() == ["open", "e2e-3", "e2e-1"]
+    assert names(converge=True) == ["open", "converge", "e2e-3", "e2e-1"]
+    assert names(all_variants=True) == ["open", "split", "closed", "closed+split", "converge",
+                                        "converge+split", "e2e-3", "e2e-1"]
+    assert CONVERGE.label("zyz", 100) == "z-y-z (converging)"

@@ -72,6 +72,8 @@ from trainer.chain.request import CHAINED
 from trainer.evaluation.paper_tables import (
     CLOSED,
     CLOSED_SPLIT,
+    CONVERGE,
+    CONVERGE_SPLIT,
     E2E_FULL,
     OPEN,
     SPLIT,
@@ -95,7 +97,8 @@ log = logging.getLogger(__name__)
 
 PRIMITIVE_TASKS = {axis: task for task, axis in PRIMITIVE_AXES.items()}
 """axis -> the primitive task that chains it."""
-CHAINED_VARIANTS = {v.name: v for v in (OPEN, SPLIT, CLOSED, CLOSED_SPLIT)}
+CHAINED_VARIANTS = {v.name: v for v in (OPEN, SPLIT, CLOSED, CLOSED_SPLIT, CONVERGE,
+                                         CONVERGE_SPLIT)}
 CHOICES = ("shares", "grid")
 PAPER_SHARES = "4:4:2"
 """x:y:z of the paper's budget: RotateX 4M, RotateY 4M, RotateZ 2M."""

@@ -84,6 +84,7 @@ class Variant:
         if self.policy != CHAINED:
             return f"End-to-end HER ({self.stages * steps_per_stage} steps)"
         extras = [t for t, on in (("closed loop", self.mode == "closed_loop"),
+                                  ("converging", self.mode == "converge"),
                                   ("split large", self.split_large)) if on]
         name = "-".join(sequence)
         return f"{name} ({', '.join(extras)})" if extras else name
@@ -93,12 +94,14 @@ OPEN = Variant("open")
 SPLIT = Variant("split", split_large=True)
 CLOSED = Variant("closed", mode="closed_loop")
 CLOSED_SPLIT = Variant("closed+split", mode="closed_loop", split_large=True)
+CONVERGE = Variant("converge", mode="converge")
+CONVERGE_SPLIT = Variant("converge+split", mode="converge", split_large=True)
 E2E_FULL = Variant("e2e-3", policy="e2e", stages=3)
 E2E_ONE = Variant("e2e-1", policy="e2e", stages=1)
 
 
 def choose_variants(split_large: bool = False, closed_loop: bool = False,
-                    all_variants: bool = False) -> list[Variant]:
+                    all_variants: bool = False, converge: bool = False) -> list[Variant]:
     """Open loop and both end-to-end budgets always; the rest when flagged."""
     out = [OPEN]
     if split_large or all_variants:
@@ -107,7 +110,16 @@ def choose_variants(split_large: bool = False, closed_loop: bool = False,
         out.append(CLOSED)
     if all_variants:
         out.append(CLOSED_SPLIT)
+    if converge or all_variants:
+        out.append(CONVERGE)
+    if all_variants:
+        out.append(CONVERGE_SPLIT)
     return [*out, E2E_FULL, E2E_ONE]
+
+
+def variants_from_args(args: argparse.Namespace) -> list[Variant]:
+    """The rows ``paper-tables`` (here or through the service) was asked for."""
+    return choose_variants(args.split_large, args.closed_loop, args.all_variants, args.converge)
 
 
 @dataclass(frozen=True)
@@ -338,7 +350,7 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
     """The CLI entry; ``runner_factory`` (same signature as ``make_runner``) swaps the backend."""
     check_run_args(args)
     models = available_models(args.models)
-    variants = choose_variants(args.split_large, args.closed_loop, args.all_variants)
+    variants = variants_from_args(args)
     factory = runner_factory or make_runner
     with factory(args.backend, args.models, args.workers, args.address) as (runner, parallel):
         doc = run_paper_tables(
@@ -374,8 +386,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="first N cases of every (suite, sequence, n) cell")
     p.add_argument("--split-large", action="store_true", help="add the +-pi/2 split rows")
     p.add_argument("--closed-loop", action="store_true", help="add the closed-loop rows")
+    p.add_argument("--converge", action="store_true",
+                   help="add the converging closed-loop rows (mode converge)")
     p.add_argument("--all-variants", action="store_true",
-                   help="split, closed loop and both together")
+                   help="split, closed loop, converge, and each with split")
     add_run_arguments(p)
     p.set_defaults(func=cmd_paper_tables)
     return p
