@@ -17,6 +17,7 @@ overlapped with updates. Run it on an otherwise idle machine: a second job on
 the two cores hurts the side that uses both more.
 
     python benchmarks/bench_train.py [--steps 16000] [--rounds 3]          # presets
+    python benchmarks/bench_train.py --configs fast,fast40              # some of them
     python benchmarks/bench_train.py --sb3 [--steps 10000] [--rounds 3]    # vs SB3
 """
 
@@ -37,6 +38,7 @@ CONFIGS: dict[str, dict] = {
     "4 envs, 1 worker": {"preset": "faithful", "n_envs": 4, "adam": "fused"},
     "fast fp32": {"preset": "fast", "bf16": False},
     "fast": {"preset": "fast"},
+    "fast40": {"preset": "fast40"},
 }
 
 
@@ -85,19 +87,24 @@ def run_sb3(steps: int, threads: int) -> float:
     return time.perf_counter() - t0
 
 
-def compare_presets(steps: int, rounds: int) -> None:
+def compare_presets(steps: int, rounds: int, only: list[str] | None = None) -> None:
     from trainer.her.presets import preset_config
 
-    times: dict[str, list[float]] = {name: [] for name in CONFIGS}
+    names = ["faithful", *[n for n in only if n != "faithful"]] if only else list(CONFIGS)
+    unknown = set(names) - set(CONFIGS)
+    if unknown:
+        raise SystemExit(f"unknown configs {sorted(unknown)}; known: {list(CONFIGS)}")
+    configs = {n: CONFIGS[n] for n in names}
+    times: dict[str, list[float]] = {name: [] for name in configs}
     for r in range(rounds):
-        for name, over in CONFIGS.items():
+        for name, over in configs.items():
             times[name].append(run_config(steps, **dict(over)))
         print(f"round {r}: " + ", ".join(f"{n} {t[-1]:.1f} s" for n, t in times.items()),
               flush=True)
     base = steps / statistics.median(times["faithful"])
     print(f"\n{'config':>18} {'env steps/s':>12} {'x faithful':>11} {'updates/s':>10} "
           f"{'samples/s':>10}")
-    for name, over in CONFIGS.items():
+    for name, over in configs.items():
         over = dict(over)
         cfg = preset_config(over.pop("preset"), **over)
         wall = statistics.median(times[name])
@@ -112,11 +119,14 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=16000)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--configs", default=None,
+                    help="comma-separated names of CONFIGS to run (faithful always runs)")
     ap.add_argument("--sb3", action="store_true", help="ours (faithful) against SB3 instead")
     ap.add_argument("--sb3-threads", type=int, default=1)
     args = ap.parse_args()
     if not args.sb3:
-        compare_presets(args.steps, args.rounds)
+        compare_presets(args.steps, args.rounds,
+                        args.configs.split(",") if args.configs else None)
         return
     times: dict[str, list[float]] = {"ours": [], "sb3": []}
     for r in range(args.rounds):

@@ -35,7 +35,7 @@ def smoothed(x: np.ndarray, k: int) -> np.ndarray:
 
 def first_reaching(run: dict[str, np.ndarray], bar: float, k: int) -> int | None:
     s = smoothed(run["test_success"], k)
-    hits = np.nonzero((s >= bar) & (np.arange(len(s)) >= k - 1))[0]
+    hits = np.nonzero((s >= bar - 1e-9) & (np.arange(len(s)) >= k - 1))[0]
     return int(hits[0]) if len(hits) else None
 
 
@@ -54,7 +54,7 @@ def main() -> None:
 
     fig, (ax_t, ax_s) = plt.subplots(1, 2, figsize=(11, 4), dpi=110, sharey=True)
     for spec in args.runs:
-        label, path = spec.split("=", 1)
+        label, path = spec.rsplit("=", 1)
         run = read(Path(path))
         s = smoothed(run["test_success"], args.smooth)
         hit = first_reaching(run, args.bar, args.smooth)

@@ -92,7 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     t.add_argument("--preset", choices=sorted(PRESETS), default=None,
                    help="named config, flags override it: faithful (baselines' HER, the "
-                        "default) or fast (two env workers, large bf16 updates)")
+                        "default), fast (two env workers, large bf16 updates) or fast40 "
+                        "(fast with twice the updates: the quickest measured)")
     t.add_argument("--envs", type=int, default=None, help="episodes per cycle")
     t.add_argument("--seed", type=int, default=None, help="seed (0)")
     t.add_argument("--no-progress", action="store_true", help="log lines instead of a bar")
