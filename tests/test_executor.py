@@ -237,6 +237,8 @@ def test_converge_re_plans_with_the_likeliest_sequence_and_spends_the_budget(exe
         seq = rule(rec.target, quat[t], executor.candidates)
         plan = [s for s in decompose(rec.target, quat[t], seq).stages
                 if abs(s.angle) >= MIN_STAGE_ANGLE]
+        while len(plan) > 1 and abs(plan[0].angle) < SUCCESS_THRESHOLD:
+            plan.pop(0)  # small leading corrections wait for the large stage
         assert stage.goal == plan[0].goal and stage.axis == plan[0].axis
         assert stage.attempt == k + 1
     again = executor.run(req)

@@ -215,7 +215,10 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
       quick stage leaves of its ``steps_per_stage`` goes to later stages;
     - after every stage the rest is re-planned with the sequence the loaded primitives
       most likely complete (``planner.likeliest_rule``: their measured success by
-      angle), not the request's, and small residuals become short corrective stages
+      angle), not the request's; a re-plan's leading stages under the success bar wait
+      while a larger one follows (the large stage moves the cube more than they would
+      correct it; open loop, which never corrects, beat closed loop's immediate
+      corrections), so small residuals are corrected at the end, in short stages
       (under ``MIN_STAGE_ANGLE`` dropped, as in closed loop);
     - there are no passes: stages run while budget is left, and the episode ends once
       the target has held at a stage's end.
@@ -243,6 +246,8 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
                                    rule=planner.likeliest_rule)
         except ValueError as exc:
             return sequence, False, f"re-plan after stage {len(run.records)}: {exc}"
+        while len(plan) > 1 and abs(plan[0].angle) < SUCCESS_THRESHOLD:
+            plan.pop(0)  # a correction under the bar waits: the next large stage moves it anyway
     return sequence, False, None
 
 
