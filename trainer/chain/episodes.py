@@ -50,6 +50,7 @@ from trainer.chain.request import (
     unit_quaternion,
 )
 from trainer.hand.constants import ACTION_DIM
+from trainer.rotation.decompose import Stage
 from trainer.rotation.quaternion import SUCCESS_THRESHOLD, angle_between, as_tuple, quat_mul
 
 if TYPE_CHECKING:
@@ -136,6 +137,16 @@ class Run:
                     return t + 1, False, obs
         return steps, False, obs
 
+    def planned_stage(self, planner: Planner, stage: Stage, steps: int, obs: np.ndarray,
+                      attempt: int, hold: int | None = None
+                      ) -> Generator[StepRequest, np.ndarray, tuple[int, bool, np.ndarray]]:
+        """One planned stage on the primitive the planner picks for the cube's pose, recorded."""
+        policy = planner.primitive(stage, self.env.cube_pose()[3:])
+        goal = np.asarray(stage.goal, np.float64)
+        used, dropped, obs = yield from self.stage(policy, goal, steps, obs, hold)
+        self.finish(policy, stage.axis, stage.angle, goal, used, attempt)
+        return used, dropped, obs
+
     def finish(self, policy: Policy, axis: str | None, angle: float, goal: np.ndarray,
                steps: int, attempt: int) -> None:
         """Record a stage that just ended: its error to its own goal, read now."""
@@ -158,10 +169,7 @@ def open_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarra
     """The plan from the settled start, every stage its whole ``steps_per_stage``."""
     sequence, stages = planner.plan(target, start, req)
     for stage in stages:
-        policy = planner.primitive(stage, run.env.cube_pose()[3:])
-        goal = np.asarray(stage.goal, np.float64)
-        steps, dropped, obs = yield from run.stage(policy, goal, req.steps_per_stage, obs)
-        run.finish(policy, stage.axis, stage.angle, goal, steps, 0)
+        _, dropped, obs = yield from run.planned_stage(planner, stage, req.steps_per_stage, obs, 0)
         if dropped:
             return sequence, True, None
     return sequence, False, None
@@ -179,12 +187,8 @@ def closed_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndar
     budget = req.total_budget
     attempt, in_pass, pass_len = 0, 0, len(plan)
     while plan and budget > 0:
-        stage = plan[0]
-        policy = planner.primitive(stage, run.env.cube_pose()[3:])
-        goal = np.asarray(stage.goal, np.float64)
-        steps, dropped, obs = yield from run.stage(
-            policy, goal, min(req.steps_per_stage, budget), obs)
-        run.finish(policy, stage.axis, stage.angle, goal, steps, attempt)
+        steps, dropped, obs = yield from run.planned_stage(
+            planner, plan[0], min(req.steps_per_stage, budget), obs, attempt)
         budget -= steps
         if dropped:
             return sequence, True, None
@@ -228,12 +232,8 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
     budget = req.total_budget
     attempt = 0
     while plan and budget > 0:
-        stage = plan[0]
-        policy = planner.primitive(stage, run.env.cube_pose()[3:])
-        goal = np.asarray(stage.goal, np.float64)
-        steps, dropped, obs = yield from run.stage(
-            policy, goal, min(req.steps_per_stage, budget), obs, hold=HOLD_STEPS)
-        run.finish(policy, stage.axis, stage.angle, goal, steps, attempt)
+        steps, dropped, obs = yield from run.planned_stage(
+            planner, plan[0], min(req.steps_per_stage, budget), obs, attempt, HOLD_STEPS)
         budget -= steps
         if dropped:
             return sequence, True, None
