@@ -78,3 +78,59 @@ def test_sigterm_saves_the_state_and_exits_cleanly(tmp_path):
     assert state["env_steps"] == int(rows[-1]["env_steps"]) < 1_000_000
     assert main(["train", "--out", str(out), "--resume", "--steps",
                  str(state["env_steps"] + 400), *FLAGS]) == 0
+
+
+def test_init_from_starts_a_variant_from_another_runs_learner(tmp_path, capsys):
+    """A chain-aware variant fine-tunes its plain primitive: it starts from the parent's
+    saved networks, optimisers and normaliser (not its buffer or counters), on its own
+    task, and its manifests count the parent's env steps in its budget."""
+    from safetensors.torch import load_file
+
+    from trainer.her.config import TrainConfig
+    from trainer.her.train import Trainer
+
+    parent = tmp_path / "rz"
+    assert main(["train", "--out", str(parent), "--steps", "400", *FLAGS]) == 0
+    saved = load_file(str(parent / "resume" / "state.safetensors"))
+    cfg = TrainConfig(task="rotate-z-tilted", n_cycles=2, n_batches=2, batch_size=32,
+                      hidden=32, n_test_episodes=2, buffer_size=2000, total_steps=400)
+    fresh = Trainer(cfg, tmp_path / "plain", progress=False).learner.state_tensors()
+    child = Trainer(cfg, tmp_path / "tilted", progress=False, init_from=parent)
+    got = child.learner.state_tensors()
+    assert set(got) == set(saved)
+    assert all(np.array_equal(got[k].numpy(), saved[k].numpy()) for k in saved)
+    assert not np.array_equal(fresh["actor.net.0.weight"].numpy(),
+                              saved["actor.net.0.weight"].numpy())
+    assert child.env_steps == 0 and child.buffer.size == 0
+    child.run()
+    manifest = json.loads((tmp_path / "tilted" / "candidate" / "manifest.json").read_text())
+    assert manifest["task"] == "rotate-z-tilted" and manifest["env_steps"] == 400
+    assert manifest["init_from"]["task"] == "rotate-z"
+    assert manifest["init_from"]["env_steps"] == 400
+    assert manifest["budget_env_steps"] == 800
+    # resumed, it still knows where it started; a second generation adds up the budgets
+    assert main(["train", "--out", str(tmp_path / "tilted"), "--resume", "--steps", "800",
+                 *FLAGS[2:]]) == 0
+    state = json.loads((tmp_path / "tilted" / "resume" / "state.json").read_text())
+    assert state["init_from"]["env_steps"] == 400
+    assert main(["train", "--task", "rotate-z-tilted", "--out", str(tmp_path / "g2"),
+                 "--steps", "400", "--init-from", str(tmp_path / "tilted"), *FLAGS[2:]]) == 0
+    g2 = json.loads((tmp_path / "g2" / "candidate" / "manifest.json").read_text())
+    assert g2["init_from"]["budget_env_steps"] == 800 + 400
+    assert g2["budget_env_steps"] == 400 + 1200
+
+
+def test_init_from_refuses_what_cannot_be_a_start(tmp_path, capsys):
+    parent = tmp_path / "rz"
+    assert main(["train", "--out", str(parent), "--steps", "400", *FLAGS]) == 0
+    wider = [f if f != "32" else "64" for f in FLAGS]  # --hidden 64 (and batch size 64)
+    assert main(["train", "--out", str(tmp_path / "a"), "--steps", "400",
+                 "--init-from", str(parent), *wider]) == 2
+    assert "hidden is 32" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "b"), "--steps", "400",
+                 "--init-from", str(tmp_path / "nowhere"), *FLAGS]) == 2
+    assert "holds no training state" in capsys.readouterr().err
+    assert main(["train", "--out", str(parent), "--steps", "800", "--resume",
+                 "--init-from", str(parent), *FLAGS]) == 2
+    assert "resumed run continues from its own state" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

@@ -54,7 +54,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         base = PRESETS[args.preset or "faithful"]
     cfg = TrainConfig.from_dict({**base, **given})
     result = train(cfg, args.out, resume=args.resume, progress=not args.no_progress,
-                   backend=args.backend, address=args.address)
+                   backend=args.backend, address=args.address, init_from=args.init_from)
     print(json.dumps(result))
     return 0
 
@@ -94,6 +94,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="named config, flags override it: faithful (baselines' HER, the "
                         "default), fast (two env workers, large bf16 updates) or fast40 "
                         "(fast with twice the updates: the quickest measured)")
+    t.add_argument("--init-from", default=None, metavar="RUN",
+                   help="start from another run's saved learner (networks, optimisers, "
+                        "normaliser), e.g. models/rotate-z for a chain-aware rotate-z-tilted")
     t.add_argument("--envs", type=int, default=None, help="episodes per cycle")
     t.add_argument("--seed", type=int, default=None, help="seed (0)")
     t.add_argument("--no-progress", action="store_true", help="log lines instead of a bar")

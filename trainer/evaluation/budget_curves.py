@@ -12,7 +12,8 @@ budget. It writes into ``--out``:
   row of panels per suite (all cases, then 1, 2, 3 rotations).
 
 **Checkpoints.** The run of a task is ``<models>/<task>/``: its ``snapshots/<env_steps>/``,
-its ``candidate/`` and its shipped policy, each with ``env_steps`` in its manifest. One per
+its ``candidate/`` and its shipped policy, each with ``env_steps`` in its manifest (or
+``budget_env_steps``, where the run started from another's learner: what it used in all). One per
 weight hash and one per env-step count are kept; on a tie the snapshot wins (snapshots are
 the run's plain record; the candidate and the shipped policy fill in between).
 
@@ -159,7 +160,7 @@ def run_checkpoints(run: Path, task: str) -> list[Checkpoint]:
         m = read_manifest(d)
         if m["task"] != task:
             raise ValueError(f"{d}: a {m['task']} checkpoint in the run of {task}")
-        steps = m.get("env_steps")
+        steps = m.get("budget_env_steps", m.get("env_steps"))
         if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
             raise ValueError(f"{d / MANIFEST}: env_steps must be a count, got {steps!r}")
         if m["sha256"] in found:
@@ -168,8 +169,9 @@ def run_checkpoints(run: Path, task: str) -> list[Checkpoint]:
             found[m["sha256"]] = ([kind], d, m)
     by_steps: dict[int, Checkpoint] = {}
     for sha, (kinds, d, m) in found.items():
-        by_steps.setdefault(m["env_steps"], Checkpoint(
-            task, d, m["env_steps"], sha, "+".join(kinds), bool(m.get("untrained", False))))
+        steps = m.get("budget_env_steps", m["env_steps"])
+        by_steps.setdefault(steps, Checkpoint(
+            task, d, steps, sha, "+".join(kinds), bool(m.get("untrained", False))))
     return sorted(by_steps.values(), key=lambda c: c.env_steps)
 
 

@@ -10,6 +10,12 @@ another; the replay buffer goes to the user's cache, keyed by the run's id
 (``trainer.her.buffer_store``), never into the work tree. What the files are, and
 where, is ``trainer.her.run_dir``; this module is the loop.
 
+A run may start from another run's learner (``init_from``: networks, targets,
+optimisers and normaliser, not its buffer or counters), so a chain-aware variant of a
+primitive costs a fine-tune, not a second training from scratch. Its manifests then
+say where it started and ``budget_env_steps``, its own env steps plus its parent's:
+the training budget the variant really used.
+
 The best policy by test success goes to ``<out>/candidate/``, not to ``<out>``
 itself: ten or twenty test episodes an epoch are too few to ship on, so
 ``python -m trainer ship`` measures a candidate on held-out episodes and
@@ -38,7 +44,7 @@ from trainer.her.ddpg import DDPGLearner
 from trainer.her.presets import preset_name
 from trainer.her.replay import EpisodeBuffer, sample_her
 from trainer.her.rollout import Pool, RolloutSpec, make_pool
-from trainer.her.run_dir import SMOOTH, RunDir
+from trainer.her.run_dir import SMOOTH, STATE_JSON, RunDir
 
 log = logging.getLogger("trainer")
 
@@ -102,7 +108,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, out_dir: str | Path, resume: bool = False,
                  progress: bool = True, keep_buffer: bool = True,
                  buffer_root: Path | None = None, backend: str = "local",
-                 address: str | None = None) -> None:
+                 address: str | None = None, init_from: str | Path | None = None) -> None:
         check_backend(backend, address)
         self.backend, self.address = backend, address
         self.cfg = cfg
@@ -125,6 +131,10 @@ class Trainer:
         self.worker_rng: list[dict[str, Any]] | None = None
         self.run_id = new_run_id(cfg.task, cfg.seed)
         self.legacy_replay: Path | None = None
+        self.init_from: dict[str, Any] | None = None
+        if resume and init_from is not None:
+            raise ValueError("--init-from starts a run from another one; a resumed run "
+                             "continues from its own state")
         if resume:
             self._load_state()
         elif self.run_dir.holds_run():
@@ -132,6 +142,8 @@ class Trainer:
                 f"{self.out} already holds a run; pass --resume to continue it "
                 "or pick another --out"
             )
+        elif init_from is not None:
+            self._init_from(Path(init_from))
 
     # ------------------------------------------------------------------- the loop
     def run(self) -> dict[str, Any]:
@@ -242,7 +254,15 @@ class Trainer:
                       "test_success": [r["test_success"] for r in rows]},
             "versions": versions(),
             "run": self._run_info(),
+            "init_from": self.init_from,
+            "budget_env_steps": self.budget_env_steps,
         }
+
+    @property
+    def budget_env_steps(self) -> int:
+        """Env steps this policy's training used in all: its own and its parent's."""
+        parent = self.init_from["budget_env_steps"] if self.init_from else 0
+        return self.env_steps + int(parent)
 
     def _maybe_save_best(self) -> None:
         rows = self.run_dir.progress()
@@ -281,6 +301,7 @@ class Trainer:
             "config": self.cfg.to_dict(), "epoch": self.epoch, "env_steps": self.env_steps,
             "wall_s": self.wall_s, "best": self.best, "rng": self.rng.bit_generator.state,
             "worker_rng": worker_rng, "buffer_n_stored": self.buffer.n_stored,
+            "init_from": self.init_from,
             "versions": versions(), "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         })
         self.run_dir.plot(self._title())
@@ -302,8 +323,37 @@ class Trainer:
         self.wall_s, self.best = float(state["wall_s"]), float(state["best"])
         self.rng.bit_generator.state = state["rng"]
         self.worker_rng = state["worker_rng"]
+        self.init_from = state.get("init_from")
         self._load_buffer(state)
         self.run_dir.truncate_progress(self.epoch)
+
+    def _init_from(self, parent: Path) -> None:
+        """Start from the learner ``parent``'s run saved last, with this run's own config.
+
+        The networks' shapes must match; everything else (task, start, updates, exploration)
+        may differ, which is the point: same skill, another start distribution.
+        """
+        src = RunDir(parent)
+        try:
+            state = src.load_state()
+        except FileNotFoundError:
+            raise FileNotFoundError(f"--init-from: {parent} holds no training state "
+                                    f"({src.state_dir / STATE_JSON} is missing)") from None
+        saved = TrainConfig.from_dict(state["config"])
+        for key in ("hidden", "layers"):
+            if getattr(saved, key) != getattr(self.cfg, key):
+                raise ValueError(f"--init-from: {key} is {getattr(saved, key)!r} in {parent}, "
+                                 f"{getattr(self.cfg, key)!r} here; the networks must match")
+        self.learner.load_state_tensors(src.load_state_tensors())
+        parent_init = state.get("init_from") or {}
+        self.init_from = {
+            "path": str(parent), "run_id": state.get("run_id"), "task": saved.task,
+            "env_steps": int(state["env_steps"]),
+            "budget_env_steps": int(state["env_steps"])
+            + int(parent_init.get("budget_env_steps", 0)),
+        }
+        log.info("starting from %s (%s, %d env steps): its networks, optimisers and normaliser",
+                 parent, saved.task, self.init_from["env_steps"])
 
     def _load_buffer(self, state: dict[str, Any]) -> None:
         """The saved episodes if they belong to this run at this step, else an empty buffer.
@@ -334,7 +384,7 @@ class Trainer:
 
 def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False,
           progress: bool = True, backend: str = "local",
-          address: str | None = None) -> dict[str, Any]:
+          address: str | None = None, init_from: str | Path | None = None) -> dict[str, Any]:
     """Run (or with ``resume`` continue) a training run into ``out_dir``; its summary."""
     return Trainer(cfg, out_dir, resume=resume, progress=progress, backend=backend,
-                   address=address).run()
+                   address=address, init_from=init_from).run()
