@@ -976,6 +976,14 @@ components:
           title: Unresolved
           description: Axis -> why no model chains it (e.g. two claim it and PRIMITIVES names neither);
             chained episodes that need it are refused.
+        tilted:
+          additionalProperties:
+            type: string
+          type: object
+          title: Tilted
+          description: Axis -> the chain-aware variant (e.g. rotate-z-tilted) that runs the axis's stages
+            starting over 0.3 rad from face-down, in place of the primitive; the other stages stay on
+            the primitive. Each stage's record in /episode names the model that ran it.
       type: object
       required:
       - models

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from trainer.chain.planner import select_tilted
 from trainer.hand.constants import PRIMITIVE_AXES
 from trainer.policy import MANIFEST, Policy
 
@@ -21,13 +22,25 @@ log = logging.getLogger("service.models")
 
 @dataclass(frozen=True)
 class Registry:
-    """Loaded policies by directory name, the refused directories and why, and which
-    model chains each axis (``primitives``) or why none does (``unresolved``)."""
+    """Loaded policies by directory name, the refused directories and why, which
+    model chains each axis (``primitives``) or why none does (``unresolved``), and which
+    chain-aware variant takes that axis's stages that start tilted (``tilted``)."""
 
     models: dict[str, Policy] = field(default_factory=dict)
     refused: dict[str, str] = field(default_factory=dict)
     primitives: dict[str, str] = field(default_factory=dict)
     unresolved: dict[str, str] = field(default_factory=dict)
+    tilted: dict[str, str] = field(default_factory=dict)
+
+
+def choose_tilted(models: dict[str, Policy], chosen: Mapping[str, str]) -> dict[str, str]:
+    """axis -> the chain-aware variant the executor runs that axis's tilted stages on.
+
+    The planner's own rule (``select_tilted``), kept to the axes that chain: a variant
+    only ever stands in beside a plain primitive, so /models shows what episodes use.
+    """
+    return {axis: policy.name for axis, policy in select_tilted(models).items()
+            if axis in chosen}
 
 
 def choose_primitives(models: dict[str, Policy], choice: Mapping[str, str] | None = None
@@ -94,7 +107,7 @@ def load_models(models_dir: Path, primitives: Mapping[str, str] | None = None) -
         log.info("loaded model %s (task %s, sha256 %s...)", sub.name, policy.task,
                  policy.sha256[:12])
     chosen, unresolved = choose_primitives(models, primitives)
-    return Registry(models, refused, chosen, unresolved)
+    return Registry(models, refused, chosen, unresolved, choose_tilted(models, chosen))
 
 
 def model_info(name: str, policy: Policy) -> dict[str, Any]:

@@ -25,6 +25,7 @@ from pydantic.json_schema import SkipJsonSchema
 from pydantic_core import PydanticCustomError
 
 from service.rotation import PASS_THROUGH, Bounded, Rotation, Vec3, Vec4
+from trainer.chain.planner import TILTED_ABOVE
 from trainer.hand.constants import ACTION_DIM, GOAL_DIM, OBS_DIM
 from trainer.rotation.validation import RequestError, davenport_axes
 
@@ -313,6 +314,12 @@ class ModelsResponse(BaseModel):
     unresolved: dict[str, str] = Field(
         description="Axis -> why no model chains it (e.g. two claim it and PRIMITIVES names "
                     "neither); chained episodes that need it are refused.")
+    tilted: dict[str, str] = Field(
+        default_factory=dict,
+        description=f"Axis -> the chain-aware variant (e.g. rotate-z-tilted) that runs the "
+                    f"axis's stages starting over {TILTED_ABOVE} rad from face-down, in place "
+                    f"of the primitive; the other stages stay on the primitive. Each stage's "
+                    f"record in /episode names the model that ran it.")
 
 
 class Health(BaseModel):

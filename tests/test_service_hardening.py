@@ -366,6 +366,26 @@ def test_primitives_setting_picks_the_folder(two_z_dir, monkeypatch):
         assert "not a loaded primitive" in listing["unresolved"]["z"]
 
 
+def test_models_names_the_chain_aware_variant_and_episodes_use_it(tmp_path):
+    """/models says which model takes each axis's tilted stages; a chained episode that
+    starts on an edge runs its z stage on it, and says so in the stage's record."""
+    for name, seed in (("rotate-x", 0), ("rotate-z", 1), ("rotate-z-tilted", 2)):
+        save_untrained(tmp_path / name, name, hidden=16, seed=seed)
+    on_edge = {"rotvec": [0.8, 0.0, 0.0]}  # placed on an edge: the first z stage is tilted
+    with TestClient(create_app(Settings(models_dir=tmp_path))) as c:
+        listing = c.get("/models").json()
+        assert listing["primitives"] == {"x": "rotate-x", "z": "rotate-z"}
+        assert listing["tilted"] == {"z": "rotate-z-tilted"}
+        r = c.post("/episode", json={"rotation": YAW, "initial": on_edge, "sequence": "zxz",
+                                     "steps_per_stage": 3, "record": "summary"})
+        assert r.status_code == 200, r.text
+        assert r.json()["stages"][0]["model"] == "rotate-z-tilted"
+    (tmp_path / "rotate-z" / "manifest.json").unlink()  # no plain z: the variant chains nothing
+    with TestClient(create_app(Settings(models_dir=tmp_path))) as c:
+        listing = c.get("/models").json()
+        assert listing["primitives"] == {"x": "rotate-x"} and listing["tilted"] == {}
+
+
 # --------------------------------------------------------------------------- 11: closed loop
 def test_closed_loop_with_one_primitive_fails_with_a_reason_not_a_422(tmp_path):
     save_untrained(tmp_path / "rotate-z", "rotate-z", hidden=16, seed=0)

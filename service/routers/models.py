@@ -17,4 +17,5 @@ async def list_models(state: ServiceDep) -> ModelsResponse:
     registry = state.registry
     return ModelsResponse(models=[ModelInfo(**model_info(name, policy))
                                   for name, policy in sorted(registry.models.items())],
-                          primitives=registry.primitives, unresolved=registry.unresolved)
+                          primitives=registry.primitives, unresolved=registry.unresolved,
+                          tilted=registry.tilted)
