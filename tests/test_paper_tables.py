@@ -76,3 +76,27 @@ def test_flags_choose_the_row_families_and_converge_rows_say_so():
     assert names(all_variants=True) == ["open", "split", "closed", "closed+split", "converge",
                                         "converge+split", "e2e-3", "e2e-1"]
     assert CONVERGE.label("zyz", 100) == "z-y-z (converging)"
+
+
+def test_run_requests_keeps_the_order_whatever_finishes_first_and_checks_counts():
+    import threading
+    import time
+
+    import pytest
+
+    from trainer.evaluation.runners import run_requests
+
+    seen = []
+    lock = threading.Lock()
+
+    def runner(chunk):
+        time.sleep(0.1 * (10 - chunk[0]) / 3)  # later chunks come back first
+        with lock:
+            seen.append(chunk[0])
+        return [{"request": r} for r in chunk]
+
+    out = run_requests(list(range(10)), runner, parallel=4, chunk=3, progress=False)
+    assert [r["request"] for r in out] == list(range(10))
+    assert seen != sorted(seen)  # they did finish out of order
+    with pytest.raises(RuntimeError, match="returned 2 records for 3 requests"):
+        run_requests(list(range(6)), lambda c: [{}] * 2, parallel=2, chunk=3, progress=False)

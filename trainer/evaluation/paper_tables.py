@@ -33,7 +33,6 @@ import json
 import logging
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,7 +40,7 @@ from typing import Any
 from trainer.backends import BACKENDS, default_workers
 from trainer.chain.request import CHAINED, EpisodeRequest
 from trainer.evaluation import losses
-from trainer.evaluation.runners import Runner, available_models, make_runner
+from trainer.evaluation.runners import Runner, available_models, make_runner, run_requests
 from trainer.evaluation.testset import DEFAULT_PATH, PROPER, Case, load_testset
 from trainer.files import sha256_file, versions
 from trainer.hand.constants import PRIMITIVE_AXES
@@ -183,26 +182,8 @@ def _row(job: Job, record: dict[str, Any]) -> dict[str, Any]:
 def run_jobs(jobs: list[Job], runner: Runner, parallel: int = 1, chunk: int = DEFAULT_CHUNK,
              progress: bool = True, desc: str = "paper-tables") -> list[dict[str, Any]]:
     """Run every job through ``runner``, ``parallel`` chunks at a time; rows sorted by key."""
-    from tqdm import tqdm
-
-    chunks = [jobs[i:i + chunk] for i in range(0, len(jobs), chunk)]
-    rows: list[dict[str, Any]] = []
-    bar = tqdm(total=len(jobs), unit="ep", disable=not progress, desc=desc)
-    with ThreadPoolExecutor(max(1, parallel)) as pool:
-        futures = {pool.submit(runner, [j.request for j in c]): c for c in chunks}
-        try:
-            for future in as_completed(futures):
-                part = futures[future]
-                records = future.result()
-                if len(records) != len(part):
-                    raise RuntimeError(f"runner returned {len(records)} records "
-                                       f"for {len(part)} requests")
-                rows += [_row(j, r) for j, r in zip(part, records, strict=True)]
-                bar.update(len(part))
-        finally:
-            for f in futures:
-                f.cancel()
-            bar.close()
+    records = run_requests([j.request for j in jobs], runner, parallel, chunk, progress, desc)
+    rows = [_row(j, r) for j, r in zip(jobs, records, strict=True)]
     return sorted(rows, key=lambda r: (r["variant"], r["case_id"]))
 
 
