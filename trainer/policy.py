@@ -149,6 +149,10 @@ class Policy:
         self.sha256: str = manifest["sha256"]
         self.clip_obs = float(cfg["clip_obs"])
         self.norm_clip = float(cfg["norm_clip"])
+        self.symmetric = cfg.get("symmetric", False)  # absent: trained before the option
+        if not isinstance(self.symmetric, bool):
+            raise CheckpointError(f"{path or 'policy'}: manifest config.symmetric must be true "
+                                  f"or false, got {self.symmetric!r}")
         self.stats = {k: tensors[k] for k in ("o_mean", "o_std", "g_mean", "g_std")}
         # Before building: the network's size comes from the config, not the tensors.
         check_actor_shapes(cfg, {k: v.shape for k, v in tensors.items()}, str(path or "policy"))
@@ -208,7 +212,7 @@ class Policy:
                 f"expected observation (B, {OBS_DIM}) and desired_goal (B, {GOAL_DIM}), "
                 f"got {o.shape} and {g.shape}"
             )
-        x = preprocess(o2, g2, self.stats, self.clip_obs, self.norm_clip)
+        x = preprocess(o2, g2, self.stats, self.clip_obs, self.norm_clip, self.symmetric)
         n = x.shape[0]
         if self.block:
             # A GEMM of one fixed shape does the same operations for every row,

@@ -56,6 +56,11 @@ class TrainConfig:
         default=True,
         metadata={"help": "collect the next cycle while updating (policy one cycle stale)"},
     )
+    symmetric: bool = field(
+        default=False,
+        metadata={"help": "feed the networks the cube's pose in the symmetry frame nearest "
+                          "the world's, one input per physical pose (trainer.her.symmetry)"},
+    )
     checkpoint_every_s: float = 300.0
     snapshot_every: int = field(
         default=1_000_000, metadata={"help": "keep the policy every this many env steps (0: off)"},

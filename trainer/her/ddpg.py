@@ -67,7 +67,8 @@ class DDPGLearner:
                 "g_mean": self.g_norm.mean, "g_std": self.g_norm.std}
 
     def _inputs(self, o: np.ndarray, g: np.ndarray, stats: dict[str, np.ndarray]) -> torch.Tensor:
-        return torch.from_numpy(preprocess(o, g, stats, self.cfg.clip_obs, self.cfg.norm_clip))
+        return torch.from_numpy(preprocess(o, g, stats, self.cfg.clip_obs, self.cfg.norm_clip,
+                                           self.cfg.symmetric))
 
     def update(self, batch: dict[str, np.ndarray]) -> tuple[float, float]:
         stats = self.norm_stats()

@@ -12,6 +12,7 @@ from torch import nn
 
 from trainer.hand.constants import ACTION_DIM, GOAL_DIM, OBS_DIM
 from trainer.her.normalizer import normalize
+from trainer.her.symmetry import symmetric_inputs
 
 
 def mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
@@ -49,9 +50,16 @@ class Critic(nn.Module):
 
 
 def preprocess(
-    o: np.ndarray, g: np.ndarray, stats: dict[str, np.ndarray], clip_obs: float, clip_norm: float
+    o: np.ndarray, g: np.ndarray, stats: dict[str, np.ndarray], clip_obs: float, clip_norm: float,
+    symmetric: bool = False,
 ) -> np.ndarray:
-    """Clip raw inputs, normalise o and g with their own stats, concatenate (float32)."""
+    """Clip raw inputs, normalise o and g with their own stats, concatenate (float32).
+
+    ``symmetric``: first rewrite the cube's pose in its symmetry frame nearest the world's
+    (``trainer.her.symmetry``); the normaliser's stats must then be of such inputs too.
+    """
+    if symmetric:
+        o, g = symmetric_inputs(o, g)
     o = np.clip(o, -clip_obs, clip_obs)
     g = np.clip(g, -clip_obs, clip_obs)
     on = normalize(o, stats["o_mean"], stats["o_std"], clip_norm)

@@ -40,6 +40,7 @@ class RolloutSpec:
     norm_clip: float
     noise_eps: float
     random_eps: float
+    symmetric: bool = False
 
 
 Actor = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -128,7 +129,7 @@ class EnvWorker:
 
         @torch.no_grad()
         def act(o: np.ndarray, g: np.ndarray) -> np.ndarray:
-            x = preprocess(o, g, stats, spec.clip_obs, spec.norm_clip)
+            x = preprocess(o, g, stats, spec.clip_obs, spec.norm_clip, spec.symmetric)
             return self.actor(torch.from_numpy(x)).numpy().astype(np.float64)
 
         return act

@@ -45,6 +45,7 @@ from trainer.her.presets import preset_name
 from trainer.her.replay import EpisodeBuffer, sample_her
 from trainer.her.rollout import Pool, RolloutSpec, make_pool
 from trainer.her.run_dir import SMOOTH, STATE_JSON, RunDir
+from trainer.her.symmetry import symmetric_inputs
 
 log = logging.getLogger("trainer")
 
@@ -150,7 +151,7 @@ class Trainer:
         cfg = self.cfg
         spec = RolloutSpec(cfg.task, cfg.start, cfg.n_envs, cfg.seed, cfg.episode_steps,
                            cfg.hidden, cfg.layers, cfg.clip_obs, cfg.norm_clip,
-                           cfg.noise_eps, cfg.random_eps)
+                           cfg.noise_eps, cfg.random_eps, cfg.symmetric)
         pool = make_pool(spec, cfg.n_workers, self.backend, self.address)
         bar = _Progress(cfg.total_steps, self.env_steps, self.progress_enabled)
         last_ckpt = time.monotonic()
@@ -233,8 +234,10 @@ class Trainer:
         n = episodes["u"].shape[0]
         sample = sample_her(episodes, n, n * self.cfg.episode_steps, self.rng,
                             self.reward_env.compute_reward, self.future_p)
-        self.learner.o_norm.update(np.clip(sample["o"], -self.cfg.clip_obs, self.cfg.clip_obs))
-        self.learner.g_norm.update(np.clip(sample["g"], -self.cfg.clip_obs, self.cfg.clip_obs))
+        o, g = symmetric_inputs(sample["o"], sample["g"]) if self.cfg.symmetric \
+            else (sample["o"], sample["g"])
+        self.learner.o_norm.update(np.clip(o, -self.cfg.clip_obs, self.cfg.clip_obs))
+        self.learner.g_norm.update(np.clip(g, -self.cfg.clip_obs, self.cfg.clip_obs))
 
     # ------------------------------------------------------ what goes into the run dir
     def _manifest(self) -> dict[str, Any]:
@@ -314,7 +317,8 @@ class Trainer:
     def _load_state(self) -> None:
         state = self.run_dir.load_state()
         saved = TrainConfig.from_dict(state["config"])
-        for key in ("task", "start", "n_envs", "n_workers", "hidden", "layers", "seed"):
+        for key in ("task", "start", "n_envs", "n_workers", "hidden", "layers", "seed",
+                    "symmetric"):
             if getattr(saved, key) != getattr(self.cfg, key):
                 raise ValueError(f"--resume: {key} is {getattr(saved, key)!r} in the saved run, "
                                  f"{getattr(self.cfg, key)!r} now; they must match")
