@@ -126,3 +126,12 @@ def test_a_manifest_must_say_symmetric_as_a_boolean(tmp_path, bad):
     path.write_text(json.dumps(manifest))
     with pytest.raises(CheckpointError, match=r"config\.symmetric"):
         Policy.load(tmp_path / "m")
+
+
+def test_the_symmetric_preset_is_named_apart_from_its_plain_twin():
+    from trainer.her.presets import preset_config, preset_name
+
+    sym = preset_config("fast40-sym", task="rotate-y", total_steps=10, seed=3)
+    assert sym.symmetric and preset_name(sym) == "fast40-sym"
+    assert preset_name(preset_config("fast40", symmetric=True)) == "fast40-sym"
+    assert preset_name(preset_config("fast40-sym", symmetric=False)) == "fast40"

@@ -92,8 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     t.add_argument("--preset", choices=sorted(PRESETS), default=None,
                    help="named config, flags override it: faithful (baselines' HER, the "
-                        "default), fast (two env workers, large bf16 updates) or fast40 "
-                        "(fast with twice the updates: the quickest measured)")
+                        "default), fast (two env workers, large bf16 updates), fast40 "
+                        "(fast with twice the updates) or fast40-sym (fast40 on symmetric "
+                        "inputs: the quickest measured)")
     t.add_argument("--init-from", default=None, metavar="RUN",
                    help="start from another run's saved learner (networks, optimisers, "
                         "normaliser), e.g. models/rotate-z for a chain-aware rotate-z-tilted")

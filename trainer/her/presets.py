@@ -13,7 +13,12 @@ faster than ``faithful``, per env step somewhat less (``results/presets.png``).
 ``fast40`` is ``fast`` with 40 updates a cycle, the learner's share of the CPU doubled:
 measured on RotateZ (seed 0, one run each), it reached a mean-of-3 test success of 0.9
 in 2.04M env steps and 48 min, where ``fast`` took 2.92M and 54 min, although it ran
-beside other jobs. The default for new primitives.
+beside other jobs.
+
+``fast40-sym`` is ``fast40`` with symmetric inputs (``trainer.her.symmetry``: one network
+input per physical pose of the cube). On RotateY (seed 0, against ``fast40``'s run) its
+training success was about twice as high at equal env steps over the first 1M.
+The default for new primitives.
 """
 
 from __future__ import annotations
@@ -28,6 +33,8 @@ PRESETS: dict[str, dict[str, Any]] = {
              "bf16": True, "adam": "fused", "n_test_episodes": 20},
     "fast40": {"n_envs": 8, "n_workers": 2, "n_batches": 40, "batch_size": 1024,
                "bf16": True, "adam": "fused", "n_test_episodes": 20},
+    "fast40-sym": {"n_envs": 8, "n_workers": 2, "n_batches": 40, "batch_size": 1024,
+                   "bf16": True, "adam": "fused", "n_test_episodes": 20, "symmetric": True},
 }
 
 _IGNORED = {"task", "start", "seed", "total_steps", "checkpoint_every_s", "snapshot_every",
