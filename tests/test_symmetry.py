@@ -103,6 +103,8 @@ def test_a_symmetric_run_serves_a_policy_blind_to_relabelling(tmp_path, capsys):
     manifest = json.loads((out / "candidate" / "manifest.json").read_text())
     assert manifest["config"]["symmetric"] is True and manifest["preset"] == "custom"
     policy = Policy.load(out / "candidate")
+    # the normaliser learned the symmetric inputs: their w is never under cos(31.4 deg)
+    assert policy.stats["o_mean"][57] > 0.85 and policy.stats["g_mean"][3] > 0.85
     o, g = random_inputs(64, seed=1)
     u = policy.act(o, g)
     for s in CUBE_ROTATIONS[[3, 11, 17]]:
