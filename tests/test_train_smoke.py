@@ -93,7 +93,8 @@ def test_init_from_starts_a_variant_from_another_runs_learner(tmp_path, capsys):
     assert main(["train", "--out", str(parent), "--steps", "400", *FLAGS]) == 0
     saved = load_file(str(parent / "resume" / "state.safetensors"))
     cfg = TrainConfig(task="rotate-z-tilted", n_cycles=2, n_batches=2, batch_size=32,
-                      hidden=32, n_test_episodes=2, buffer_size=2000, total_steps=400)
+                      hidden=32, n_test_episodes=2, buffer_size=2000, total_steps=400,
+                      symmetric=True)
     fresh = Trainer(cfg, tmp_path / "plain", progress=False).learner.state_tensors()
     child = Trainer(cfg, tmp_path / "tilted", progress=False, init_from=parent)
     got = child.learner.state_tensors()
@@ -106,6 +107,8 @@ def test_init_from_starts_a_variant_from_another_runs_learner(tmp_path, capsys):
     manifest = json.loads((tmp_path / "tilted" / "candidate" / "manifest.json").read_text())
     assert manifest["task"] == "rotate-z-tilted" and manifest["env_steps"] == 400
     assert manifest["init_from"]["task"] == "rotate-z"
+    # the parent saw raw inputs, the child symmetric ones: both are on record
+    assert manifest["init_from"]["symmetric"] is False and manifest["config"]["symmetric"]
     assert manifest["init_from"]["env_steps"] == 400
     assert manifest["budget_env_steps"] == 800
     # resumed, it still knows where it started; a second generation adds up the budgets

@@ -352,7 +352,7 @@ class Trainer:
         parent_init = state.get("init_from") or {}
         self.init_from = {
             "path": str(parent), "run_id": state.get("run_id"), "task": saved.task,
-            "env_steps": int(state["env_steps"]),
+            "symmetric": saved.symmetric, "env_steps": int(state["env_steps"]),
             "budget_env_steps": int(state["env_steps"])
             + int(parent_init.get("budget_env_steps", 0)),
         }
