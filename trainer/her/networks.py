@@ -49,19 +49,25 @@ class Critic(nn.Module):
         return self.net(torch.cat([x, u], dim=-1)).squeeze(-1)
 
 
+def network_inputs(o: np.ndarray, g: np.ndarray, clip_obs: float, symmetric: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """o and g as the networks see them before normalisation: in the cube's symmetry frame
+    nearest the world's when ``symmetric`` (``trainer.her.symmetry``), then clipped.
+
+    The one place that says so, for the normaliser's updates and for every forward pass:
+    stats of other inputs than the networks get would normalise the wrong thing.
+    """
+    if symmetric:
+        o, g = symmetric_inputs(o, g)
+    return np.clip(o, -clip_obs, clip_obs), np.clip(g, -clip_obs, clip_obs)
+
+
 def preprocess(
     o: np.ndarray, g: np.ndarray, stats: dict[str, np.ndarray], clip_obs: float, clip_norm: float,
     symmetric: bool = False,
 ) -> np.ndarray:
-    """Clip raw inputs, normalise o and g with their own stats, concatenate (float32).
-
-    ``symmetric``: first rewrite the cube's pose in its symmetry frame nearest the world's
-    (``trainer.her.symmetry``); the normaliser's stats must then be of such inputs too.
-    """
-    if symmetric:
-        o, g = symmetric_inputs(o, g)
-    o = np.clip(o, -clip_obs, clip_obs)
-    g = np.clip(g, -clip_obs, clip_obs)
+    """``network_inputs``, normalised by o's and g's own stats, concatenated (float32)."""
+    o, g = network_inputs(o, g, clip_obs, symmetric)
     on = normalize(o, stats["o_mean"], stats["o_std"], clip_norm)
     gn = normalize(g, stats["g_mean"], stats["g_std"], clip_norm)
     return np.concatenate([on, gn], axis=-1).astype(np.float32)

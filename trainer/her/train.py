@@ -41,11 +41,11 @@ from trainer.hand.env import make_env
 from trainer.her.buffer_store import BufferMismatch, new_run_id
 from trainer.her.config import TrainConfig
 from trainer.her.ddpg import DDPGLearner
+from trainer.her.networks import network_inputs
 from trainer.her.presets import preset_name
 from trainer.her.replay import EpisodeBuffer, sample_her
 from trainer.her.rollout import Pool, RolloutSpec, make_pool
 from trainer.her.run_dir import SMOOTH, STATE_JSON, RunDir
-from trainer.her.symmetry import symmetric_inputs
 
 log = logging.getLogger("trainer")
 
@@ -234,10 +234,9 @@ class Trainer:
         n = episodes["u"].shape[0]
         sample = sample_her(episodes, n, n * self.cfg.episode_steps, self.rng,
                             self.reward_env.compute_reward, self.future_p)
-        o, g = symmetric_inputs(sample["o"], sample["g"]) if self.cfg.symmetric \
-            else (sample["o"], sample["g"])
-        self.learner.o_norm.update(np.clip(o, -self.cfg.clip_obs, self.cfg.clip_obs))
-        self.learner.g_norm.update(np.clip(g, -self.cfg.clip_obs, self.cfg.clip_obs))
+        o, g = network_inputs(sample["o"], sample["g"], self.cfg.clip_obs, self.cfg.symmetric)
+        self.learner.o_norm.update(o)
+        self.learner.g_norm.update(g)
 
     # ------------------------------------------------------ what goes into the run dir
     def _manifest(self) -> dict[str, Any]:
