@@ -123,6 +123,34 @@ def test_init_from_starts_a_variant_from_another_runs_learner(tmp_path, capsys):
     assert g2["budget_env_steps"] == 400 + 1200
 
 
+def test_init_from_the_same_task_lends_the_parents_buffer(tmp_path, caplog):
+    """A fine-tune of the same task (say, a lower learning rate) starts with the parent's
+    saved episodes, not a cold buffer; where the cache lacks them it starts empty and says
+    why, and the counters of its own run start at zero either way."""
+    from trainer.her.buffer_store import BufferStore
+    from trainer.her.config import TrainConfig
+    from trainer.her.train import Trainer
+
+    parent = tmp_path / "rz"
+    assert main(["train", "--out", str(parent), "--steps", "400", *FLAGS]) == 0
+    state = json.loads((parent / "resume" / "state.json").read_text())
+    stored = BufferStore(state["run_id"]).load(state["env_steps"], state["buffer_n_stored"])
+    assert isinstance(stored, dict) and stored["o"].shape[0] == 4
+    cfg = TrainConfig(task="rotate-z", n_cycles=2, n_batches=2, batch_size=32, hidden=32,
+                      n_test_episodes=2, buffer_size=2000, total_steps=400, lr_actor=2.5e-4)
+    child = Trainer(cfg, tmp_path / "slow", progress=False, init_from=parent)
+    assert child.env_steps == 0 and child.buffer.size == 4
+    arrays = child.buffer.arrays()
+    assert all(np.array_equal(arrays[k][:4], stored[k]) for k in ("o", "ag", "g", "u"))
+    assert child.init_from["buffer_episodes"] == 4
+    child.run()
+    assert child.buffer.size == 8  # its own 4 episodes beside the parent's
+    BufferStore(state["run_id"]).delete()
+    cold = Trainer(cfg, tmp_path / "cold", progress=False, init_from=parent)
+    assert cold.buffer.size == 0 and cold.init_from["buffer_episodes"] == 0
+    assert "empty replay buffer" in caplog.text and state["run_id"] in caplog.text
+
+
 def test_init_from_refuses_what_cannot_be_a_start(tmp_path, capsys):
     parent = tmp_path / "rz"
     assert main(["train", "--out", str(parent), "--steps", "400", *FLAGS]) == 0

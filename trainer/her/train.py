@@ -334,9 +334,14 @@ class Trainer:
         """Start from the learner ``parent``'s run saved last, with this run's own config.
 
         The networks' shapes must match; everything else (task, start, updates, exploration)
-        may differ, which is the point: same skill, another start distribution.
+        may differ, which is the point: same skill, another start distribution, or another
+        learning rate. A parent of the same task also lends its replay buffer, where this
+        machine's cache holds it at the parent's last save: its episodes are this task's
+        experience, and a cold buffer would spend the first epochs refitting the critic to a
+        few new episodes. Another task's episodes come from another start distribution, so
+        that child starts empty.
         """
-        src = RunDir(parent)
+        src = RunDir(parent, self.run_dir.buffer_root)
         try:
             state = src.load_state()
         except FileNotFoundError:
@@ -354,9 +359,25 @@ class Trainer:
             "symmetric": saved.symmetric, "env_steps": int(state["env_steps"]),
             "budget_env_steps": int(state["env_steps"])
             + int(parent_init.get("budget_env_steps", 0)),
+            "buffer_episodes": self._parent_buffer(src, state) if saved.task == self.cfg.task
+            else 0,
         }
-        log.info("starting from %s (%s, %d env steps): its networks, optimisers and normaliser",
-                 parent, saved.task, self.init_from["env_steps"])
+        log.info("starting from %s (%s, %d env steps): its networks, optimisers and "
+                 "normaliser, %d of its episodes", parent, saved.task,
+                 self.init_from["env_steps"], self.init_from["buffer_episodes"])
+
+    def _parent_buffer(self, src: RunDir, state: dict[str, Any]) -> int:
+        """Load the parent run's saved buffer if it matches its state; episodes loaded."""
+        found: dict[str, np.ndarray] | BufferMismatch = BufferMismatch(
+            "the parent's state names no run id")
+        if "run_id" in state:
+            found = src.buffer_store(str(state["run_id"])).load(
+                int(state["env_steps"]), int(state["buffer_n_stored"]))
+        if isinstance(found, BufferMismatch):
+            log.warning("--init-from: %s; starting with an empty replay buffer", found.reason)
+            return 0
+        self.buffer.load_arrays(found)
+        return self.buffer.size
 
     def _load_buffer(self, state: dict[str, Any]) -> None:
         """The saved episodes if they belong to this run at this step, else an empty buffer.
