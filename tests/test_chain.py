@@ -191,6 +191,21 @@ def test_the_likeliest_rule_picks_the_plan_with_the_best_product_of_measured_suc
         assert score(chosen, target) == pytest.approx(max(score(s, target) for s in candidates))
 
 
+def test_the_likeliest_rule_takes_no_detour_through_better_measured_primitives():
+    """What is left after a stage is often one x turn plus a small correction. Scored by
+    measured success alone, a z-y-z detour (two extra quarter turns through a y and z that
+    measure better than x) would win and overrun the budget: the count of stages over the
+    success bar comes first, small corrections do not count."""
+    prims = {"x": _measured("x", (0.9,) * 4), "y": _measured("y", (1.0,) * 4),
+             "z": _measured("z", (1.0,) * 4)}
+    rule = likeliest_rule(prims)
+    for residual in (0.0, 0.07):
+        target = quat_mul(quat_from_axis_angle("x", 1.0), quat_from_axis_angle("z", residual))
+        chosen = rule(target, IDENTITY, PROPER_SEQUENCES)
+        large = [s for s in decompose(target, IDENTITY, chosen).stages if abs(s.angle) >= 0.1]
+        assert [s.axis for s in large] == ["x"], (residual, chosen)
+
+
 def test_unmeasured_primitives_make_the_likeliest_rule_prefer_fewer_stages():
     prims = {a: Stub(f"rotate-{a}", f"rotate-{a}", a) for a in "xyz"}
     rule = likeliest_rule(prims)
