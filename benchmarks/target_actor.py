@@ -6,6 +6,10 @@ policy than the last one, and the resume state holds both, so this asks whether
 shipping the target would score higher, before changing what the trainer saves.
 
     python benchmarks/target_actor.py models/rotate-y --episodes 200
+
+Measured on 2026-12-15, 200 episodes each: rotate-y at 3.48M 91.5% -> 94.0% with the target,
+rotate-z 95.5% -> 94.5%, the raw rotate-x 73.0% -> 73.5%. No consistent gain, so the trainer
+still ships the online actor; a lower learning rate at the end did pay (README).
 """
 
 from __future__ import annotations
