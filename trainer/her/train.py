@@ -373,11 +373,7 @@ class Trainer:
         if "run_id" in state:
             found = src.buffer_store(str(state["run_id"])).load(
                 int(state["env_steps"]), int(state["buffer_n_stored"]))
-        if isinstance(found, BufferMismatch):
-            log.warning("--init-from: %s; starting with an empty replay buffer", found.reason)
-            return 0
-        self.buffer.load_arrays(found)
-        return self.buffer.size
+        return self._take_buffer(found, "--init-from starts with an empty replay buffer")
 
     def _load_buffer(self, state: dict[str, Any]) -> None:
         """The saved episodes if they belong to this run at this step, else an empty buffer.
@@ -394,16 +390,22 @@ class Trainer:
             found = self.run_dir.load_legacy_buffer(n_stored)
             if self.run_dir.legacy_replay.is_file():
                 self.legacy_replay = self.run_dir.legacy_replay
+        self._take_buffer(found, "resuming with an EMPTY replay buffer (the networks, "
+                                 "optimisers and normaliser are restored; early updates see "
+                                 "only new episodes)")
+
+    def _take_buffer(self, found: dict[str, np.ndarray] | BufferMismatch,
+                     if_empty: str) -> int:
+        """Fill the buffer with ``found``, or log why it stays empty; the episodes it holds."""
         if isinstance(found, BufferMismatch):
-            log.warning("%s: resuming with an EMPTY replay buffer (the networks, optimisers "
-                        "and normaliser are restored; early updates see only new episodes)",
-                        found.reason)
-            return
+            log.warning("%s: %s", found.reason, if_empty)
+            return 0
         self.buffer.load_arrays(found)
         if self.buffer.capacity != int(found.get("capacity", [self.buffer.capacity])[0]):
             log.warning("buffer size changed: kept the newest %d of %d saved episodes",
                         self.buffer.size, found["o"].shape[0])
         log.info("replay buffer restored: %d episodes", self.buffer.size)
+        return self.buffer.size
 
 
 def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False,
