@@ -114,7 +114,7 @@ def paper_tables_main(argv: Sequence[str]) -> int:
             models, runner, args.out, parallel=args.workers, testset=args.testset,
             limit=args.limit, variants=variants_from_args(args),
             steps_per_stage=args.steps_per_stage, chunk=args.chunk,
-            progress=not args.no_progress,
+            progress=not args.no_progress, resume=not args.fresh,
             extra_meta={"backend": "http", "url": args.url, "workers": args.workers})
     finally:
         runner.close()

@@ -151,3 +151,33 @@ def test_a_runner_that_runs_other_models_is_refused(runs, tmp_path):
                           budgets=[5 * M], steps_per_stage=2, progress=False,
                           runner_factory=wrong_models)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_second_run_reuses_every_episode_and_a_new_point_costs_only_itself(
+        runs, tmp_path):
+    root, _ = runs
+    episodes: list[int] = []
+
+    @contextmanager
+    def counting(backend, models_dir, workers, address):
+        with make_runner(backend, models_dir, workers, address) as (runner, parallel):
+            def run(requests):
+                episodes.append(len(requests))
+                return runner(requests)
+            yield run, parallel
+
+    kwargs = {"suites": ["xyz"], "sequences": ["zxz"], "limit": 1, "budgets": [5 * M],
+              "steps_per_stage": 2, "progress": False, "runner_factory": counting}
+    first = run_budget_curves(root, tmp_path / "out", **kwargs)
+    assert sum(episodes) == first["meta"]["episodes"] == 9
+    episodes.clear()
+    second = run_budget_curves(root, tmp_path / "out", **kwargs)
+    assert episodes == []
+    assert [p["cases"] for p in second["points"]] == [p["cases"] for p in first["points"]]
+    assert second["hashes"] == first["hashes"]
+    # a smaller budget picks other checkpoints for the chain: only that point runs
+    run_budget_curves(root, tmp_path / "out", **{**kwargs, "budgets": [2_500_000, 5 * M]})
+    assert sum(episodes) == 3
+    episodes.clear()
+    run_budget_curves(root, tmp_path / "out", **kwargs, resume=False)
+    assert sum(episodes) == 9

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from trainer.cli import main
-from trainer.evaluation.paper_tables import CLOSED, E2E_FULL, OPEN, run_paper_tables
+from trainer.evaluation.paper_tables import CLOSED, E2E_FULL, OPEN, build_jobs, run_paper_tables
 from trainer.evaluation.runners import InProcessRunner, ProcessRunner, available_models
 from trainer.evaluation.testset import load_testset
 from trainer.policy import save_untrained
@@ -100,3 +100,65 @@ def test_run_requests_keeps_the_order_whatever_finishes_first_and_checks_counts(
     assert seen != sorted(seen)  # they did finish out of order
     with pytest.raises(RuntimeError, match="returned 2 records for 3 requests"):
         run_requests(list(range(6)), lambda c: [{}] * 2, parallel=2, chunk=3, progress=False)
+
+
+def test_a_stopped_evaluation_resumes_where_it_stopped_and_ends_as_an_unbroken_one(
+        models_dir, tmp_path):
+    import shutil
+
+    from trainer.evaluation.paper_tables import JOURNAL
+
+    models = available_models(models_dir)
+    kwargs = {"limit": 1, "variants": [OPEN, E2E_FULL], "steps_per_stage": SPS,
+              "progress": False, "chunk": 8}
+    inner = InProcessRunner(models_dir)
+    ran: list[int] = []
+
+    def counting(requests, fail_after=None):
+        if fail_after is not None and len(ran) >= fail_after:
+            raise RuntimeError("the machine went away")
+        ran.append(len(requests))
+        return inner(requests)
+
+    unbroken = run_paper_tables(models, counting, tmp_path / "unbroken", **kwargs)
+    total = sum(ran)
+    assert unbroken["meta"]["reused"] == 0 and total == len(unbroken["cases"])
+
+    out = tmp_path / "stopped"
+    ran.clear()
+    with pytest.raises(RuntimeError, match="went away"):
+        run_paper_tables(models, lambda r: counting(r, fail_after=3), out, **kwargs)
+    assert not (out / "paper_tables.json").exists()
+    kept = (out / JOURNAL).read_text().splitlines()
+    assert len(kept) == sum(ran) == 24  # three chunks of 8 were done and kept
+
+    ran.clear()
+    resumed = run_paper_tables(models, counting, out, **kwargs)
+    assert sum(ran) == total - 24 and resumed["meta"]["reused"] == 24
+    assert resumed["cases"] == unbroken["cases"] and resumed["tables"] == unbroken["tables"]
+
+    # the committed JSON alone resumes a machine without the journal: nothing runs
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    shutil.copy(out / "paper_tables.json", elsewhere)
+    ran.clear()
+    again = run_paper_tables(models, counting, elsewhere, **kwargs)
+    assert ran == [] and again["cases"] == unbroken["cases"]
+    # a larger --limit runs only the new cases; fresh runs everything
+    ran.clear()
+    bigger = run_paper_tables(models, counting, out, **{**kwargs, "limit": 2})
+    assert sum(ran) == len(bigger["cases"]) - total
+    ran.clear()
+    run_paper_tables(models, counting, out, **kwargs, resume=False)
+    assert sum(ran) == total
+
+
+def test_a_retrained_primitive_reruns_the_chained_rows_only(models_dir):
+    models = available_models(models_dir)
+    cases = [c for c in load_testset(limit=1) if c.suite == "xyz"][:3]
+    jobs, _ = build_jobs(cases, [OPEN, E2E_FULL], models, SPS)
+    assert {j.variant.name for j in jobs} == {"open", "e2e-3"} and all(j.digest for j in jobs)
+    retrained = {**models, "rotate-y": {**models["rotate-y"], "sha256": "0" * 64}}
+    again, _ = build_jobs(cases, [OPEN, E2E_FULL], retrained, SPS)
+    changed = {j.variant.name for j, k in zip(jobs, again, strict=True) if j.digest != k.digest}
+    assert changed == {"open"}

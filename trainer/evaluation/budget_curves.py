@@ -49,7 +49,10 @@ full test set has 600/2000/4000 per sequence).
 a local process pool or Ray actors) over a directory of links named by task, so the
 executor chains exactly the point's checkpoints; jobs and rows are ``paper_tables``'
 (``build_jobs``, ``run_jobs``). Every record's model hashes are checked against the
-point's, so the JSON's hashes are what ran, not what was meant to.
+point's, so the JSON's hashes are what ran, not what was meant to. Every finished
+episode also goes to ``budget_curves.journal.jsonl`` in ``--out``, and a later run
+reuses the ones whose digest matches (``trainer.evaluation.journal``), so a run with a
+new snapshot measures only the points that changed (``--fresh``: all of them).
 """
 
 from __future__ import annotations
@@ -59,7 +62,6 @@ import itertools
 import json
 import logging
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -70,6 +72,7 @@ from typing import Any
 
 from trainer.backends import connect_ray
 from trainer.chain.request import CHAINED
+from trainer.evaluation import journal
 from trainer.evaluation.paper_tables import (
     CLOSED,
     CLOSED_SPLIT,
@@ -96,6 +99,8 @@ from trainer.policy import MANIFEST, read_manifest
 
 log = logging.getLogger(__name__)
 
+JOURNAL = "budget_curves.journal.jsonl"
+"""Finished episodes of every point, appended as they come (``journal``); not committed."""
 PRIMITIVE_TASKS = {axis: task for task, axis in PRIMITIVE_AXES.items()}
 """axis -> the primitive task that chains it."""
 CHAINED_VARIANTS = {v.name: v for v in (OPEN, SPLIT, CLOSED, CLOSED_SPLIT, CONVERGE,
@@ -322,11 +327,15 @@ def _cases_for(point: Point, cases: list[Case]) -> list[Case]:
 
 def measure(point: Point, cases: list[Case], variant: Variant, runner_factory: Callable[..., Any],
             backend: str, workers: int, address: str | None, steps_per_stage: int,
-            chunk: int, progress: bool) -> tuple[list[dict[str, Any]], list[str]]:
-    """Run ``point`` on its cases; (per-case rows, the model hashes its records name).
+            chunk: int, progress: bool, store: journal.Journal | None = None,
+            done: dict[str, dict[str, Any]] | None = None
+            ) -> tuple[list[dict[str, Any]], list[str]]:
+    """Run ``point`` on its cases; (per-case rows, the model hashes its rows name).
 
     The runner loads a directory of links ``<task> -> checkpoint``, so it holds exactly
-    the point's models; a record naming any other hash is an error.
+    the point's models; a record naming any other hash is an error. Rows in ``done``
+    with a job's digest (which covers the point's hashes) are reused, new ones go to
+    ``store`` (``paper_tables.run_jobs``).
     """
     variant = variant if point.method == CHAINED else E2E_FULL
     models = {c.task: {"task": c.task, "sha256": c.sha256, "untrained": c.untrained}
@@ -335,8 +344,6 @@ def measure(point: Point, cases: list[Case], variant: Variant, runner_factory: C
     if notes:
         raise RuntimeError(f"point at {point.env_steps} env steps cannot run: {notes[0]}")
     expected = {c.sha256 for c in point.checkpoints}
-    ran: set[str] = set()
-    lock = threading.Lock()
     with tempfile.TemporaryDirectory(prefix="davenport-budget-") as tmp:
         for c in point.checkpoints:
             (Path(tmp) / c.task).symlink_to(c.path.resolve(), target_is_directory=True)
@@ -347,13 +354,12 @@ def measure(point: Point, cases: list[Case], variant: Variant, runner_factory: C
                 if not used <= expected:
                     raise RuntimeError(f"the runner ran models {sorted(used - expected)}, "
                                        f"not the point's {sorted(expected)}")
-                with lock:
-                    ran.update(used)
                 return records
 
             rows = run_jobs(jobs, checked, parallel, chunk, progress,
-                            desc=f"{point.method} @ {point.env_steps / 1e6:g}M")
-    return rows, sorted(ran)
+                            desc=f"{point.method} @ {point.env_steps / 1e6:g}M",
+                            store=store, done=done)
+    return rows, sorted({h for r in rows for h in r["models"].values()})
 
 
 def results(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -399,10 +405,13 @@ def run_budget_curves(models_dir: str | Path, out_dir: str | Path, *,
                       chunk: int = 32, testset: str | Path | None = None,
                       progress: bool = True, dry_run: bool = False,
                       runner_factory: Callable[..., Any] | None = None,
-                      extra_meta: dict[str, Any] | None = None) -> dict[str, Any]:
+                      extra_meta: dict[str, Any] | None = None,
+                      resume: bool = True) -> dict[str, Any]:
     """Plan, measure every point, write ``budget_curves.{json,png}``; returns the JSON document.
 
     With ``dry_run`` nothing runs or is written: the document lists the points only.
+    Episodes go to ``JOURNAL`` in ``out_dir`` as they finish; with ``resume`` those
+    already there are reused, so a new snapshot costs only its own points.
     """
     root = Path(models_dir)
     plan = plan_points(root, suites, sequences, choice, shares, budgets)
@@ -425,12 +434,17 @@ def run_budget_curves(models_dir: str | Path, out_dir: str | Path, *,
     if dry_run:
         return doc
     factory = runner_factory or make_runner
+    out = Path(out_dir)
+    store = journal.Journal(out / JOURNAL)
+    if not resume and store.path is not None:
+        store.path.unlink(missing_ok=True)
+    done = store.load() if resume else {}
     t0 = time.monotonic()
     hashes: set[str] = set()
     with _shared_ray(backend, address, workers):
         for point, entry in zip(plan.points, doc["points"], strict=True):
             rows, ran = measure(point, cases, variant, factory, backend, workers, address,
-                                steps_per_stage, chunk, progress)
+                                steps_per_stage, chunk, progress, store, done)
             hashes.update(ran)
             entry.update(results=results(rows), measured_sha256=ran,
                          episodes=len(rows), env_steps_run=sum(r["steps"] for r in rows),
@@ -438,7 +452,6 @@ def run_budget_curves(models_dir: str | Path, out_dir: str | Path, *,
     meta.update(episodes=sum(p["episodes"] for p in doc["points"]),
                 wall_s=round(time.monotonic() - t0, 1))
     doc["hashes"] = sorted(hashes)
-    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "budget_curves.json").write_text(json.dumps(doc, indent=1) + "\n")
     plot(doc, out / "budget_curves.png")
@@ -550,6 +563,7 @@ def cmd_budget_curves(args: argparse.Namespace,
         steps_per_stage=args.steps_per_stage, backend=args.backend, workers=args.workers,
         address=args.address, chunk=args.chunk, testset=args.testset,
         progress=not args.no_progress, dry_run=args.dry_run, runner_factory=runner_factory,
+        resume=not args.fresh,
         extra_meta={"backend": args.backend, "workers": args.workers, "versions": versions()})
     print(format_points(doc))
     meta = doc["meta"]

@@ -23,7 +23,13 @@ depend on the backend or the number of workers.
 
 Cost: the full set is 58,800 cases; the chained open loop alone is about 15M
 env steps and each end-to-end variant 6-18M, so use ``--limit`` (the first N
-cases of each cell) for anything short of the real run.
+cases of each cell) for anything short of the real run. Such a run spans sessions:
+every finished chunk goes to ``paper_tables.journal.jsonl`` in ``--out`` at once, and
+the next run (or one with a larger ``--limit``) reuses every episode whose digest
+still matches (``trainer.evaluation.journal``: request, model hashes, episode code,
+versions) and runs the rest; ``--fresh`` runs everything again. Through the service
+(``python -m service paper-tables``) the digest names the server's models but this
+checkout's code, so use ``--fresh`` against a server that runs other code.
 """
 
 from __future__ import annotations
@@ -39,7 +45,7 @@ from typing import Any
 
 from trainer.backends import BACKENDS, default_workers
 from trainer.chain.request import CHAINED, EpisodeRequest
-from trainer.evaluation import losses
+from trainer.evaluation import journal, losses
 from trainer.evaluation.runners import Runner, available_models, make_runner, run_requests
 from trainer.evaluation.testset import DEFAULT_PATH, PROPER, Case, load_testset
 from trainer.files import sha256_file, versions
@@ -64,6 +70,8 @@ TABLE_TITLE = {"xyz": "Table II: comparable to RotateXYZ",
                "parallel": "Table III: comparable to RotateParallel"}
 SUITE_E2E_TASK = {"xyz": "rotate-xyz", "parallel": "rotate-parallel"}
 DEFAULT_CHUNK = 32
+JOURNAL = "paper_tables.journal.jsonl"
+"""Finished episodes, appended as they come (``journal``); not committed."""
 """Episodes per runner call: stepped side by side, one batched actor call per step."""
 
 
@@ -126,6 +134,8 @@ class Job:
     variant: Variant
     case: Case
     request: EpisodeRequest
+    digest: str = ""
+    """What decides the episode, hashed (``journal.job_digest``): equal digests, equal rows."""
 
     @property
     def key(self) -> tuple[str, str]:
@@ -142,6 +152,9 @@ def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dic
                steps_per_stage: int = 100) -> tuple[list[Job], list[str]]:
     """Every (variant, case) the loaded models can run, and notes on what they cannot."""
     axes = {PRIMITIVE_AXES[m["task"]] for m in models.values() if m["task"] in PRIMITIVE_AXES}
+    # a chained plan may pick any loaded model but an end-to-end one
+    chain_hashes = [m["sha256"] for m in models.values()
+                    if m["task"] not in SUITE_E2E_TASK.values()]
     jobs, notes = [], []
     for variant in variants:
         for suite in sorted({c.suite for c in cases}):
@@ -164,7 +177,9 @@ def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dic
                     steps_per_stage=steps_per_stage, record="summary",
                     budget=variant.stages * steps_per_stage if e2e else None)
                 request.validate()  # here, not in a worker halfway through the run
-                jobs.append(Job(variant, case, request))
+                hashes = [models[e2e]["sha256"]] if e2e else chain_hashes
+                jobs.append(Job(variant, case, request,
+                                journal.job_digest(request, case.case_id, hashes)))
     return jobs, notes
 
 
@@ -176,14 +191,34 @@ def _row(job: Job, record: dict[str, Any]) -> dict[str, Any]:
             "sequence": job.case.sequence, "n_rotations": job.case.n_rotations,
             "seed": job.case.seed, "success": record["success"],
             "angle_error": record["angle_error"], "steps": record["steps"],
-            "dropped": record["dropped"], "stages": stages}
+            "dropped": record["dropped"], "stages": stages, "models": dict(record["models"]),
+            "digest": job.digest}
 
 
 def run_jobs(jobs: list[Job], runner: Runner, parallel: int = 1, chunk: int = DEFAULT_CHUNK,
-             progress: bool = True, desc: str = "paper-tables") -> list[dict[str, Any]]:
-    """Run every job through ``runner``, ``parallel`` chunks at a time; rows sorted by key."""
-    records = run_requests([j.request for j in jobs], runner, parallel, chunk, progress, desc)
-    rows = [_row(j, r) for j, r in zip(jobs, records, strict=True)]
+             progress: bool = True, desc: str = "paper-tables",
+             store: journal.Journal | None = None,
+             done: dict[str, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """Run every job through ``runner``, ``parallel`` chunks at a time; rows sorted by key.
+
+    A job whose digest is in ``done`` (digest -> row: ``Journal.load``) is not run
+    again; each finished chunk's new rows are appended to ``store`` at once.
+    """
+    done = done or {}
+    kept = {j.key: done[j.digest] for j in jobs if j.digest and j.digest in done}
+    todo = [j for j in jobs if j.key not in kept]
+    if kept:
+        log.info("%s: %d of %d episodes already done, %d to run", desc, len(kept), len(jobs),
+                 len(todo))
+
+    def keep(start: int, records: list[dict[str, Any]]) -> None:
+        if store is not None:
+            store.append([_row(j, r) for j, r in zip(todo[start:], records, strict=False)])
+
+    records = run_requests([j.request for j in todo], runner, parallel, chunk, progress, desc,
+                           on_chunk=keep)
+    rows = [_row(j, r) for j, r in zip(todo, records, strict=True)]
+    rows += [{**kept[j.key], "variant": j.variant.name} for j in jobs if j.key in kept]
     return sorted(rows, key=lambda r: (r["variant"], r["case_id"]))
 
 
@@ -284,12 +319,15 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
                      parallel: int = 1, testset: str | Path | None = None,
                      limit: int | None = None, variants: list[Variant] | None = None,
                      steps_per_stage: int = 100, chunk: int = DEFAULT_CHUNK,
-                     progress: bool = True, extra_meta: dict[str, Any] | None = None
-                     ) -> dict[str, Any]:
+                     progress: bool = True, extra_meta: dict[str, Any] | None = None,
+                     resume: bool = True) -> dict[str, Any]:
     """Plan, evaluate through ``runner``, write the three outputs; returns the JSON document.
 
     ``models`` is name -> {task, sha256} of what the runner can run (from the
-    manifests here, or from a server's model list for a remote runner).
+    manifests here, or from a server's model list for a remote runner). Finished
+    episodes go to ``JOURNAL`` in ``out_dir`` as they come; with ``resume`` the ones
+    already there (or in the previous ``paper_tables.json``) with the same digest are
+    not run again (``trainer.evaluation.journal``); without it the journal starts over.
     """
     variants = variants or choose_variants()
     path = Path(testset) if testset is not None else DEFAULT_PATH
@@ -297,17 +335,22 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     jobs, notes = build_jobs(cases, variants, models, steps_per_stage)
     for note in notes:
         log.warning(note)
+    out = Path(out_dir)
+    store = journal.Journal(out / JOURNAL)
+    if not resume and store.path is not None:
+        store.path.unlink(missing_ok=True)
+    done = store.load(journal.previous_rows(out / "paper_tables.json")) if resume else {}
     t0 = time.monotonic()
-    rows = run_jobs(jobs, runner, parallel, chunk, progress)
+    rows = run_jobs(jobs, runner, parallel, chunk, progress, store=store, done=done)
     tables = summarize(rows, variants, steps_per_stage)
     loss_entries = losses.breakdown(rows, [v.name for v in variants if v.policy == CHAINED])
     meta = {"testset": path.name, "testset_sha256": sha256_file(path), "cases": len(cases),
             "limit": limit, "steps_per_stage": steps_per_stage,
             "variants": [v.name for v in variants], "models": models, "notes": notes,
             "episodes": len(rows), "env_steps": sum(r["steps"] for r in rows),
+            "reused": sum(j.digest in done for j in jobs),
             "wall_s": round(time.monotonic() - t0, 1), **(extra_meta or {})}
     doc = {"meta": meta, "tables": tables, "losses": loss_entries, "cases": rows}
-    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "paper_tables.json").write_text(json.dumps(doc, indent=1) + "\n")
     (out / "paper_tables.md").write_text(markdown(tables, meta, loss_entries))
@@ -337,7 +380,7 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
         doc = run_paper_tables(
             models, runner, args.out, parallel=parallel, testset=args.testset, limit=args.limit,
             variants=variants, steps_per_stage=args.steps_per_stage, chunk=args.chunk,
-            progress=not args.no_progress,
+            progress=not args.no_progress, resume=not args.fresh,
             extra_meta={"backend": args.backend, "workers": args.workers, "versions": versions()})
     meta = doc["meta"]
     print(f"{meta['episodes']} episodes, {meta['env_steps']} env steps in {meta['wall_s']} s; "
@@ -357,6 +400,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="episodes per runner call")
     p.add_argument("--testset", default=None, help=f"test set file (default {DEFAULT_PATH.name})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--fresh", action="store_true",
+                   help="run every episode again instead of reusing the journal's")
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:

@@ -39,11 +39,15 @@ Runner = Callable[[list[Any]], list[dict[str, Any]]]
 
 
 def run_requests(requests: Sequence[Any], runner: Runner, parallel: int = 1, chunk: int = 16,
-                 progress: bool = True, desc: str = "episodes") -> list[dict[str, Any]]:
+                 progress: bool = True, desc: str = "episodes",
+                 on_chunk: Callable[[int, list[dict[str, Any]]], None] | None = None
+                 ) -> list[dict[str, Any]]:
     """Every request through ``runner``, ``parallel`` chunks at a time; records in order.
 
     A runner answers one call at a time per worker, so ``parallel`` (the runner's
-    worker count) calls in flight keep every worker busy.
+    worker count) calls in flight keep every worker busy. ``on_chunk(start, records)``
+    hears of each chunk as it finishes (``start``: its first request's index), from
+    this thread, so an evaluation can keep what is done before the rest is.
     """
     from tqdm import tqdm
 
@@ -62,6 +66,8 @@ def run_requests(requests: Sequence[Any], runner: Runner, parallel: int = 1, chu
                     raise RuntimeError(f"runner returned {len(records)} records "
                                        f"for {expected} requests")
                 out[k] = records
+                if on_chunk is not None:
+                    on_chunk(k * chunk, records)
                 bar.update(expected)
         finally:
             for f in futures:

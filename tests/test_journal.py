@@ -1,0 +1,57 @@
+"""The evaluation journal: what a row's digest covers, and a torn file still reads."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import numpy as np
+
+from trainer.chain.request import EpisodeRequest
+from trainer.evaluation import journal
+from trainer.evaluation.journal import Journal, episode_modules, job_digest
+
+
+def test_the_episode_code_is_the_planner_and_policy_not_the_learner():
+    names = set(episode_modules())
+    assert {"trainer", "trainer.chain.planner", "trainer.chain.executor", "trainer.policy",
+            "trainer.hand.env", "trainer.her.networks", "trainer.rotation.decompose"} <= names
+    assert "trainer.her.train" not in names and "trainer.her.ddpg" not in names
+    assert not any(n.startswith("trainer.evaluation") for n in names)
+
+
+def test_a_digest_changes_with_what_decides_the_episode_and_nothing_else(monkeypatch):
+    rotation = (np.cos(0.4), 0.0, 0.0, np.sin(0.4))
+    base = EpisodeRequest(rotation=rotation, seed=7, sequence="zyz", record="summary")
+    d = job_digest(base, "xyz-zyz-1-0000", ["b", "a"])
+    same = EpisodeRequest(rotation=tuple(np.asarray(rotation)), seed=7, sequence="zyz",
+                          record="summary")
+    assert job_digest(same, "xyz-zyz-1-0000", ["a", "b"]) == d  # arrays, order of hashes
+    others = [job_digest(EpisodeRequest(rotation=rotation, seed=8, sequence="zyz",
+                                        record="summary"), "xyz-zyz-1-0000", ["a", "b"]),
+              job_digest(EpisodeRequest(rotation=rotation, seed=7, sequence="zyz",
+                                        record="summary", mode="converge"),
+                         "xyz-zyz-1-0000", ["a", "b"]),
+              job_digest(base, "xyz-zyz-1-0001", ["a", "b"]),
+              job_digest(base, "xyz-zyz-1-0000", ["a", "c"])]
+    assert len({d, *others}) == 5
+    monkeypatch.setattr(journal, "episode_code_digest", lambda: "edited planner")
+    assert job_digest(base, "xyz-zyz-1-0000", ["a", "b"]) != d
+
+
+def test_rows_survive_a_torn_last_line_and_later_rows_win(tmp_path, caplog):
+    store = Journal(tmp_path / "sub" / "j.jsonl")
+    assert store.load() == {}
+    store.append([{"digest": "a", "success": False}, {"digest": "b", "success": True}])
+    store.append([{"digest": "a", "success": True}])
+    with store.path.open("a") as f:
+        f.write('{"digest": "c", "succ')  # killed mid-write
+    with caplog.at_level(logging.WARNING):
+        rows = store.load([{"digest": "d", "success": True}, {"no": "digest"}])
+    assert sorted(rows) == ["a", "b", "d"] and rows["a"]["success"] is True
+    assert "skipped 1 unreadable line" in caplog.text
+    assert Journal(None).load() == {} and Journal(None).append([{"digest": "x"}]) is None
+    (tmp_path / "bad.json").write_text("{not json")
+    assert journal.previous_rows(tmp_path / "bad.json") == []
+    (tmp_path / "ok.json").write_text(json.dumps({"cases": [{"digest": "e"}, 3]}))
+    assert journal.previous_rows(tmp_path / "ok.json") == [{"digest": "e"}]

@@ -1,0 +1,177 @@
+"""Per-case rows of an evaluation, kept as they finish, so a stopped evaluation resumes.
+
+The full test set is tens of millions of env steps: days on two cores, spread over
+sessions that end. So every finished chunk's rows go to a JSON-lines *journal* beside
+the outputs, and a later run reuses each row whose *digest* matches one of its jobs and
+runs only the rest. A run killed halfway loses at most the chunks in flight, and a
+larger ``--limit`` reuses the smaller one's cases (the first N of every cell).
+
+A row is reused only when nothing that decides its episode changed. Its digest covers:
+
+- the request (rotation, seed, sequence, mode, split, budgets) and the case id;
+- the sha256 of every model the executor could choose from (a chained plan picks among
+  all loaded primitives, so a new or retrained one re-runs every chained row; an
+  end-to-end row depends on its one model);
+- the source of every ``trainer`` module the episode path imports (found by reading
+  their imports, so an edit to the planner re-runs rows, an edit to the learner does not);
+- the pinned versions (mujoco, torch, ...), since trajectories differ between them.
+
+Rows also carry their digest into the committed JSON, which a run reads like a journal,
+so a finished evaluation resumes on a machine that never had the journal.
+"""
+
+from __future__ import annotations
+
+import ast
+import functools
+import hashlib
+import importlib.util
+import json
+import logging
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trainer.files import versions
+
+log = logging.getLogger(__name__)
+
+EPISODE_ENTRY_MODULES = ("trainer.chain.driver", "trainer.chain.executor", "trainer.policy")
+"""What a runner imports to run an episode; their ``trainer`` imports are followed."""
+
+
+def _module_path(name: str) -> Path | None:
+    try:
+        spec = importlib.util.find_spec(name)
+    except (ModuleNotFoundError, ValueError):  # ``from m import f``: f is no module
+        return None
+    return Path(spec.origin) if spec is not None and spec.origin else None
+
+
+def _trainer_imports(path: Path, module: str) -> set[str]:
+    """The ``trainer.*`` modules a source file imports, anywhere in it (lazy ones too)."""
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")
+                base = ".".join(parts[:len(parts) - node.level + 1] + ([base] if base else []))
+            # ``from a import b`` may name a submodule b: keep it when it is one
+            names = [base] + [f"{base}.{a.name}" for a in node.names]
+        else:
+            continue
+        out.update(n for n in names if n == "trainer" or n.startswith("trainer."))
+    return out
+
+
+def episode_modules(entries: Sequence[str] = EPISODE_ENTRY_MODULES) -> dict[str, Path]:
+    """Module name -> source of everything the episode path imports from ``trainer``.
+
+    Packages count too: importing ``trainer.chain.driver`` runs ``trainer/__init__.py``.
+    """
+    found: dict[str, Path] = {}
+    todo = list(entries)
+    while todo:
+        name = todo.pop()
+        if name in found:
+            continue
+        path = _module_path(name)
+        if path is None or path.suffix != ".py":
+            continue
+        found[name] = path
+        parents = {name.rsplit(".", k)[0] for k in range(1, name.count(".") + 1)}
+        todo.extend((_trainer_imports(path, name) | parents) - found.keys())
+    return dict(sorted(found.items()))
+
+
+@functools.cache
+def episode_code_digest() -> str:
+    """sha256 over the episode path's sources (names and bytes), and the pinned versions."""
+    h = hashlib.sha256()
+    for name, path in episode_modules().items():
+        h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+    h.update(json.dumps(versions(), sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def _plain(value: Any) -> Any:
+    """JSON-ready and exact: arrays and tuples to lists, numpy scalars to Python ones."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def job_digest(request: Any, case_id: str, model_hashes: Iterable[str]) -> str:
+    """What decides one evaluation episode, hashed (see the module docstring)."""
+    body = {"request": _plain(asdict(request)), "case": case_id,
+            "models": sorted(model_hashes), "code": episode_code_digest()}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+class Journal:
+    """An append-only JSON-lines file of finished rows, each with its ``digest``.
+
+    ``path=None`` keeps nothing (a run that must not touch the disk, or ``--fresh``
+    with nothing to write).
+    """
+
+    def __init__(self, path: str | Path | None) -> None:
+        self.path = Path(path) if path is not None else None
+
+    def load(self, extra: Iterable[dict[str, Any]] = ()) -> dict[str, dict[str, Any]]:
+        """digest -> row, from the journal and ``extra`` rows (a previous output's).
+
+        A line that does not parse (the tail of a run killed mid-write) is skipped with
+        a warning; the rest stand.
+        """
+        rows = {r["digest"]: r for r in extra if "digest" in r}
+        if self.path is None or not self.path.exists():
+            return rows
+        bad = 0
+        with self.path.open() as f:
+            for line in f:
+                try:
+                    row = json.loads(line)
+                    rows[row["digest"]] = row
+                except (json.JSONDecodeError, KeyError, TypeError):
+                    bad += 1
+        if bad:
+            log.warning("%s: skipped %d unreadable line(s)", self.path, bad)
+        return rows
+
+    def append(self, rows: Sequence[dict[str, Any]]) -> None:
+        """Add rows and flush them to disk before returning: a kill after this loses none."""
+        if self.path is None or not rows:
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self.path.open("a") as f:
+            for row in rows:
+                f.write(json.dumps(row, separators=(",", ":")) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def previous_rows(path: str | Path) -> list[dict[str, Any]]:
+    """The per-case rows of an earlier output JSON (``cases``), or none if it is absent or bad."""
+    p = Path(path)
+    if not p.exists():
+        return []
+    try:
+        doc = json.loads(p.read_text())
+    except json.JSONDecodeError:
+        log.warning("%s does not parse; its rows are not reused", p)
+        return []
+    cases = doc.get("cases") if isinstance(doc, dict) else None
+    return [r for r in cases if isinstance(r, dict)] if isinstance(cases, list) else []
