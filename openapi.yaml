@@ -662,7 +662,10 @@ components:
           - closed_loop
           - converge
           title: Mode
-          default: open_loop
+          description: 'converge (default): re-plan from the cube''s pose after every stage until the
+            target holds, the best measured (results/paper_tables.md); open_loop: the paper''s method;
+            closed_loop: re-plan and retry every stage at once.'
+          default: converge
         split_large:
           type: boolean
           title: Split Large

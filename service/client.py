@@ -251,10 +251,12 @@ class Client:
     def episode(self, target: RotationLike | None = None, *, rotation: RotationLike | None = None,
                 initial: RotationLike | None = None, sequence: str = "auto",
                 axes: Sequence[Any] | None = None, policy: str = "chained",
-                mode: Literal["open_loop", "closed_loop", "converge"] = "open_loop",
+                mode: Literal["open_loop", "closed_loop", "converge"] | None = None,
                 split_large: bool = False, steps_per_stage: int = 100, budget: int | None = None,
                 seed: int = 0, record: Literal["summary", "trajectory", "full"] = "trajectory",
                 timeout: float | None = None) -> EpisodeResult:
+        """``POST /episode``; a field left ``None`` (``mode``, ``budget``) takes the
+        server's default, so the client never disagrees with the server it talks to."""
         body = episode_body(target=target, rotation=rotation, initial=initial,
                             sequence=sequence, axes=axes, policy=policy, mode=mode,
                             split_large=split_large, steps_per_stage=steps_per_stage,

@@ -85,7 +85,12 @@ def paper_tables_main(argv: Sequence[str]) -> int:
     import argparse
     import os
 
-    from trainer.evaluation.paper_tables import add_parser, run_paper_tables, variants_from_args
+    from trainer.evaluation.paper_tables import (
+        add_parser,
+        command_line,
+        run_paper_tables,
+        variants_from_args,
+    )
 
     holder = argparse.ArgumentParser(prog="python -m service")
     parser = add_parser(holder.add_subparsers())
@@ -115,7 +120,8 @@ def paper_tables_main(argv: Sequence[str]) -> int:
             limit=args.limit, variants=variants_from_args(args),
             steps_per_stage=args.steps_per_stage, chunk=args.chunk,
             progress=not args.no_progress, resume=not args.fresh,
-            extra_meta={"backend": "http", "url": args.url, "workers": args.workers})
+            extra_meta={"backend": "http", "url": args.url, "workers": args.workers,
+                        "command": command_line("service", ["paper-tables", *argv])})
     finally:
         runner.close()
     meta = doc["meta"]

@@ -236,7 +236,11 @@ class EpisodeBody(Strict):
     policy: str = Field("chained", min_length=1, max_length=200,
                         description="'chained' or the name of an end-to-end model.",
                         examples=["chained", "rotate-xyz"])
-    mode: Literal["open_loop", "closed_loop", "converge"] = "open_loop"
+    mode: Literal["open_loop", "closed_loop", "converge"] = Field(
+        "converge", description=(
+            "converge (default): re-plan from the cube's pose after every stage until the "
+            "target holds, the best measured (results/paper_tables.md); open_loop: the "
+            "paper's method; closed_loop: re-plan and retry every stage at once."))
     split_large: bool = False
     steps_per_stage: int = Field(100, ge=1, description="Capped by MAX_STEPS_PER_STAGE.")
     budget: Annotated[int, Field(ge=1)] | SkipJsonSchema[None] = Field(

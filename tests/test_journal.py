@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 
 import numpy as np
@@ -51,7 +50,11 @@ def test_rows_survive_a_torn_last_line_and_later_rows_win(tmp_path, caplog):
     assert sorted(rows) == ["a", "b", "d"] and rows["a"]["success"] is True
     assert "skipped 1 unreadable line" in caplog.text
     assert Journal(None).load() == {} and Journal(None).append([{"digest": "x"}]) is None
-    (tmp_path / "bad.json").write_text("{not json")
-    assert journal.previous_rows(tmp_path / "bad.json") == []
-    (tmp_path / "ok.json").write_text(json.dumps({"cases": [{"digest": "e"}, 3]}))
-    assert journal.previous_rows(tmp_path / "ok.json") == [{"digest": "e"}]
+    (tmp_path / "bad.gz").write_text("not gzip")
+    assert journal.read_rows(tmp_path / "bad.gz") == []
+    assert journal.read_rows(tmp_path / "absent.gz") == []
+    rows = [{"digest": "e", "angle_error": 0.1 + 0.2}, {"digest": "f"}]
+    journal.write_rows(tmp_path / "a.gz", rows)
+    journal.write_rows(tmp_path / "b.gz", rows)
+    assert journal.read_rows(tmp_path / "a.gz") == rows  # floats exact
+    assert (tmp_path / "a.gz").read_bytes() == (tmp_path / "b.gz").read_bytes()

@@ -7,7 +7,15 @@ import json
 import pytest
 
 from trainer.cli import main
-from trainer.evaluation.paper_tables import CLOSED, E2E_FULL, OPEN, build_jobs, run_paper_tables
+from trainer.evaluation.journal import read_rows
+from trainer.evaluation.paper_tables import (
+    CASES,
+    CLOSED,
+    E2E_FULL,
+    OPEN,
+    build_jobs,
+    run_paper_tables,
+)
 from trainer.evaluation.runners import InProcessRunner, ProcessRunner, available_models
 from trainer.evaluation.testset import load_testset
 from trainer.policy import save_untrained
@@ -31,7 +39,11 @@ def test_cli_writes_markdown_json_and_png(models_dir, tmp_path):
     md = (out / "paper_tables.md").read_text()
     assert "Table II" in md and "Table III" in md and "96.16%" in md and "z-y-z" in md
     assert "no rotate-parallel model" in md  # what could not run is said, not hidden
+    assert f"Reproduce: `python -m trainer paper-tables --models {models_dir} --limit 1" in md
+    assert "rotate-z `" + available_models(models_dir)["rotate-z"]["sha256"][:12] in md
     doc = json.loads((out / "paper_tables.json").read_text())
+    assert "cases" not in doc  # they are in their own compressed file
+    doc["cases"] = read_rows(out / CASES)
     n_cases = len(load_testset(limit=1))
     n_xyz = sum(c.suite == "xyz" for c in load_testset(limit=1))
     assert len(doc["cases"]) == n_cases + 2 * n_xyz  # chained on all, both e2e on xyz
@@ -137,10 +149,10 @@ def test_a_stopped_evaluation_resumes_where_it_stopped_and_ends_as_an_unbroken_o
     assert sum(ran) == total - 24 and resumed["meta"]["reused"] == 24
     assert resumed["cases"] == unbroken["cases"] and resumed["tables"] == unbroken["tables"]
 
-    # the committed JSON alone resumes a machine without the journal: nothing runs
+    # the committed per-case file alone resumes a machine without the journal: nothing runs
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
-    shutil.copy(out / "paper_tables.json", elsewhere)
+    shutil.copy(out / CASES, elsewhere)
     ran.clear()
     again = run_paper_tables(models, counting, elsewhere, **kwargs)
     assert ran == [] and again["cases"] == unbroken["cases"]

@@ -268,7 +268,12 @@ def test_episode_runs_and_is_deterministic(client):
     b = client.post("/episode", json=episode_body()).json()
     assert a.pop("elapsed_s") >= 0 and b.pop("elapsed_s") >= 0
     assert a == b  # bit for bit, trajectory included
-    assert a["steps"] == STEPS * len(a["stages"]) and a["seed"] == 7
+    assert a["seed"] == 7 and a["steps"] <= 3 * STEPS
+    # the default is converge, the best measured; the paper's open loop on request
+    explicit = client.post("/episode", json=episode_body(mode="converge")).json()
+    assert {**explicit, "elapsed_s": 0} == {**a, "elapsed_s": 0}
+    paper = client.post("/episode", json=episode_body(mode="open_loop")).json()
+    assert paper["steps"] == STEPS * len(paper["stages"]) != a["steps"]
     assert len(a["trajectory"]["quaternion"]) == a["steps"] + 1
     assert np.shape(a["trajectory"]["position"]) == (a["steps"] + 1, 3)
     assert set(a["models"]) == {s["model"] for s in a["stages"]}

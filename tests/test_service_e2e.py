@@ -80,8 +80,10 @@ def test_client_episode_equals_in_process_executor(server, executor):
         with pytest.raises(ServiceError) as info:
             client.episode(rotation=Q, steps_per_stage=10_000)
     assert info.value.status == 422 and info.value.field == "steps_per_stage"
+    # the client leaves mode to the server, whose default is converge (the trainer's
+    # EpisodeRequest keeps the paper's open loop)
     local = executor.run(EpisodeRequest(rotation=Q, seed=5, steps_per_stage=8, record="full",
-                                        sequence="zyz"))
+                                        sequence="zyz", mode="converge"))
     assert local_record(dict(served)) == local.to_dict()
 
 
@@ -101,13 +103,15 @@ def test_remote_runner_retries_through_503_and_matches_run_batch(server, executo
 def test_paper_tables_over_http_equal_the_local_run(server, executor, tmp_path):
     from service.__main__ import main
     from service.remote_eval import remote_models
-    from trainer.evaluation.paper_tables import run_paper_tables
+    from trainer.evaluation.journal import read_rows
+    from trainer.evaluation.paper_tables import CASES, run_paper_tables
 
     out = tmp_path / "remote"
     rc = main(["paper-tables", "--url", server.url, "--limit", "1", "--steps-per-stage", "2",
                "--workers", "3", "--chunk", "4", "--out", str(out), "--no-progress"])
     assert rc == 0
     remote = json.loads((out / "paper_tables.json").read_text())
+    remote["cases"] = read_rows(out / CASES)
     assert remote["meta"]["backend"] == "http" and "tampered" not in remote["meta"]["models"]
     with Client(server.url) as client:
         models = remote_models(client)

@@ -258,7 +258,7 @@ def test_episode_series_by_policy_mode_axis_and_angle_error(inproc_models):
                      {"rotation": ROT, "steps_per_stage": 4, "seed": 3, "policy": "rotate-xyz"}):
             r = c.post("/episode", json={**body, "record": "summary"})
             assert r.status_code == 200, r.text
-            records.append((body.get("policy", "chained"), body.get("mode", "open_loop"),
+            records.append((body.get("policy", "chained"), body.get("mode", "converge"),
                             r.json()))
         series = parse(c.get("/metrics").text)
     for policy, mode, rec in records:

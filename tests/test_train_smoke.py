@@ -9,6 +9,7 @@ import numpy as np
 from run_records import assert_same_run, run_record
 
 from trainer.cli import main
+from trainer.files import sha256_file
 from trainer.policy import Policy
 
 FLAGS = ["--task", "rotate-z", "--n-cycles", "2", "--n-batches", "2", "--batch-size", "32",
@@ -111,6 +112,9 @@ def test_init_from_starts_a_variant_from_another_runs_learner(tmp_path, capsys):
     assert manifest["init_from"]["symmetric"] is False and manifest["config"]["symmetric"]
     assert manifest["init_from"]["env_steps"] == 400
     assert manifest["budget_env_steps"] == 800
+    # the parent is named by its state's hash too, so it can be found once it has moved
+    assert manifest["init_from"]["state_sha256"] == sha256_file(
+        parent / "resume" / "state.safetensors")
     # resumed, it still knows where it started; a second generation adds up the budgets
     assert main(["train", "--out", str(tmp_path / "tilted"), "--resume", "--steps", "800",
                  *FLAGS[2:]]) == 0

@@ -16,14 +16,16 @@ A row is reused only when nothing that decides its episode changed. Its digest c
   their imports, so an edit to the planner re-runs rows, an edit to the learner does not);
 - the pinned versions (mujoco, torch, ...), since trajectories differ between them.
 
-Rows also carry their digest into the committed JSON, which a run reads like a journal,
-so a finished evaluation resumes on a machine that never had the journal.
+Rows also carry their digest into the committed per-case file (``write_rows``), which a
+run reads like a journal, so a finished evaluation resumes on a machine that never had
+the journal.
 """
 
 from __future__ import annotations
 
 import ast
 import functools
+import gzip
 import hashlib
 import importlib.util
 import json
@@ -163,15 +165,26 @@ class Journal:
             os.fsync(f.fileno())
 
 
-def previous_rows(path: str | Path) -> list[dict[str, Any]]:
-    """The per-case rows of an earlier output JSON (``cases``), or none if it is absent or bad."""
+def write_rows(path: str | Path, rows: Sequence[dict[str, Any]]) -> None:
+    """Rows as gzipped JSON lines, byte-identical for identical rows (no timestamp)."""
+    p = Path(path)
+    tmp = p.with_name(p.name + ".tmp")
+    with tmp.open("wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw,
+                                              mtime=0) as f:
+        for row in rows:
+            f.write((json.dumps(row, separators=(",", ":")) + "\n").encode())
+    tmp.replace(p)
+
+
+def read_rows(path: str | Path) -> list[dict[str, Any]]:
+    """The rows of a ``write_rows`` file; none if it is absent or unreadable (with a warning)."""
     p = Path(path)
     if not p.exists():
         return []
     try:
-        doc = json.loads(p.read_text())
-    except json.JSONDecodeError:
-        log.warning("%s does not parse; its rows are not reused", p)
+        with gzip.open(p, "rt") as f:
+            rows = [json.loads(line) for line in f]
+    except (OSError, EOFError, json.JSONDecodeError):
+        log.warning("%s does not read; its rows are not reused", p)
         return []
-    cases = doc.get("cases") if isinstance(doc, dict) else None
-    return [r for r in cases if isinstance(r, dict)] if isinstance(cases, list) else []
+    return [r for r in rows if isinstance(r, dict)]

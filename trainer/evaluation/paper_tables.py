@@ -9,8 +9,9 @@ the stored test set (``trainer.evaluation.testset``), then writes into ``--out``
 - ``paper_tables.md``: Tables II and III, our success beside the paper's, and where the
   chain loses (``trainer.evaluation.losses``: the failures of the best and worst
   sequence by stage);
-- ``paper_tables.json``: the tables, the loss breakdown, run metadata and every per-case
-  record;
+- ``paper_tables.json``: the tables, the loss breakdown and run metadata;
+- ``paper_tables.cases.jsonl.gz``: every per-case record, one JSON line each (gzipped:
+  the full set is hundreds of thousands of rows);
 - ``paper_tables.png``: a grouped bar plot of the same.
 
 The core, ``run_jobs``, takes an *episode runner* (``runners.Runner``: a
@@ -37,8 +38,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shlex
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -70,6 +72,8 @@ TABLE_TITLE = {"xyz": "Table II: comparable to RotateXYZ",
                "parallel": "Table III: comparable to RotateParallel"}
 SUITE_E2E_TASK = {"xyz": "rotate-xyz", "parallel": "rotate-parallel"}
 DEFAULT_CHUNK = 32
+CASES = "paper_tables.cases.jsonl.gz"
+"""Every per-case row of the last run (committed: it also resumes the next run)."""
 JOURNAL = "paper_tables.journal.jsonl"
 """Finished episodes, appended as they come (``journal``); not committed."""
 """Episodes per runner call: stepped side by side, one batched actor call per step."""
@@ -263,6 +267,10 @@ def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any],
                  f"{meta['steps_per_stage']} steps per stage; success = theta < 0.1 rad at the "
                  "end of the last stage, a dropped cube counts as a failure. "
                  "Cells: ours / paper.")
+    if meta.get("command"):
+        lines += ["", f"Reproduce: `{meta['command']}`"]
+    lines += ["", "Models: " + ", ".join(f"{name} `{m['sha256'][:12]}`"
+                                         for name, m in sorted(meta["models"].items())) + "."]
     untrained = sorted(n for n, m in meta["models"].items() if m.get("untrained"))
     if untrained:
         lines += ["", f"**Untrained models: {', '.join(untrained)}** (a smoke run, not results)."]
@@ -326,7 +334,7 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     ``models`` is name -> {task, sha256} of what the runner can run (from the
     manifests here, or from a server's model list for a remote runner). Finished
     episodes go to ``JOURNAL`` in ``out_dir`` as they come; with ``resume`` the ones
-    already there (or in the previous ``paper_tables.json``) with the same digest are
+    already there (or in the previous ``CASES`` file) with the same digest are
     not run again (``trainer.evaluation.journal``); without it the journal starts over.
     """
     variants = variants or choose_variants()
@@ -339,7 +347,7 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     store = journal.Journal(out / JOURNAL)
     if not resume and store.path is not None:
         store.path.unlink(missing_ok=True)
-    done = store.load(journal.previous_rows(out / "paper_tables.json")) if resume else {}
+    done = store.load(journal.read_rows(out / CASES)) if resume else {}
     t0 = time.monotonic()
     rows = run_jobs(jobs, runner, parallel, chunk, progress, store=store, done=done)
     tables = summarize(rows, variants, steps_per_stage)
@@ -352,11 +360,18 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
             "wall_s": round(time.monotonic() - t0, 1), **(extra_meta or {})}
     doc = {"meta": meta, "tables": tables, "losses": loss_entries, "cases": rows}
     out.mkdir(parents=True, exist_ok=True)
-    (out / "paper_tables.json").write_text(json.dumps(doc, indent=1) + "\n")
+    summary = {k: v for k, v in doc.items() if k != "cases"}
+    (out / "paper_tables.json").write_text(json.dumps(summary, indent=1) + "\n")
+    journal.write_rows(out / CASES, rows)
     (out / "paper_tables.md").write_text(markdown(tables, meta, loss_entries))
     if tables:
         plot(tables, out / "paper_tables.png")
     return doc
+
+
+def command_line(package: str, argv: Sequence[str]) -> str:
+    """``python -m <package> <argv>``, quoted: how a result was made, for its record."""
+    return shlex.join(["python", "-m", package, *argv])
 
 
 def check_run_args(args: argparse.Namespace) -> None:
@@ -381,10 +396,12 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
             models, runner, args.out, parallel=parallel, testset=args.testset, limit=args.limit,
             variants=variants, steps_per_stage=args.steps_per_stage, chunk=args.chunk,
             progress=not args.no_progress, resume=not args.fresh,
-            extra_meta={"backend": args.backend, "workers": args.workers, "versions": versions()})
+            extra_meta={"backend": args.backend, "workers": args.workers, "versions": versions(),
+                        "command": command_line("trainer", getattr(args, "argv", []))})
     meta = doc["meta"]
-    print(f"{meta['episodes']} episodes, {meta['env_steps']} env steps in {meta['wall_s']} s; "
-          f"wrote {Path(args.out) / 'paper_tables.md'}, .json, .png")
+    print(f"{meta['episodes']} episodes ({meta['reused']} from the journal), "
+          f"{meta['env_steps']} env steps in {meta['wall_s']} s; "
+          f"wrote {Path(args.out) / 'paper_tables.md'}, .json, .png, {CASES}")
     return 0
 
 

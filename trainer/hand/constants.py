@@ -71,7 +71,8 @@ PRIMITIVE_AXES: dict[str, str] = {name: spec.axis for name, spec in TASKS.items(
                                   if spec.axis is not None and spec.start != "tilted"}
 """Task name -> axis of the one-axis primitives the chained executor runs. The chain-aware
 ``rotate-z-tilted`` is one-axis too but not among them: it is meant for the stages that
-start tilted only, and the planner does not yet choose a primitive by the stage's start."""
+start tilted only, and the planner hands it those (``planner.select_tilted``,
+``TILTED_ABOVE``) when it is loaded beside the plain one."""
 
 CHAIN_ENV_TASK = "rotate-z"
 """The task whose env every chained episode and the test set use: RotateZ's seeded starts."""

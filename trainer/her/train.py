@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from trainer.backends import check_backend
-from trainer.files import versions
+from trainer.files import sha256_file, versions
 from trainer.hand.constants import ACTION_DIM, GOAL_DIM, OBS_DIM, task_spec
 from trainer.hand.env import make_env
 from trainer.her.buffer_store import BufferMismatch, new_run_id
@@ -45,7 +45,7 @@ from trainer.her.networks import network_inputs
 from trainer.her.presets import preset_name
 from trainer.her.replay import EpisodeBuffer, sample_her
 from trainer.her.rollout import Pool, RolloutSpec, make_pool
-from trainer.her.run_dir import SMOOTH, STATE_JSON, RunDir
+from trainer.her.run_dir import SMOOTH, STATE_JSON, STATE_TENSORS, RunDir
 
 log = logging.getLogger("trainer")
 
@@ -95,6 +95,15 @@ class _StopRequest:
     def restore(self) -> None:
         for sig, old in self._old.items():
             signal.signal(sig, old)
+
+
+def _portable(path: Path) -> str:
+    """``path`` relative to the working directory when under it (``models/...``), else absolute."""
+    resolved = path.resolve()
+    try:
+        return str(resolved.relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(resolved)
 
 
 class Trainer:
@@ -354,8 +363,11 @@ class Trainer:
                                  f"{getattr(self.cfg, key)!r} here; the networks must match")
         self.learner.load_state_tensors(src.load_state_tensors())
         parent_init = state.get("init_from") or {}
+        # the parent's path may not outlive it (a run replaced by its child lives on in git
+        # only), so its state's hash names it wherever it ends up
         self.init_from = {
-            "path": str(parent), "run_id": state.get("run_id"), "task": saved.task,
+            "path": _portable(parent), "run_id": state.get("run_id"), "task": saved.task,
+            "state_sha256": sha256_file(src.state_dir / STATE_TENSORS),
             "symmetric": saved.symmetric, "env_steps": int(state["env_steps"]),
             "budget_env_steps": int(state["env_steps"])
             + int(parent_init.get("budget_env_steps", 0)),
