@@ -181,3 +181,16 @@ def test_a_second_run_reuses_every_episode_and_a_new_point_costs_only_itself(
     episodes.clear()
     run_budget_curves(root, tmp_path / "out", **kwargs, resume=False)
     assert sum(episodes) == 9
+
+
+def test_a_fine_tuned_run_counts_its_parents_snapshots_at_their_budget(tmp_path):
+    from trainer.evaluation.budget_curves import run_checkpoints
+
+    run = tmp_path / "rotate-y"
+    parent = _checkpoint(run / "lineage" / "001000000", "rotate-y", M, 40)
+    child = _checkpoint(run / "snapshots" / "001000000", "rotate-y", M, 41)
+    manifest = json.loads((run / "snapshots" / "001000000" / MANIFEST).read_text())
+    manifest["budget_env_steps"] = 3 * M  # 1M of its own after a 2M parent
+    write_json(run / "snapshots" / "001000000" / MANIFEST, manifest)
+    got = [(c.kind, c.env_steps, c.sha256) for c in run_checkpoints(run, "rotate-y")]
+    assert got == [("lineage", M, parent), ("snapshot", 3 * M, child)]

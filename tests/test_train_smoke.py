@@ -136,7 +136,8 @@ def test_init_from_the_same_task_lends_the_parents_buffer(tmp_path, caplog):
     from trainer.her.train import Trainer
 
     parent = tmp_path / "rz"
-    assert main(["train", "--out", str(parent), "--steps", "400", *FLAGS]) == 0
+    assert main(["train", "--out", str(parent), "--steps", "400", "--snapshot-every", "400",
+                 *FLAGS]) == 0
     state = json.loads((parent / "resume" / "state.json").read_text())
     stored = BufferStore(state["run_id"]).load(state["env_steps"], state["buffer_n_stored"])
     assert isinstance(stored, dict) and stored["o"].shape[0] == 4
@@ -147,6 +148,13 @@ def test_init_from_the_same_task_lends_the_parents_buffer(tmp_path, caplog):
     arrays = child.buffer.arrays()
     assert all(np.array_equal(arrays[k][:4], stored[k]) for k in ("o", "ag", "g", "u"))
     assert child.init_from["buffer_episodes"] == 4
+    # the parent's snapshots come along, byte for byte, so its history outlives it
+    kept = sorted(d.name for d in (parent / "snapshots").iterdir())
+    assert kept == ["000000400"] and child.init_from["lineage_snapshots"] == 1
+    for steps in kept:
+        for name in ("manifest.json", "policy.safetensors"):
+            assert (tmp_path / "slow" / "lineage" / steps / name).read_bytes() == \
+                (parent / "snapshots" / steps / name).read_bytes()
     child.run()
     assert child.buffer.size == 8  # its own 4 episodes beside the parent's
     BufferStore(state["run_id"]).delete()

@@ -12,8 +12,10 @@ budget. It writes into ``--out``:
   row of panels per suite (all cases, then 1, 2, 3 rotations).
 
 **Checkpoints.** The run of a task is ``<models>/<task>/``: its ``snapshots/<env_steps>/``,
-its ``candidate/`` and its shipped policy, each with ``env_steps`` in its manifest (or
-``budget_env_steps``, where the run started from another's learner: what it used in all). One per
+the snapshots of the runs it was fine-tuned from (``lineage/``, copied there by
+``--init-from``), its ``candidate/`` and its shipped policy, each with ``env_steps`` in its
+manifest (or ``budget_env_steps``, where the run started from another's learner: what it
+used in all), so a fine-tuned primitive has points from its lineage's first snapshot on. One per
 weight hash and one per env-step count are kept; on a tie the snapshot wins (snapshots are
 the run's plain record; the candidate and the shipped policy fill in between).
 
@@ -94,7 +96,7 @@ from trainer.evaluation.runners import Runner, make_runner
 from trainer.evaluation.testset import DEFAULT_PATH, PROPER, SUITES, Case, load_testset
 from trainer.files import sha256_file, versions
 from trainer.hand.constants import PRIMITIVE_AXES
-from trainer.her.run_dir import CANDIDATE, SNAPSHOTS
+from trainer.her.run_dir import CANDIDATE, LINEAGE, SNAPSHOTS
 from trainer.policy import MANIFEST, read_manifest
 
 log = logging.getLogger(__name__)
@@ -122,7 +124,8 @@ class Checkpoint:
     env_steps: int
     sha256: str
     kind: str
-    """"snapshot", "candidate", "shipped", or several joined by "+" (one file, two roles)."""
+    """"snapshot", "lineage" (a parent run's snapshot, ``run_dir.LINEAGE``), "candidate",
+    "shipped", or several joined by "+" (one file, two roles)."""
     untrained: bool = False
 
     def to_dict(self, root: Path) -> dict[str, Any]:
@@ -154,10 +157,13 @@ def run_checkpoints(run: Path, task: str) -> list[Checkpoint]:
     Snapshots come first, so a tie keeps the snapshot; a hash kept in two places (the
     shipped policy is its candidate) is one checkpoint of both kinds.
     """
-    snapshots = sorted(d for d in (run / SNAPSHOTS).iterdir() if d.is_dir()) \
-        if (run / SNAPSHOTS).is_dir() else []
-    places = [*(("snapshot", d) for d in snapshots), ("candidate", run / CANDIDATE),
-              ("shipped", run)]
+    def kept(sub: str) -> list[Path]:
+        return sorted(d for d in (run / sub).iterdir() if d.is_dir()) \
+            if (run / sub).is_dir() else []
+
+    places = [*(("snapshot", d) for d in kept(SNAPSHOTS)),
+              *(("lineage", d) for d in kept(LINEAGE)),
+              ("candidate", run / CANDIDATE), ("shipped", run)]
     found: dict[str, tuple[list[str], Path, dict[str, Any]]] = {}
     for kind, d in places:
         if not (d / MANIFEST).is_file():

@@ -2,7 +2,9 @@
 
 ``<out>/`` holds ``progress.csv`` (a row an epoch) and ``curve.png``; ``candidate/`` the
 best policy by smoothed test success (``trainer ship`` decides whether it is served);
-``snapshots/<env_steps>/`` the policy every ``snapshot_every`` steps; ``resume/`` the
+``snapshots/<env_steps>/`` the policy every ``snapshot_every`` steps; ``lineage/<budget>/``
+the snapshots of the runs it started from (``--init-from`` a run of the same task), so
+its whole training history stays beside it once the parent is gone; ``resume/`` the
 training state (``state.safetensors``: networks, optimisers, normaliser; ``state.json``:
 config, counters, every RNG, the run id). The replay buffer is not in the directory: it
 goes to the user's cache, keyed by the run id (``trainer.her.buffer_store``).
@@ -16,6 +18,7 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +39,7 @@ _INT_FIELDS = ("epoch", "env_steps", "buffer_episodes")
 SMOOTH = 3  # epochs averaged to pick the best checkpoint; 10 tests an epoch are noisy
 CANDIDATE = "candidate"  # <out>/candidate: the run's best policy, not yet shipped
 SNAPSHOTS = "snapshots"  # <out>/snapshots/<env_steps>: the policy every snapshot_every steps
+LINEAGE = "lineage"  # <out>/lineage/<budget env steps>: the parent runs' snapshots
 RESUME = "resume"  # <out>/resume: the training state
 STATE_JSON = "state.json"
 STATE_TENSORS = "state.safetensors"
@@ -123,6 +127,30 @@ class RunDir:
     def save_snapshot(self, env_steps: int, actor: dict[str, np.ndarray],
                       stats: dict[str, np.ndarray], manifest: dict[str, Any]) -> None:
         save_policy(self.out / SNAPSHOTS / f"{env_steps:09d}", actor, stats, manifest)
+
+    def inherit_snapshots(self, parent: RunDir) -> int:
+        """Copy ``parent``'s snapshots (and its own lineage) into ``lineage/``; how many.
+
+        Named by the env steps of the whole lineage at that point (``budget_env_steps``),
+        so a grandparent's and a parent's never collide, and the child's budget curve
+        (``trainer budget-curves``) starts at the beginning of its training, not at its
+        own first step. Files are copied byte for byte: their manifests' hashes hold.
+        """
+        n = 0
+        sources = [d for sub in (SNAPSHOTS, LINEAGE) if (parent.out / sub).is_dir()
+                   for d in sorted((parent.out / sub).iterdir()) if (d / MANIFEST).is_file()]
+        for src in sources:
+            manifest = json.loads((src / MANIFEST).read_text())
+            steps = int(manifest.get("budget_env_steps", manifest["env_steps"]))
+            dest = self.out / LINEAGE / f"{steps:09d}"
+            if dest.exists():
+                continue
+            dest.mkdir(parents=True)
+            for f in sorted(src.iterdir()):
+                if f.is_file():
+                    shutil.copy2(f, dest / f.name)
+            n += 1
+        return n
 
     def mark_run(self, run_id: str, run_info: dict[str, Any]) -> None:
         """Tell this run's candidate and shipped manifests how far the run has got."""

@@ -373,6 +373,9 @@ class Trainer:
             + int(parent_init.get("budget_env_steps", 0)),
             "buffer_episodes": self._parent_buffer(src, state) if saved.task == self.cfg.task
             else 0,
+            # another task's snapshots are another skill: they are not this run's history
+            "lineage_snapshots": self.run_dir.inherit_snapshots(src)
+            if saved.task == self.cfg.task else 0,
         }
         log.info("starting from %s (%s, %d env steps): its networks, optimisers and "
                  "normaliser, %d of its episodes", parent, saved.task,
