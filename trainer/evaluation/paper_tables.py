@@ -72,11 +72,11 @@ TABLE_TITLE = {"xyz": "Table II: comparable to RotateXYZ",
                "parallel": "Table III: comparable to RotateParallel"}
 SUITE_E2E_TASK = {"xyz": "rotate-xyz", "parallel": "rotate-parallel"}
 DEFAULT_CHUNK = 32
+"""Episodes per runner call: stepped side by side, one batched actor call per step."""
 CASES = "paper_tables.cases.jsonl.gz"
 """Every per-case row of the last run (committed: it also resumes the next run)."""
 JOURNAL = "paper_tables.journal.jsonl"
 """Finished episodes, appended as they come (``journal``); not committed."""
-"""Episodes per runner call: stepped side by side, one batched actor call per step."""
 
 
 @dataclass(frozen=True)
