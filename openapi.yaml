@@ -695,6 +695,19 @@ components:
           - full
           title: Record
           default: trajectory
+        tilted_stages:
+          type: string
+          maxLength: 200
+          minLength: 1
+          title: Tilted Stages
+          description: 'Who runs a chained stage that starts tilted over 0.3 rad from face-down: ''auto''
+            (the axis''s chain-aware variant when loaded, see /models ''tilted''), ''plain'' (the primitive,
+            as in the paper) or an end-to-end model''s name (it then runs every axis''s tilted stages).'
+          default: auto
+          examples:
+          - auto
+          - plain
+          - rotate-xyz
       additionalProperties: false
       type: object
       title: EpisodeBody

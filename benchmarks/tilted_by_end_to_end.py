@@ -1,13 +1,13 @@
-"""The end-to-end policy as the chain's tilted-stage primitive: plain chain vs hybrid.
+"""The end-to-end policy on the chain's tilted stages: plain chain vs hybrid.
 
-The tables say where the chain loses: a z stage that starts with the cube tilted (the third
-stage of z-a-z, after an x or y turn), which the plain z primitive, trained from flat
-starts, rarely completes. ``rotate-z-tilted`` is trained for those stages, but it waits in
+The tables say where the chain loses: a stage that starts with the cube tilted (the third
+stage of z-a-z, after an x or y turn), which the plain primitives, trained from flat
+starts, rarely complete. ``rotate-z-tilted`` is trained for those stages, but it waits in
 the queue; the end-to-end ``rotate-xyz`` policy meanwhile has seen every orientation on
-the way to RotateXYZ's goals. This runs the same test cases twice in one process: with the
-shipped primitives alone, and with the end-to-end checkpoint loaded in the chain-aware
-slot (a copy whose manifest says ``rotate-z-tilted``: the planner then hands it every z
-stage that starts over ``TILTED_ABOVE`` from face-down, the rest stay on ``rotate-z``).
+the way to RotateXYZ's goals. This runs the same test cases twice in one process, on the
+shipped primitives plus the end-to-end checkpoint: with ``tilted_stages="plain"`` (the
+primitives run every stage, the paper's chain) and with ``tilted_stages`` naming the
+end-to-end model (it runs every stage that starts over ``TILTED_ABOVE`` from face-down).
 
 The hybrid's training budget is the primitives' plus the end-to-end run's; both are printed.
 
@@ -17,44 +17,33 @@ The hybrid's training budget is the primitives' plus the end-to-end run's; both 
 from __future__ import annotations
 
 import argparse
-import json
-import shutil
 import tempfile
-from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
 
-from trainer.chain.request import EpisodeRequest
+from trainer.chain.request import PLAIN_TILTED, EpisodeRequest
 from trainer.evaluation.runners import available_models, make_runner, run_requests
 from trainer.evaluation.testset import load_testset
-from trainer.policy import MANIFEST, read_manifest
+from trainer.policy import read_manifest
 
 PRIMITIVES = ("rotate-x", "rotate-y", "rotate-z")
-TILTED = "rotate-z-tilted"
+E2E = "e2e"
+SIDES = {"plain": PLAIN_TILTED, "hybrid": E2E}
+"""Row label -> the requests' ``tilted_stages``."""
 
 
-def model_dirs(models: Path, e2e: Path, root: Path) -> dict[str, Path]:
-    """``plain``: links to the primitives; ``hybrid``: the same plus ``e2e`` as the tilted z."""
-    out = {"plain": root / "plain", "hybrid": root / "hybrid"}
-    for d in out.values():
-        d.mkdir()
-        for task in PRIMITIVES:
-            (d / task).symlink_to((models / task).resolve(), target_is_directory=True)
-    dest = out["hybrid"] / TILTED
-    dest.mkdir()
-    for f in e2e.iterdir():
-        if f.is_file():
-            shutil.copy2(f, dest / f.name)
-    manifest = json.loads((dest / MANIFEST).read_text())
-    manifest.update(task=TILTED, name=TILTED)  # weights untouched: their hash still holds
-    (dest / MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
-    return out
+def model_dir(models: Path, e2e: Path, root: Path) -> Path:
+    """Links to the primitives and to the end-to-end checkpoint (as ``E2E``)."""
+    for task in PRIMITIVES:
+        (root / task).symlink_to((models / task).resolve(), target_is_directory=True)
+    (root / E2E).symlink_to(e2e.resolve(), target_is_directory=True)
+    return root
 
 
-def budget(models_dir: Path) -> int:
+def budget(models_dir: Path, names: tuple[str, ...]) -> int:
     return sum(int(m.get("budget_env_steps", m["env_steps"]))
-               for m in (read_manifest(d) for d in sorted(models_dir.iterdir())))
+               for m in (read_manifest(models_dir / n) for n in names))
 
 
 def main() -> None:
@@ -69,24 +58,23 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="davenport-hybrid-") as tmp:
-        dirs = model_dirs(Path(args.models), Path(args.e2e), Path(tmp))
-        for side, d in dirs.items():
-            hashes = {k: v["sha256"][:12] for k, v in available_models(d).items()}
-            print(f"{side}: budget {budget(d) / 1e6:.2f}M env steps, models {hashes}")
+        d = model_dir(Path(args.models), Path(args.e2e), Path(tmp))
+        print("models:", {k: v["sha256"][:12] for k, v in available_models(d).items()})
+        print(f"budget: plain {budget(d, PRIMITIVES) / 1e6:.2f}M env steps, hybrid "
+              f"{budget(d, (*PRIMITIVES, E2E)) / 1e6:.2f}M")
         print(f"{'suite':>9} {'seq':>4} {'mode':>10} {'side':>7} "
               + " ".join(f"{f'n={n}':>7}" for n in (1, 2, 3)))
-        with ExitStack() as stack:
-            opened = {side: stack.enter_context(make_runner("local", d, args.workers))
-                      for side, d in dirs.items()}
+        with make_runner("local", d, args.workers) as (runner, parallel):
             for suite in args.suites.split(","):
                 for seq in args.sequences.split(","):
                     cases = [c for c in load_testset(limit=args.limit)
                              if c.sequence == seq and c.suite == suite]
                     for mode in args.modes.split(","):
-                        for side, (runner, parallel) in opened.items():
+                        for side, tilted in SIDES.items():
                             requests = [EpisodeRequest(rotation=c.rotation, seed=c.seed,
                                                        sequence=seq, mode=mode,
-                                                       record="summary") for c in cases]
+                                                       record="summary", tilted_stages=tilted)
+                                        for c in cases]
                             records = run_requests(requests, runner, parallel, progress=False)
                             rates = [np.mean([r["success"] for c, r in
                                               zip(cases, records, strict=True)

@@ -254,13 +254,16 @@ class Client:
                 mode: Literal["open_loop", "closed_loop", "converge"] | None = None,
                 split_large: bool = False, steps_per_stage: int = 100, budget: int | None = None,
                 seed: int = 0, record: Literal["summary", "trajectory", "full"] = "trajectory",
-                timeout: float | None = None) -> EpisodeResult:
-        """``POST /episode``; a field left ``None`` (``mode``, ``budget``) takes the
-        server's default, so the client never disagrees with the server it talks to."""
+                tilted_stages: str | None = None, timeout: float | None = None
+                ) -> EpisodeResult:
+        """``POST /episode``; a field left ``None`` (``mode``, ``budget``,
+        ``tilted_stages``) takes the server's default, so the client never disagrees with
+        the server it talks to."""
         body = episode_body(target=target, rotation=rotation, initial=initial,
                             sequence=sequence, axes=axes, policy=policy, mode=mode,
                             split_large=split_large, steps_per_stage=steps_per_stage,
-                            budget=budget, seed=seed, record=record)
+                            budget=budget, seed=seed, record=record,
+                            tilted_stages=tilted_stages)
         return self.post_episode(body, timeout)
 
     def post_episode(self, body: Json, timeout: float | None = None) -> EpisodeResult:

@@ -21,7 +21,7 @@ from typing import Any
 from service.client import Client, Json, episode_body
 
 PASSED_FIELDS = ("sequence", "policy", "mode", "split_large", "steps_per_stage", "budget",
-                 "seed", "record")
+                 "seed", "record", "tilted_stages")
 
 
 def request_body(request: Any) -> Json:

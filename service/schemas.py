@@ -247,6 +247,12 @@ class EpisodeBody(Strict):
         None, description="Total steps for closed loop and end-to-end; default 3 stages.")
     seed: int = Field(0, ge=0, le=2**63 - 1)
     record: Literal["summary", "trajectory", "full"] = "trajectory"
+    tilted_stages: str = Field(
+        "auto", min_length=1, max_length=200, examples=["auto", "plain", "rotate-xyz"],
+        description=("Who runs a chained stage that starts tilted over 0.3 rad from "
+                     "face-down: 'auto' (the axis's chain-aware variant when loaded, see "
+                     "/models 'tilted'), 'plain' (the primitive, as in the paper) or an "
+                     "end-to-end model's name (it then runs every axis's tilted stages)."))
 
     @field_validator("axes")
     @classmethod

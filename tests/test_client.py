@@ -156,6 +156,7 @@ class FakeRequest:  # the fields of trainer.chain.request.EpisodeRequest
     seed: int = 0
     record: str = "trajectory"
     budget: int | None = None
+    tilted_stages: str = "auto"
 
 
 def test_remote_runner_bodies_and_records():

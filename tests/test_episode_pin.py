@@ -9,7 +9,9 @@ with its ``elapsed_s`` left out, hashed as canonical JSON. The hash was recorded
 changed no bit of any answer. One number is left out: ``/decompose``'s
 ``recomposition_error``, which that change computes with the one sign-invariant metric
 (``angle_between``) instead of a second formula of its own, so its value (~1e-16) moved in
-its last digits; ``tests/test_decompose.py`` bounds it.
+its last digits; ``tests/test_decompose.py`` bounds it. The chained episodes name
+``mode`` since ``/episode``'s default became ``converge`` (issue 12): with the mode they
+were recorded in, the hash held through that change and the ``tilted_stages`` field.
 
 Floating point is only reproducible on the build it was recorded with: torch picks its
 CPU kernels by instruction set, and one rounding difference changes a trajectory. The
@@ -39,13 +41,14 @@ PINNED = "90749de78e8ae63e1b8c0cf36773849e05bef1109385e4b546674901c84d9dc5"
 
 EULER = {"euler": {"sequence": "zxz", "angles": [0.4, 0.6, -0.3]}}
 EPISODES: list[dict[str, Any]] = [
-    {"rotation": EULER, "sequence": "zxz", "steps_per_stage": 6, "seed": 7, "record": "full"},
+    {"rotation": EULER, "sequence": "zxz", "steps_per_stage": 6, "seed": 7, "record": "full",
+     "mode": "open_loop"},
     {"rotation": {"rotvec": [0.3, -2.0, 0.5]}, "mode": "closed_loop", "split_large": True,
      "steps_per_stage": 5, "seed": 3},
     {"rotation": EULER, "axes": ["z", [0.0, 1.0, 0.0], "x"], "steps_per_stage": 4, "seed": 11,
-     "record": "summary"},
+     "record": "summary", "mode": "open_loop"},
     {"target": {"quaternion": [0.9, 0.1, -0.3, 0.2]}, "initial": {"quaternion": [1, 0, 0, 0]},
-     "sequence": "xyx", "steps_per_stage": 4, "seed": 5},
+     "sequence": "xyx", "steps_per_stage": 4, "seed": 5, "mode": "open_loop"},
     {"rotation": EULER, "policy": "rotate-xyz", "steps_per_stage": 3, "budget": 9, "seed": 2,
      "record": "full"},
 ]

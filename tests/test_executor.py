@@ -20,6 +20,7 @@ from trainer.rotation.quaternion import (
     quat_from_axis_angle,
     quat_mul,
 )
+from trainer.rotation.validation import RequestError
 
 SPS = 12  # steps per stage: small, the tests check bookkeeping, not skill
 ZXZ = quat_mul(quat_from_axis_angle("z", 0.7),
@@ -289,6 +290,37 @@ def test_stages_that_start_tilted_run_on_the_chain_aware_variant(models, tmp_pat
         t += stage.steps
     assert used[0] == "rotate-z-tilted" and "rotate-x" in used
     assert set(rec.models) == set(used)
+
+
+def test_tilted_stages_a_request_hands_to_an_end_to_end_model_or_to_no_one(models, tmp_path):
+    from trainer.chain.planner import TILTED_ABOVE
+    from trainer.rotation.quaternion import tilt
+
+    save_untrained(tmp_path / "rotate-z-tilted", "rotate-z-tilted", hidden=32, seed=9)
+    ex = Executor({**models, "rotate-z-tilted": Policy.load(tmp_path / "rotate-z-tilted")})
+    on_edge = tuple(quat_from_axis_angle("x", 0.8))
+
+    def run(tilted_stages):
+        rec = ex.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS, seed=3,
+                                    initial=on_edge, tilted_stages=tilted_stages))
+        quat, t, out = rec.trajectory["quaternion"], 0, []
+        for stage in rec.stages:
+            out.append((stage.axis, bool(tilt(quat[t]) > TILTED_ABOVE), stage.model))
+            t += stage.steps
+        return out
+
+    by_e2e = run("rotate-xyz")
+    assert by_e2e[0] == ("z", True, "rotate-xyz")  # not the loaded variant: the request's
+    assert all(m == ("rotate-xyz" if tilted else f"rotate-{a}") for a, tilted, m in by_e2e)
+    plain = run("plain")
+    assert plain[0] == ("z", True, "rotate-z")
+    assert all(m == f"rotate-{a}" for a, _, m in plain)
+    assert run("auto")[0] == ("z", True, "rotate-z-tilted")
+    for bad, why in (("rotate-x", "one-axis model"), ("rotate-z-tilted", "one-axis model"),
+                     ("nope", "not a loaded model"), ("", "tilted_stages must be")):
+        with pytest.raises(RequestError, match=why) as info:
+            ex.check(EpisodeRequest(rotation=ZXZ, tilted_stages=bad))
+        assert info.value.field == "tilted_stages"
 
 
 def test_split_large_runs_quarter_turns(executor):

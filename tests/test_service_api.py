@@ -273,7 +273,7 @@ def test_episode_runs_and_is_deterministic(client):
     explicit = client.post("/episode", json=episode_body(mode="converge")).json()
     assert {**explicit, "elapsed_s": 0} == {**a, "elapsed_s": 0}
     paper = client.post("/episode", json=episode_body(mode="open_loop")).json()
-    assert paper["steps"] == STEPS * len(paper["stages"]) != a["steps"]
+    assert paper["steps"] == STEPS * len(paper["stages"]) and paper["stages"] != a["stages"]
     assert len(a["trajectory"]["quaternion"]) == a["steps"] + 1
     assert np.shape(a["trajectory"]["position"]) == (a["steps"] + 1, 3)
     assert set(a["models"]) == {s["model"] for s in a["stages"]}
@@ -289,7 +289,8 @@ def test_episode_matches_in_process_executor(client, models_dir):
     served.pop("elapsed_s")
     quat = Rotation.model_validate(ROT).to_quaternion().tolist()  # what the server runs
     local = executor.run(EpisodeRequest(rotation=quat, sequence="zyz", record="full",
-                                        split_large=True, steps_per_stage=STEPS, seed=7))
+                                        split_large=True, steps_per_stage=STEPS, seed=7,
+                                        mode="converge"))  # the server's default
     assert served == local.to_dict()
 
 
@@ -311,6 +312,8 @@ def test_episode_records_and_policies(client):
                                                            "yzy")
     dav = client.post("/episode", json=episode_body(axes=["z", "x", "z"])).json()
     assert dav["sequence"] == "davenport"
+    for who in ("plain", "rotate-xyz"):  # accepted; which stages start tilted is the executor's
+        assert client.post("/episode", json=episode_body(tilted_stages=who)).status_code == 200
 
 
 BAD_EPISODE = [
@@ -323,6 +326,9 @@ BAD_EPISODE = [
     (episode_body(seed=True), "seed", "integer"),
     (episode_body(mode="sideways"), "mode", "open_loop"),
     (episode_body(record="all"), "record", "summary"),
+    (episode_body(tilted_stages="nope"), "tilted_stages", "not a loaded model"),
+    (episode_body(tilted_stages="rotate-z"), "tilted_stages", "one-axis model"),
+    (episode_body(tilted_stages=""), "tilted_stages", "at least 1"),
     (episode_body(sequence="abc"), "sequence", "zxz"),
     (episode_body(sequence="davenport"), "sequence", "auto"),
     (episode_body(axes=[[1, 0, 0], [1, 1, 0], [0, 0, 1]]), "axes", "orthogonal"),

@@ -42,6 +42,7 @@ import numpy as np
 from trainer.chain.driver import EpisodeGen, StepRequest
 from trainer.chain.planner import MIN_STAGE_ANGLE, Planner
 from trainer.chain.request import (
+    AUTO_TILTED,
     CHAINED,
     END_TO_END,
     EpisodeRecord,
@@ -111,6 +112,8 @@ class Run:
     trace: Trace
     records: list[StageRecord] = field(default_factory=list)
     used: dict[str, str] = field(default_factory=dict)
+    tilted: Policy | str = AUTO_TILTED
+    """The request's ``tilted_stages``, resolved: "auto", "plain" or the model to run them."""
 
     def stage(self, policy: Policy, goal: np.ndarray, steps: int, obs: np.ndarray,
               hold: int | None = None
@@ -141,7 +144,7 @@ class Run:
                       attempt: int, hold: int | None = None
                       ) -> Generator[StepRequest, np.ndarray, tuple[int, bool, np.ndarray]]:
         """One planned stage on the primitive the planner picks for the cube's pose, recorded."""
-        policy = planner.primitive(stage, self.env.cube_pose()[3:])
+        policy = planner.primitive(stage, self.env.cube_pose()[3:], self.tilted)
         goal = np.asarray(stage.goal, np.float64)
         used, dropped, obs = yield from self.stage(policy, goal, steps, obs, hold)
         self.finish(policy, stage.axis, stage.angle, goal, used, attempt)
@@ -252,10 +255,11 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
 
 
 def episode(env: HandRotateEnv, req: EpisodeRequest, planner: Planner,
-            model: Policy | None = None) -> EpisodeGen:
+            model: Policy | None = None, tilted: Policy | str = AUTO_TILTED) -> EpisodeGen:
     """One episode as a generator: yields step requests, returns its record.
 
-    ``model`` is the end-to-end policy of a request whose ``policy`` is not "chained".
+    ``model`` is the end-to-end policy of a request whose ``policy`` is not "chained";
+    ``tilted`` its ``tilted_stages`` resolved (the model it names, or the word).
     """
     obs = env.reset(seed=int(req.seed))[0]["observation"]
     if req.initial is not None:
@@ -267,7 +271,7 @@ def episode(env: HandRotateEnv, req: EpisodeRequest, planner: Planner,
     else:
         target = quat_mul(unit_quaternion(req.rotation, "rotation"), start)
         target /= np.linalg.norm(target)
-    run = Run(env, Trace(req.record))
+    run = Run(env, Trace(req.record), tilted=tilted)
     run.trace.observe(env, obs)
     if req.policy != CHAINED:
         if model is None:

@@ -17,7 +17,13 @@ from typing import TYPE_CHECKING
 from trainer.chain.driver import drive
 from trainer.chain.episodes import episode
 from trainer.chain.planner import Planner, select_primitives, select_tilted
-from trainer.chain.request import CHAINED, EpisodeRecord, EpisodeRequest
+from trainer.chain.request import (
+    AUTO_TILTED,
+    CHAINED,
+    PLAIN_TILTED,
+    EpisodeRecord,
+    EpisodeRequest,
+)
 from trainer.hand.constants import CHAIN_ENV_TASK, PRIMITIVE_AXES
 from trainer.hand.env import HandRotateEnv, make_env
 from trainer.rotation.decompose import SequenceRule
@@ -77,7 +83,8 @@ class Executor:
             chunk = requests[i:i + self.max_batch]
             envs = self._take_envs(len(chunk))
             try:
-                out += drive([episode(env, req, self.planner, self._model_for(req))
+                out += drive([episode(env, req, self.planner, self._model_for(req),
+                                      self.tilted_policy(req.tilted_stages))
                               for env, req in zip(envs, chunk, strict=True)])
             finally:
                 with self._lock:
@@ -90,7 +97,30 @@ class Executor:
         if request.policy != CHAINED:
             self.end_to_end(request.policy)
             return
+        self.tilted_policy(request.tilted_stages)
         self.planner.check(request)
+
+    def tilted_policy(self, name: str) -> Policy | str:
+        """A request's ``tilted_stages`` resolved: "auto", "plain", or the model it names.
+
+        A named model runs the tilted stages of every axis, so it must pursue any
+        orientation goal: an end-to-end model. A one-axis model (a primitive or a
+        chain-aware variant, which "auto" already uses for its own axis) learned goals
+        about that axis only, so it is refused.
+        """
+        if name in (AUTO_TILTED, PLAIN_TILTED):
+            return name
+        policy = self.models.get(name)
+        if policy is None:
+            hits = [p for p in self.models.values() if name in (p.task, p.name)]
+            policy = hits[0] if len(hits) == 1 else None
+        if policy is None or policy.axis is not None:
+            known = sorted(n for n, p in self.models.items() if p.axis is None)
+            why = "a one-axis model" if policy is not None else "not a loaded model"
+            raise RequestError("tilted_stages", f"tilted_stages: {name!r} is {why}; "
+                               f"'{AUTO_TILTED}', '{PLAIN_TILTED}' or one of: "
+                               f"{', '.join(known) or '(none loaded)'}")
+        return policy
 
     def end_to_end(self, name: str) -> Policy:
         """The end-to-end model a request's ``policy`` names (its key, task or name)."""

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from trainer.chain.request import EpisodeRequest
+from trainer.chain.request import AUTO_TILTED, PLAIN_TILTED, EpisodeRequest
 from trainer.hand.constants import PRIMITIVE_AXES, TASKS
 from trainer.rotation.decompose import (
     ANGLE_TOL,
@@ -234,15 +234,20 @@ class Planner:
                                       f"loaded: {self.loaded()}")
         return dec.sequence, stages
 
-    def primitive(self, stage: Stage, current: np.ndarray | None = None) -> Policy:
+    def primitive(self, stage: Stage, current: np.ndarray | None = None,
+                  tilted: Policy | str = AUTO_TILTED) -> Policy:
         """The policy that runs ``stage`` from the cube's ``current`` orientation.
 
-        A stage that starts tilted over ``TILTED_ABOVE`` goes to the axis's chain-aware
-        variant when one is loaded; every other stage to the plain primitive (``plan``
-        has refused plans without one).
+        A stage that starts tilted over ``TILTED_ABOVE`` goes to ``tilted`` when it is a
+        policy (a request's ``tilted_stages`` model), else, with "auto", to the axis's
+        chain-aware variant when one is loaded; every other stage to the plain primitive
+        (``plan`` has refused plans without one).
         """
-        if current is not None and stage.axis in self.tilted and tilt(current) > TILTED_ABOVE:
-            return self.tilted[stage.axis]
+        if current is not None and tilted != PLAIN_TILTED and tilt(current) > TILTED_ABOVE:
+            if not isinstance(tilted, str):
+                return tilted
+            if stage.axis in self.tilted:
+                return self.tilted[stage.axis]
         policy = self.primitives.get(stage.axis)
         if policy is None:
             raise RequestError("axes", f"axes: no primitive for axis {stage.axis}; "

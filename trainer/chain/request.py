@@ -16,6 +16,10 @@ from trainer.rotation.decompose import SEQUENCES
 from trainer.rotation.quaternion import Quat
 from trainer.rotation.validation import RequestError, check_quaternion, davenport_axes
 
+AUTO_TILTED = "auto"
+"""``tilted_stages``: a tilted stage runs on its axis's chain-aware variant, if loaded."""
+PLAIN_TILTED = "plain"
+"""``tilted_stages``: every stage runs on its axis's plain primitive (the paper's chain)."""
 MODES = ("open_loop", "closed_loop", "converge")
 RECORDS = ("summary", "trajectory", "full")
 CHAINED = "chained"
@@ -67,6 +71,11 @@ class EpisodeRequest:
     """"summary" (no trajectory), "trajectory" (cube poses) or "full" (+ actions, observations)."""
     budget: int | None = None
     """Total steps for closed loop and end-to-end; None = CHAIN_LENGTH * steps_per_stage."""
+    tilted_stages: str = AUTO_TILTED
+    """Who runs a chained stage that starts tilted (``planner.TILTED_ABOVE``): "auto" (the
+    axis's chain-aware variant when one is loaded, else its primitive), "plain" (always the
+    primitive, the paper's chain) or the name of a loaded model that pursues any orientation
+    goal (an end-to-end one), for every axis."""
 
     def validate(self) -> None:
         """Refuse anything that would be unbounded work or an ambiguous episode."""
@@ -100,6 +109,9 @@ class EpisodeRequest:
         if not isinstance(self.policy, str) or not self.policy:
             raise RequestError("policy", "policy must be 'chained' or the name of an "
                                          "end-to-end model")
+        if not isinstance(self.tilted_stages, str) or not self.tilted_stages:
+            raise RequestError("tilted_stages", f"tilted_stages must be '{AUTO_TILTED}', "
+                                                f"'{PLAIN_TILTED}' or a model's name")
 
     @property
     def total_budget(self) -> int:
