@@ -70,7 +70,8 @@ class HttpEpisodeRunner:
 # ------------------------------------------------------------------ python -m service paper-tables
 def remote_models(client: Client) -> dict[str, dict[str, Any]]:
     """What the server can run, in the form ``trainer.evaluation.paper_tables`` plans with."""
-    return {m["name"]: {"task": m["task"], "sha256": m["sha256"], "untrained": m["untrained"]}
+    return {m["name"]: {"task": m["task"], "sha256": m["sha256"], "untrained": m["untrained"],
+                        "env_steps": m.get("env_steps")}
             for m in client.models()}
 
 

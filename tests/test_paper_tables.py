@@ -86,7 +86,9 @@ def test_flags_choose_the_row_families_and_converge_rows_say_so():
     assert names() == ["open", "e2e-3", "e2e-1"]
     assert names(converge=True) == ["open", "converge", "e2e-3", "e2e-1"]
     assert names(all_variants=True) == ["open", "split", "closed", "closed+split", "converge",
-                                        "converge+split", "e2e-3", "e2e-1"]
+                                        "converge+split", "open+e2e", "converge+e2e", "e2e-3",
+                                        "e2e-1"]
+    assert names(hybrid=True) == ["open", "open+e2e", "converge+e2e", "e2e-3", "e2e-1"]
     assert CONVERGE.label("zyz", 100) == "z-y-z (converging)"
 
 
@@ -165,12 +167,23 @@ def test_a_stopped_evaluation_resumes_where_it_stopped_and_ends_as_an_unbroken_o
     assert sum(ran) == total
 
 
-def test_a_retrained_primitive_reruns_the_chained_rows_only(models_dir):
+def test_a_retrained_model_reruns_the_rows_that_use_it_only(models_dir):
+    from trainer.evaluation.paper_tables import CONVERGE_HYBRID
+
     models = available_models(models_dir)
     cases = [c for c in load_testset(limit=1) if c.suite == "xyz"][:3]
-    jobs, _ = build_jobs(cases, [OPEN, E2E_FULL], models, SPS)
-    assert {j.variant.name for j in jobs} == {"open", "e2e-3"} and all(j.digest for j in jobs)
-    retrained = {**models, "rotate-y": {**models["rotate-y"], "sha256": "0" * 64}}
-    again, _ = build_jobs(cases, [OPEN, E2E_FULL], retrained, SPS)
-    changed = {j.variant.name for j, k in zip(jobs, again, strict=True) if j.digest != k.digest}
-    assert changed == {"open"}
+    variants = [OPEN, CONVERGE_HYBRID, E2E_FULL]
+    jobs, _ = build_jobs(cases, variants, models, SPS)
+    assert {j.variant.name for j in jobs} == {"open", "converge+e2e", "e2e-3"}
+    assert all(j.digest for j in jobs)
+    # the paper's chain runs every stage on the primitives; the hybrid names the e2e model
+    assert {j.variant.name: j.request.tilted_stages for j in jobs} == {
+        "open": "plain", "converge+e2e": "rotate-xyz", "e2e-3": "auto"}
+
+    def changed(name: str) -> set[str]:
+        retrained = {**models, name: {**models[name], "sha256": "0" * 64}}
+        again, _ = build_jobs(cases, variants, retrained, SPS)
+        return {j.variant.name for j, k in zip(jobs, again, strict=True) if j.digest != k.digest}
+
+    assert changed("rotate-y") == {"open", "converge+e2e"}
+    assert changed("rotate-xyz") == {"converge+e2e", "e2e-3"}

@@ -46,7 +46,7 @@ from pathlib import Path
 from typing import Any
 
 from trainer.backends import BACKENDS, default_workers
-from trainer.chain.request import CHAINED, EpisodeRequest
+from trainer.chain.request import AUTO_TILTED, CHAINED, PLAIN_TILTED, EpisodeRequest
 from trainer.evaluation import journal, losses
 from trainer.evaluation.runners import Runner, available_models, make_runner, run_requests
 from trainer.evaluation.testset import DEFAULT_PATH, PROPER, Case, load_testset
@@ -90,13 +90,17 @@ class Variant:
     split_large: bool = False
     stages: int = 3
     """End-to-end budget in stage budgets (3 = the chain's total, 1 = one stage's)."""
+    tilted_by_e2e: bool = False
+    """Chained, with the suite's end-to-end model on the stages that start tilted
+    (``EpisodeRequest.tilted_stages``); the plain rows say "plain": the paper's chain."""
 
     def label(self, sequence: str, steps_per_stage: int) -> str:
         if self.policy != CHAINED:
             return f"End-to-end HER ({self.stages * steps_per_stage} steps)"
         extras = [t for t, on in (("closed loop", self.mode == "closed_loop"),
                                   ("converging", self.mode == "converge"),
-                                  ("split large", self.split_large)) if on]
+                                  ("split large", self.split_large),
+                                  ("e2e on tilted stages", self.tilted_by_e2e)) if on]
         name = "-".join(sequence)
         return f"{name} ({', '.join(extras)})" if extras else name
 
@@ -107,12 +111,15 @@ CLOSED = Variant("closed", mode="closed_loop")
 CLOSED_SPLIT = Variant("closed+split", mode="closed_loop", split_large=True)
 CONVERGE = Variant("converge", mode="converge")
 CONVERGE_SPLIT = Variant("converge+split", mode="converge", split_large=True)
+OPEN_HYBRID = Variant("open+e2e", tilted_by_e2e=True)
+CONVERGE_HYBRID = Variant("converge+e2e", mode="converge", tilted_by_e2e=True)
 E2E_FULL = Variant("e2e-3", policy="e2e", stages=3)
 E2E_ONE = Variant("e2e-1", policy="e2e", stages=1)
 
 
 def choose_variants(split_large: bool = False, closed_loop: bool = False,
-                    all_variants: bool = False, converge: bool = False) -> list[Variant]:
+                    all_variants: bool = False, converge: bool = False,
+                    hybrid: bool = False) -> list[Variant]:
     """Open loop and both end-to-end budgets always; the rest when flagged."""
     out = [OPEN]
     if split_large or all_variants:
@@ -125,12 +132,15 @@ def choose_variants(split_large: bool = False, closed_loop: bool = False,
         out.append(CONVERGE)
     if all_variants:
         out.append(CONVERGE_SPLIT)
+    if hybrid or all_variants:
+        out += [OPEN_HYBRID, CONVERGE_HYBRID]
     return [*out, E2E_FULL, E2E_ONE]
 
 
 def variants_from_args(args: argparse.Namespace) -> list[Variant]:
     """The rows ``paper-tables`` (here or through the service) was asked for."""
-    return choose_variants(args.split_large, args.closed_loop, args.all_variants, args.converge)
+    return choose_variants(args.split_large, args.closed_loop, args.all_variants, args.converge,
+                           args.hybrid)
 
 
 @dataclass(frozen=True)
@@ -162,12 +172,15 @@ def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dic
     jobs, notes = [], []
     for variant in variants:
         for suite in sorted({c.suite for c in cases}):
-            e2e = _e2e_model(models, suite) if variant.policy != CHAINED else None
-            if variant.policy != CHAINED and e2e is None:
-                note = f"no {SUITE_E2E_TASK[suite]} model: end-to-end rows of {suite} skipped"
+            needs_e2e = variant.policy != CHAINED or variant.tilted_by_e2e
+            suite_e2e = _e2e_model(models, suite) if needs_e2e else None
+            if needs_e2e and suite_e2e is None:
+                note = (f"no {SUITE_E2E_TASK[suite]} model: end-to-end and hybrid rows of "
+                        f"{suite} skipped")
                 if note not in notes:
                     notes.append(note)
                 continue
+            e2e = suite_e2e if variant.policy != CHAINED else None
             for case in (c for c in cases if c.suite == suite):
                 if variant.policy == CHAINED and not set(case.sequence) <= axes:
                     note = (f"no primitive for {', '.join(sorted(set(case.sequence) - axes))}: "
@@ -179,9 +192,12 @@ def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dic
                     rotation=case.rotation, seed=case.seed, sequence=case.sequence,
                     policy=e2e or CHAINED, mode=variant.mode, split_large=variant.split_large,
                     steps_per_stage=steps_per_stage, record="summary",
-                    budget=variant.stages * steps_per_stage if e2e else None)
+                    budget=variant.stages * steps_per_stage if e2e else None,
+                    tilted_stages=suite_e2e if variant.tilted_by_e2e and suite_e2e
+                    else PLAIN_TILTED if variant.policy == CHAINED else AUTO_TILTED)
                 request.validate()  # here, not in a worker halfway through the run
-                hashes = [models[e2e]["sha256"]] if e2e else chain_hashes
+                hashes = [models[e2e]["sha256"]] if e2e else chain_hashes + (
+                    [models[suite_e2e]["sha256"]] if variant.tilted_by_e2e and suite_e2e else [])
                 jobs.append(Job(variant, case, request,
                                 journal.job_digest(request, case.case_id, hashes)))
     return jobs, notes
@@ -269,7 +285,11 @@ def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any],
                  "Cells: ours / paper.")
     if meta.get("command"):
         lines += ["", f"Reproduce: `{meta['command']}`"]
-    lines += ["", "Models: " + ", ".join(f"{name} `{m['sha256'][:12]}`"
+    def trained(m: dict[str, Any]) -> str:
+        steps = m.get("env_steps")
+        return f" ({steps / 1e6:.2f}M env steps)" if isinstance(steps, int) else ""
+
+    lines += ["", "Models: " + ", ".join(f"{name} `{m['sha256'][:12]}`{trained(m)}"
                                          for name, m in sorted(meta["models"].items())) + "."]
     untrained = sorted(n for n, m in meta["models"].items() if m.get("untrained"))
     if untrained:
@@ -357,6 +377,7 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
             "variants": [v.name for v in variants], "models": models, "notes": notes,
             "episodes": len(rows), "env_steps": sum(r["steps"] for r in rows),
             "reused": sum(j.digest in done for j in jobs),
+            "episode_code": journal.episode_code_digest(),
             "wall_s": round(time.monotonic() - t0, 1), **(extra_meta or {})}
     doc = {"meta": meta, "tables": tables, "losses": loss_entries, "cases": rows}
     out.mkdir(parents=True, exist_ok=True)
@@ -431,8 +452,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--closed-loop", action="store_true", help="add the closed-loop rows")
     p.add_argument("--converge", action="store_true",
                    help="add the converging closed-loop rows (mode converge)")
+    p.add_argument("--hybrid", action="store_true",
+                   help="add open loop and converge with the suite's end-to-end model on the "
+                        "stages that start tilted")
     p.add_argument("--all-variants", action="store_true",
-                   help="split, closed loop, converge, and each with split")
+                   help="split, closed loop, converge, each with split, and the hybrids")
     add_run_arguments(p)
     p.set_defaults(func=cmd_paper_tables)
     return p

@@ -85,12 +85,16 @@ def model_dirs(models_dir: str | Path) -> dict[str, Path]:
 
 
 def available_models(models_dir: str | Path) -> dict[str, dict[str, Any]]:
-    """name -> {task, sha256} from the manifests only (no torch), for planning."""
+    """name -> {task, sha256, untrained, env_steps} from the manifests only (no torch).
+
+    ``env_steps`` is what the model's whole lineage trained (``budget_env_steps``).
+    """
     out = {}
     for name, d in model_dirs(models_dir).items():
         m = read_manifest(d)
         out[name] = {"task": m["task"], "sha256": m["sha256"],
-                     "untrained": bool(m.get("untrained", False))}
+                     "untrained": bool(m.get("untrained", False)),
+                     "env_steps": m.get("budget_env_steps", m.get("env_steps"))}
     return out
 
 
