@@ -318,9 +318,10 @@ def test_tilted_stages_a_request_hands_to_an_end_to_end_model_or_to_no_one(model
     assert run("auto")[0] == ("z", True, "rotate-z-tilted")
     for bad, why in (("rotate-x", "one-axis model"), ("rotate-z-tilted", "one-axis model"),
                      ("nope", "not a loaded model"), ("", "tilted_stages must be")):
-        with pytest.raises(RequestError, match=why) as info:
-            ex.check(EpisodeRequest(rotation=ZXZ, tilted_stages=bad))
-        assert info.value.field == "tilted_stages"
+        for policy in ("chained", "rotate-xyz"):  # refused before any step, either way
+            with pytest.raises(RequestError, match=why) as info:
+                ex.run_batch([EpisodeRequest(rotation=ZXZ, policy=policy, tilted_stages=bad)])
+            assert info.value.field == "tilted_stages"
 
 
 def test_split_large_runs_quarter_turns(executor):

@@ -94,10 +94,10 @@ class Executor:
     def check(self, request: EpisodeRequest) -> None:
         """Check a request against this executor's models (RequestError names the field)."""
         request.validate()
-        if request.policy != CHAINED:
+        self.tilted_policy(request.tilted_stages)  # an end-to-end episode ignores it, but
+        if request.policy != CHAINED:              # a bad one is refused all the same
             self.end_to_end(request.policy)
             return
-        self.tilted_policy(request.tilted_stages)
         self.planner.check(request)
 
     def tilted_policy(self, name: str) -> Policy | str:
