@@ -701,8 +701,9 @@ components:
           minLength: 1
           title: Tilted Stages
           description: 'Who runs a chained stage that starts tilted over 0.3 rad from face-down: ''auto''
-            (the axis''s chain-aware variant when loaded, see /models ''tilted''), ''plain'' (the primitive,
-            as in the paper) or an end-to-end model''s name (it then runs every axis''s tilted stages).'
+            (the axis''s chain-aware variant when loaded, else rotate-xyz when loaded; /models ''tilted''
+            says which), ''plain'' (the primitive, as in the paper) or an end-to-end model''s name (it
+            then runs every axis''s tilted stages).'
           default: auto
           examples:
           - auto

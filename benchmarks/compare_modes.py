@@ -28,6 +28,8 @@ def main() -> None:
     ap.add_argument("--modes", default=",".join(MODES))
     ap.add_argument("--split-large", action="store_true")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--tilted-stages", default="plain",
+                    help="plain (the primitives run every stage), auto, or a model's name")
     args = ap.parse_args()
     cases = [c for c in load_testset(limit=args.limit)
              if c.sequence == args.sequence and c.suite == args.suite]
@@ -37,13 +39,14 @@ def main() -> None:
         for mode in args.modes.split(","):
             requests = [EpisodeRequest(rotation=c.rotation, seed=c.seed, sequence=c.sequence,
                                        mode=mode, split_large=args.split_large,
-                                       record="summary") for c in cases]
+                                       record="summary", tilted_stages=args.tilted_stages)
+                        for c in cases]
             records = run_requests(requests, runner, parallel, progress=False)
             rates = [np.mean([r["success"] for c, r in zip(cases, records, strict=True)
                               if c.n_rotations == n]) for n in (1, 2, 3)]
             print(f"{mode:>12} " + " ".join(f"{100 * x:>7.1f}%" for x in rates), flush=True)
     print(f"({args.limit} cases per cell, {args.suite} suite, {args.sequence}"
-          f"{', split large' if args.split_large else ''})")
+          f"{', split large' if args.split_large else ''}, tilted stages {args.tilted_stages})")
 
 
 if __name__ == "__main__":

@@ -34,10 +34,11 @@ class Registry:
 
 
 def choose_tilted(models: dict[str, Policy], chosen: Mapping[str, str]) -> dict[str, str]:
-    """axis -> the chain-aware variant the executor runs that axis's tilted stages on.
+    """axis -> the model the executor runs that axis's tilted stages on by default.
 
-    The planner's own rule (``select_tilted``), kept to the axes that chain: a variant
-    only ever stands in beside a plain primitive, so /models shows what episodes use.
+    The planner's own rule (``select_tilted``: the chain-aware variant, else the
+    end-to-end ``rotate-xyz``), kept to the axes that chain: it only ever stands in beside
+    a plain primitive, so /models shows what episodes use.
     """
     return {axis: policy.name for axis, policy in select_tilted(models).items()
             if axis in chosen}

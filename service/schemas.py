@@ -250,9 +250,10 @@ class EpisodeBody(Strict):
     tilted_stages: str = Field(
         "auto", min_length=1, max_length=200, examples=["auto", "plain", "rotate-xyz"],
         description=("Who runs a chained stage that starts tilted over 0.3 rad from "
-                     "face-down: 'auto' (the axis's chain-aware variant when loaded, see "
-                     "/models 'tilted'), 'plain' (the primitive, as in the paper) or an "
-                     "end-to-end model's name (it then runs every axis's tilted stages)."))
+                     "face-down: 'auto' (the axis's chain-aware variant when loaded, else "
+                     "rotate-xyz when loaded; /models 'tilted' says which), 'plain' (the "
+                     "primitive, as in the paper) or an end-to-end model's name (it then "
+                     "runs every axis's tilted stages)."))
 
     @field_validator("axes")
     @classmethod

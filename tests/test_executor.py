@@ -283,13 +283,23 @@ def test_stages_that_start_tilted_run_on_the_chain_aware_variant(models, tmp_pat
                                           seed=3, initial=tuple(on_edge)))
     quat, t, used = rec.trajectory["quaternion"], 0, []
     for stage in rec.stages:
-        expected = "rotate-z-tilted" if stage.axis == "z" and tilt(quat[t]) > TILTED_ABOVE \
-            else f"rotate-{stage.axis}"
+        # z's variant; for the other axes the end-to-end rotate-xyz stands in ("auto")
+        tilted_model = "rotate-z-tilted" if stage.axis == "z" else "rotate-xyz"
+        expected = tilted_model if tilt(quat[t]) > TILTED_ABOVE else f"rotate-{stage.axis}"
         assert stage.model == expected
         used.append(stage.model)
         t += stage.steps
-    assert used[0] == "rotate-z-tilted" and "rotate-x" in used
+    assert used[0] == "rotate-z-tilted" and "rotate-xyz" in used  # the x stage, on its edge
     assert set(rec.models) == set(used)
+    # which model "auto" picks per axis: the variant first, then rotate-xyz, then none
+    from trainer.chain.planner import select_tilted
+    names = lambda ms: {a: p.name for a, p in select_tilted(ms).items()}  # noqa: E731
+    assert names({**models, "rotate-z-tilted": variant}) == {
+        "x": "rotate-xyz", "y": "rotate-xyz", "z": "rotate-z-tilted"}
+    plain = {k: v for k, v in models.items() if k != "rotate-xyz"}
+    assert names(plain) == {} and names({**plain, "rotate-z-tilted": variant}) == {
+        "z": "rotate-z-tilted"}
+    assert names({**plain, "xyz-copy": models["rotate-xyz"]}) == {}  # not under its task name
 
 
 def test_tilted_stages_a_request_hands_to_an_end_to_end_model_or_to_no_one(models, tmp_path):

@@ -384,6 +384,10 @@ def test_models_names_the_chain_aware_variant_and_episodes_use_it(tmp_path):
     with TestClient(create_app(Settings(models_dir=tmp_path))) as c:
         listing = c.get("/models").json()
         assert listing["primitives"] == {"x": "rotate-x"} and listing["tilted"] == {}
+    # an end-to-end rotate-xyz takes the tilted stages of every axis without a variant
+    save_untrained(tmp_path / "rotate-xyz", "rotate-xyz", hidden=16, seed=3)
+    with TestClient(create_app(Settings(models_dir=tmp_path))) as c:
+        assert c.get("/models").json()["tilted"] == {"x": "rotate-xyz"}
 
 
 # --------------------------------------------------------------------------- 11: closed loop

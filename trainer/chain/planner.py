@@ -84,17 +84,33 @@ when one is loaded, runs it: the primitives' own training starts stay under ~0.2
 third stages of a-b-a chains start at ~0.5 (median; ``results/start_poses``)."""
 
 
-def select_tilted(models: Mapping[str, Policy]) -> dict[str, Policy]:
-    """axis -> the chain-aware variant (a task with the ``tilted`` start) that runs it.
+TILTED_FALLBACK = "rotate-xyz"
+"""The end-to-end task whose model runs an axis's tilted stages when no chain-aware variant
+of that axis is loaded: it learned goals in every orientation, so it has met tilted cubes
+(``results/paper_tables.md``: 63.8% -> 90.0% on three rotations, six-sequence mean)."""
 
-    Only the model named after its task counts (``rotate-z-tilted``), so a second copy
-    under another name never changes what the chain runs.
+
+def select_tilted(models: Mapping[str, Policy]) -> dict[str, Policy]:
+    """axis -> the model that runs that axis's stages starting tilted ("auto").
+
+    The axis's chain-aware variant (a task with the ``tilted`` start) when one is loaded,
+    else the ``TILTED_FALLBACK`` end-to-end model when that is. Only a model named after
+    its task counts (``rotate-z-tilted``, ``rotate-xyz``), so a second copy under another
+    name never changes what the chain runs.
     """
     out: dict[str, Policy] = {}
+    fallback = None
     for name, policy in sorted(models.items()):
         spec = TASKS.get(policy.task)
-        if spec is not None and spec.start == "tilted" and spec.axis and name == policy.task:
+        if spec is None or name != policy.task:
+            continue
+        if spec.start == "tilted" and spec.axis:
             out[spec.axis] = policy
+        elif name == TILTED_FALLBACK:
+            fallback = policy
+    if fallback is not None:
+        for axis in sorted(set(PRIMITIVE_AXES.values()) - set(out)):
+            out[axis] = fallback
     return out
 
 

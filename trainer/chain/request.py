@@ -17,7 +17,7 @@ from trainer.rotation.quaternion import Quat
 from trainer.rotation.validation import RequestError, check_quaternion, davenport_axes
 
 AUTO_TILTED = "auto"
-"""``tilted_stages``: a tilted stage runs on its axis's chain-aware variant, if loaded."""
+"""``tilted_stages``: a tilted stage runs on ``planner.select_tilted``'s model, if any."""
 PLAIN_TILTED = "plain"
 """``tilted_stages``: every stage runs on its axis's plain primitive (the paper's chain)."""
 MODES = ("open_loop", "closed_loop", "converge")
@@ -73,9 +73,9 @@ class EpisodeRequest:
     """Total steps for closed loop and end-to-end; None = CHAIN_LENGTH * steps_per_stage."""
     tilted_stages: str = AUTO_TILTED
     """Who runs a chained stage that starts tilted (``planner.TILTED_ABOVE``): "auto" (the
-    axis's chain-aware variant when one is loaded, else its primitive), "plain" (always the
-    primitive, the paper's chain) or the name of a loaded model that pursues any orientation
-    goal (an end-to-end one), for every axis."""
+    axis's chain-aware variant when one is loaded, else the end-to-end ``rotate-xyz`` when
+    it is, else the primitive: ``planner.select_tilted``), "plain" (always the primitive,
+    the paper's chain) or the name of a loaded end-to-end model, for every axis."""
 
     def validate(self) -> None:
         """Refuse anything that would be unbounded work or an ambiguous episode."""
