@@ -125,8 +125,7 @@ def job_digest(request: Any, case_id: str, model_hashes: Iterable[str]) -> str:
 class Journal:
     """An append-only JSON-lines file of finished rows, each with its ``digest``.
 
-    ``path=None`` keeps nothing (a run that must not touch the disk, or ``--fresh``
-    with nothing to write).
+    ``path=None`` keeps nothing: for a caller that must not touch the disk.
     """
 
     def __init__(self, path: str | Path | None) -> None:
