@@ -158,6 +158,9 @@ def test_compose_run_zyz_goal_shows_stages_and_gif(server: RunningServer, browse
     assert rows(d, "plan-table")[0][1] == "z"  # the plan came back before the episode failed
 
     fill(d, "seed", "7")
+    mode = Select(d.find_element(By.ID, "mode"))
+    assert mode.first_selected_option.get_attribute("value") == "converge"  # the API's default
+    mode.select_by_value("open_loop")  # the paper's: one planned stage each, steps as asked
     wait(d, lambda d: not d.find_element(By.ID, "run").get_attribute("disabled"), "idle")
     d.execute_script(SEE_PROGRESS)
     d.find_element(By.ID, "run").click()
