@@ -166,7 +166,8 @@ def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dic
                steps_per_stage: int = 100) -> tuple[list[Job], list[str]]:
     """Every (variant, case) the loaded models can run, and notes on what they cannot."""
     axes = {PRIMITIVE_AXES[m["task"]] for m in models.values() if m["task"] in PRIMITIVE_AXES}
-    # a chained plan may pick any loaded model but an end-to-end one
+    # a chained row may run any loaded model but an end-to-end one (its tilted stages are
+    # "plain"); a hybrid row adds its end-to-end model's hash below
     chain_hashes = [m["sha256"] for m in models.values()
                     if m["task"] not in SUITE_E2E_TASK.values()]
     jobs, notes = [], []
