@@ -110,10 +110,7 @@ class Executor:
         """
         if name in (AUTO_TILTED, PLAIN_TILTED):
             return name
-        policy = self.models.get(name)
-        if policy is None:
-            hits = [p for p in self.models.values() if name in (p.task, p.name)]
-            policy = hits[0] if len(hits) == 1 else None
+        policy = self._find(name)
         if policy is None or policy.axis is not None:
             known = sorted(n for n, p in self.models.items() if p.axis is None)
             why = "a one-axis model" if policy is not None else "not a loaded model"
@@ -124,10 +121,7 @@ class Executor:
 
     def end_to_end(self, name: str) -> Policy:
         """The end-to-end model a request's ``policy`` names (its key, task or name)."""
-        policy = self.models.get(name)
-        if policy is None:
-            hits = [p for p in self.models.values() if name in (p.task, p.name)]
-            policy = hits[0] if len(hits) == 1 else None
+        policy = self._find(name)
         if policy is None:
             known = sorted(n for n, p in self.models.items()
                            if p.axis is None and p.task not in PRIMITIVE_AXES)
@@ -137,6 +131,14 @@ class Executor:
         return policy
 
     # ---------------------------------------------------------------- plumbing
+    def _find(self, name: str) -> Policy | None:
+        """The model ``name`` names: its key here, else the one model with that task or name."""
+        policy = self.models.get(name)
+        if policy is None:
+            hits = [p for p in self.models.values() if name in (p.task, p.name)]
+            policy = hits[0] if len(hits) == 1 else None
+        return policy
+
     def _model_for(self, request: EpisodeRequest) -> Policy | None:
         return None if request.policy == CHAINED else self.end_to_end(request.policy)
 

@@ -441,10 +441,7 @@ def run_budget_curves(models_dir: str | Path, out_dir: str | Path, *,
         return doc
     factory = runner_factory or make_runner
     out = Path(out_dir)
-    store = journal.Journal(out / JOURNAL)
-    if not resume and store.path is not None:
-        store.path.unlink(missing_ok=True)
-    done = store.load() if resume else {}
+    store, done = journal.Journal.open(out / JOURNAL, resume)
     t0 = time.monotonic()
     hashes: set[str] = set()
     with _shared_ray(backend, address, workers):

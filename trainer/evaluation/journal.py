@@ -131,6 +131,17 @@ class Journal:
     def __init__(self, path: str | Path | None) -> None:
         self.path = Path(path) if path is not None else None
 
+    @classmethod
+    def open(cls, path: str | Path, resume: bool,
+             extra: Iterable[dict[str, Any]] = ()) -> tuple[Journal, dict[str, dict[str, Any]]]:
+        """The journal at ``path`` and the rows a run may reuse (none, and the file
+        removed, without ``resume``)."""
+        store = cls(path)
+        if not resume:
+            Path(path).unlink(missing_ok=True)
+            return store, {}
+        return store, store.load(extra)
+
     def load(self, extra: Iterable[dict[str, Any]] = ()) -> dict[str, dict[str, Any]]:
         """digest -> row, from the journal and ``extra`` rows (a previous output's).
 

@@ -365,10 +365,8 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     for note in notes:
         log.warning(note)
     out = Path(out_dir)
-    store = journal.Journal(out / JOURNAL)
-    if not resume and store.path is not None:
-        store.path.unlink(missing_ok=True)
-    done = store.load(journal.read_rows(out / CASES)) if resume else {}
+    store, done = journal.Journal.open(
+        out / JOURNAL, resume, journal.read_rows(out / CASES) if resume else ())
     t0 = time.monotonic()
     rows = run_jobs(jobs, runner, parallel, chunk, progress, store=store, done=done)
     tables = summarize(rows, variants, steps_per_stage)
