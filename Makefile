@@ -10,6 +10,7 @@ STAMP := $(VENV)/.installed
 # requirements.lock) installs the same bits; pip installs them, nothing resolves at setup.
 DEV_LOCK := requirements-dev.lock
 RUN_LOCK := requirements.lock
+PIP_LOCK := requirements-pip.lock
 # Where the torch==2.13.0+cpu wheel is found when locking (this machine's pip find-links).
 TORCH_WHEELS ?= /opt/wheels
 LOCK_FLAGS := --generate-hashes --python-version 3.11 --python-platform x86_64-manylinux_2_28 \
@@ -17,9 +18,10 @@ LOCK_FLAGS := --generate-hashes --python-version 3.11 --python-platform x86_64-m
 
 .PHONY: setup serve test lint lock train-z bench clean
 
-$(STAMP): pyproject.toml $(DEV_LOCK)
+$(STAMP): pyproject.toml $(DEV_LOCK) $(PIP_LOCK)
 	@command -v $(PY) >/dev/null || { echo "need $(PY) on PATH"; exit 1; }
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --require-hashes -r $(PIP_LOCK)
 	# pinned and hash-checked, torch as its CPU build (an open range pulls multi-GB CUDA wheels)
 	$(BIN)/python -m pip install -q --require-hashes -r $(DEV_LOCK)
 	$(BIN)/python -m pip install -q --no-deps --no-build-isolation -e .

@@ -82,6 +82,38 @@ def test_no_buffer_on_a_new_machine_warns_and_starts_empty(tmp_path, caplog, mon
     assert "no replay buffer for run" in caplog.text
 
 
+def _actor(trainer: Trainer) -> dict[str, np.ndarray]:
+    return {k: v.copy() for k, v in trainer.learner.actor_weights().items()}
+
+
+def test_trained_networks_with_an_empty_buffer_collect_before_they_fit(tmp_path, caplog,
+                                                                       monkeypatch):
+    """A lost buffer must not cost the networks what they learnt: no gradient step until
+    the buffer is refilled, and a run stopped mid-refill goes on refilling after resume."""
+    from trainer.her.config import TrainConfig
+
+    out = tmp_path / "rz"
+    small = [*FLAGS, "--buffer-size", "800"]  # 8 episodes: refilled after two epochs
+    assert main(["train", "--out", str(out), "--steps", "400", *small]) == 0
+    monkeypatch.setenv("DAVENPORT_CACHE", str(tmp_path / "fresh-machine"))
+    caplog.set_level(logging.INFO, logger="trainer")
+    state = json.loads((out / "resume" / "state.json").read_text())
+    cfg = TrainConfig.from_dict({**state["config"], "total_steps": 800})
+    trainer = Trainer(cfg, out, resume=True, progress=False)
+    assert trainer.buffer.size == 0 and trainer.refill_to == 8
+    before = _actor(trainer)
+    trainer.run()
+    assert trainer.buffer.size == 4
+    assert all(np.array_equal(before[k], v) for k, v in _actor(trainer).items())
+    assert json.loads((out / "resume" / "state.json").read_text())["refill_to"] == 8
+    cfg = TrainConfig.from_dict({**state["config"], "total_steps": 1600})
+    trainer = Trainer(cfg, out, resume=True, progress=False)
+    assert trainer.buffer.size == 4 and trainer.refill_to == 8
+    trainer.run()
+    assert "refilled (8 episodes): updates resume" in caplog.text and trainer.refill_to == 0
+    assert any(not np.array_equal(before[k], v) for k, v in _actor(trainer).items())
+
+
 @pytest.mark.parametrize("new_capacity", [3, 8, 20])
 def test_other_capacity_keeps_the_newest_episodes_and_never_samples_an_empty_one(new_capacity):
     old = EpisodeBuffer(8 * 4, 4, DIMS)  # 8 episodes, filled 13 times round: wrapped

@@ -218,12 +218,11 @@ def test_act_is_served_while_a_video_holds_the_only_pool_thread(server):
         worker.start()
         time.sleep(0.5)  # the video is running now (it takes seconds)
         second = c.post("/episode/video", params=params, json=video_body)
-        latencies, codes = [], []
-        while worker.is_alive() and len(latencies) < 40:
-            start = time.perf_counter()
-            codes.append(c.post("/act", json=act).status_code)
-            latencies.append(time.perf_counter() - start)
-            last = time.monotonic()
+        acts: list[tuple[float, float, int]] = []  # (ended at, took, status)
+        while worker.is_alive() and len(acts) < 40:
+            start = time.monotonic()
+            code = c.post("/act", json=act).status_code
+            acts.append((time.monotonic(), time.monotonic() - start, code))
             time.sleep(0.05)
         worker.join(timeout=120)
     if result.get("status") == 503 and "rendering" in str(result.get("text")):
@@ -231,9 +230,12 @@ def test_act_is_served_while_a_video_holds_the_only_pool_thread(server):
     assert result.get("status") == 200, result
     assert second.status_code == 503 and second.json()["error"]["code"] == "busy", second.text
     assert "Retry-After" in second.headers
-    assert len(codes) >= 3 and last < result["end"], "the video ended before /act was measured"
+    # only the calls that ended while the video still rendered say anything about it
+    during = [(took, code) for ended, took, code in acts if ended < float(result["end"])]
+    assert len(during) >= 3, "the video ended before /act was measured"
+    codes = [code for _, code in during]
     assert set(codes) == {200}, codes
-    latencies.sort()
+    latencies = sorted(took for took, _ in during)
     assert latencies[len(latencies) // 2] < 0.1, latencies
 
 

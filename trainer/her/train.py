@@ -49,6 +49,12 @@ from trainer.her.run_dir import SMOOTH, STATE_JSON, STATE_TENSORS, RunDir
 
 log = logging.getLogger("trainer")
 
+#: A run that starts from trained networks but an empty buffer (the buffer stayed on another
+#: machine, or the parent is another task) collects this many episodes before its first
+#: gradient step: a batch of 1024 drawn from the first cycle's 8 episodes would refit the
+#: critic to them and undo what the networks know. Two and a half epochs of the fast presets.
+REFILL_EPISODES = 1000
+
 
 class _Progress:
     """tqdm when available and wanted, else a log line per epoch."""
@@ -142,6 +148,7 @@ class Trainer:
         self.run_id = new_run_id(cfg.task, cfg.seed)
         self.legacy_replay: Path | None = None
         self.init_from: dict[str, Any] | None = None
+        self.refill_to = 0  # no gradient steps until the buffer holds this many episodes
         if resume and init_from is not None:
             raise ValueError("--init-from starts a run from another one; a resumed run "
                              "continues from its own state")
@@ -154,6 +161,10 @@ class Trainer:
             )
         elif init_from is not None:
             self._init_from(Path(init_from))
+        if (resume or init_from is not None) and self.buffer.size == 0 and not self.refill_to:
+            self.refill_to = min(self.buffer.capacity, REFILL_EPISODES)
+            log.warning("trained networks, empty buffer: no gradient steps until it holds "
+                        "%d episodes", self.refill_to)
 
     # ------------------------------------------------------------------- the loop
     def run(self) -> dict[str, Any]:
@@ -217,6 +228,11 @@ class Trainer:
             last = cycle == cfg.n_cycles - 1
             if cfg.overlap and not last:
                 pool.broadcast("rollout", self._actor_and_stats())
+            if self.buffer.size < self.refill_to:
+                continue  # refilling a lost buffer: collect, do not fit
+            if self.refill_to:
+                log.info("replay buffer refilled (%d episodes): updates resume", self.buffer.size)
+                self.refill_to = 0
             for _ in range(cfg.n_batches):
                 batch = self.buffer.sample(cfg.batch_size, self.rng, self.reward_env.compute_reward,
                                            self.future_p)
@@ -312,7 +328,7 @@ class Trainer:
             "config": self.cfg.to_dict(), "epoch": self.epoch, "env_steps": self.env_steps,
             "wall_s": self.wall_s, "best": self.best, "rng": self.rng.bit_generator.state,
             "worker_rng": worker_rng, "buffer_n_stored": self.buffer.n_stored,
-            "init_from": self.init_from,
+            "init_from": self.init_from, "refill_to": self.refill_to,
             "versions": versions(), "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         })
         self.run_dir.plot(self._title())
@@ -336,6 +352,7 @@ class Trainer:
         self.rng.bit_generator.state = state["rng"]
         self.worker_rng = state["worker_rng"]
         self.init_from = state.get("init_from")
+        self.refill_to = int(state.get("refill_to", 0))  # stopped mid-refill: refill on
         self._load_buffer(state)
         self.run_dir.truncate_progress(self.epoch)
 
@@ -406,8 +423,7 @@ class Trainer:
             if self.run_dir.legacy_replay.is_file():
                 self.legacy_replay = self.run_dir.legacy_replay
         self._take_buffer(found, "resuming with an EMPTY replay buffer (the networks, "
-                                 "optimisers and normaliser are restored; early updates see "
-                                 "only new episodes)")
+                                 "optimisers and normaliser are restored)")
 
     def _take_buffer(self, found: dict[str, np.ndarray] | BufferMismatch,
                      if_empty: str) -> int:
