@@ -700,10 +700,10 @@ components:
           maxLength: 200
           minLength: 1
           title: Tilted Stages
-          description: 'Who runs a chained stage that starts tilted over 0.3 rad from face-down: ''auto''
-            (the axis''s chain-aware variant when loaded, else rotate-xyz when loaded; /models ''tilted''
-            says which), ''plain'' (the primitive, as in the paper) or an end-to-end model''s name (it
-            then runs every axis''s tilted stages).'
+          description: 'Who runs a chained stage that starts tilted, its cube''s own z axis over 0.3 rad
+            from upright (every primitive trained upright): ''auto'' (the axis''s chain-aware variant
+            when loaded, else rotate-xyz when loaded; /models ''tilted'' says which), ''plain'' (the primitive,
+            as in the paper) or an end-to-end model''s name (it then runs every axis''s tilted stages).'
           default: auto
           examples:
           - auto
@@ -999,8 +999,8 @@ components:
           type: object
           title: Tilted
           description: Axis -> the chain-aware variant (e.g. rotate-z-tilted) that runs the axis's stages
-            starting over 0.3 rad from face-down, in place of the primitive; the other stages stay on
-            the primitive. Each stage's record in /episode names the model that ran it.
+            whose cube's z axis starts over 0.3 rad from upright, in place of the primitive; the other
+            stages stay on the primitive. Each stage's record in /episode names the model that ran it.
       type: object
       required:
       - models

@@ -7,7 +7,7 @@ the queue; the end-to-end ``rotate-xyz`` policy meanwhile has seen every orienta
 the way to RotateXYZ's goals. This runs the same test cases twice in one process, on the
 shipped primitives plus the end-to-end checkpoint: with ``tilted_stages="plain"`` (the
 primitives run every stage, the paper's chain) and with ``tilted_stages`` naming the
-end-to-end model (it runs every stage that starts over ``TILTED_ABOVE`` from face-down).
+end-to-end model (it runs every stage that ``planner.starts_tilted``).
 
 The hybrid's training budget is the primitives' plus the end-to-end run's; both are printed.
 

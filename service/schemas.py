@@ -249,8 +249,9 @@ class EpisodeBody(Strict):
     record: Literal["summary", "trajectory", "full"] = "trajectory"
     tilted_stages: str = Field(
         "auto", min_length=1, max_length=200, examples=["auto", "plain", "rotate-xyz"],
-        description=("Who runs a chained stage that starts tilted over 0.3 rad from "
-                     "face-down: 'auto' (the axis's chain-aware variant when loaded, else "
+        description=("Who runs a chained stage that starts tilted, its cube's own z axis "
+                     "over 0.3 rad from upright (every primitive trained upright): 'auto' "
+                     "(the axis's chain-aware variant when loaded, else "
                      "rotate-xyz when loaded; /models 'tilted' says which), 'plain' (the "
                      "primitive, as in the paper) or an end-to-end model's name (it then "
                      "runs every axis's tilted stages)."))
@@ -328,7 +329,8 @@ class ModelsResponse(BaseModel):
     tilted: dict[str, str] = Field(
         default_factory=dict,
         description=f"Axis -> the chain-aware variant (e.g. rotate-z-tilted) that runs the "
-                    f"axis's stages starting over {TILTED_ABOVE} rad from face-down, in place "
+                    f"axis's stages whose cube's z axis starts over {TILTED_ABOVE} rad from "
+                    f"upright, in place "
                     f"of the primitive; the other stages stay on the primitive. Each stage's "
                     f"record in /episode names the model that ran it.")
 

@@ -272,8 +272,7 @@ def test_a_stage_with_hold_ends_once_its_goal_has_held(models):
 
 
 def test_stages_that_start_tilted_run_on_the_chain_aware_variant(models, tmp_path):
-    from trainer.chain.planner import TILTED_ABOVE
-    from trainer.rotation.quaternion import tilt
+    from trainer.chain.planner import starts_tilted
 
     save_untrained(tmp_path / "rotate-z-tilted", "rotate-z-tilted", hidden=32, seed=9)
     variant = Policy.load(tmp_path / "rotate-z-tilted")
@@ -285,7 +284,7 @@ def test_stages_that_start_tilted_run_on_the_chain_aware_variant(models, tmp_pat
     for stage in rec.stages:
         # z's variant; for the other axes the end-to-end rotate-xyz stands in ("auto")
         tilted_model = "rotate-z-tilted" if stage.axis == "z" else "rotate-xyz"
-        expected = tilted_model if tilt(quat[t]) > TILTED_ABOVE else f"rotate-{stage.axis}"
+        expected = tilted_model if starts_tilted(quat[t]) else f"rotate-{stage.axis}"
         assert stage.model == expected
         used.append(stage.model)
         t += stage.steps
@@ -303,8 +302,7 @@ def test_stages_that_start_tilted_run_on_the_chain_aware_variant(models, tmp_pat
 
 
 def test_tilted_stages_a_request_hands_to_an_end_to_end_model_or_to_no_one(models, tmp_path):
-    from trainer.chain.planner import TILTED_ABOVE
-    from trainer.rotation.quaternion import tilt
+    from trainer.chain.planner import starts_tilted
 
     save_untrained(tmp_path / "rotate-z-tilted", "rotate-z-tilted", hidden=32, seed=9)
     ex = Executor({**models, "rotate-z-tilted": Policy.load(tmp_path / "rotate-z-tilted")})
@@ -315,7 +313,7 @@ def test_tilted_stages_a_request_hands_to_an_end_to_end_model_or_to_no_one(model
                                     initial=on_edge, tilted_stages=tilted_stages))
         quat, t, out = rec.trajectory["quaternion"], 0, []
         for stage in rec.stages:
-            out.append((stage.axis, bool(tilt(quat[t]) > TILTED_ABOVE), stage.model))
+            out.append((stage.axis, bool(starts_tilted(quat[t])), stage.model))
             t += stage.steps
         return out
 

@@ -58,3 +58,16 @@ def test_rows_survive_a_torn_last_line_and_later_rows_win(tmp_path, caplog):
     journal.write_rows(tmp_path / "b.gz", rows)
     assert journal.read_rows(tmp_path / "a.gz") == rows  # floats exact
     assert (tmp_path / "a.gz").read_bytes() == (tmp_path / "b.gz").read_bytes()
+
+
+def test_another_kind_of_cpu_is_another_digest(monkeypatch):
+    """Episodes part between AVX-512 and AVX2 machines, so their rows must not mix."""
+    here = journal.cpu_platform()
+    assert here["simd"] and here["machine"] and here["vendor"]
+    before = journal.episode_code_digest()
+    journal.episode_code_digest.cache_clear()
+    monkeypatch.setattr(journal, "cpu_platform", lambda: {**here, "simd": "another"})
+    try:
+        assert journal.episode_code_digest() != before
+    finally:
+        journal.episode_code_digest.cache_clear()

@@ -130,3 +130,29 @@ def test_one_update_is_the_hand_computed_ddpg_step():
             np.testing.assert_allclose(target[k], cfg.polyak * before[k]
                                        + (1 - cfg.polyak) * after[k],
                                        rtol=0, atol=1e-6, err_msg=f"{name}_target {k}")
+
+
+def test_native_bf16_reads_the_cpu_flags_and_the_trainer_warns_without_them(tmp_path, caplog,
+                                                                            monkeypatch):
+    import logging
+
+    import trainer.her.train as train_mod
+    from trainer.her.ddpg import native_bf16
+
+    amd = tmp_path / "avx2"
+    amd.write_text("processor\t: 0\nflags\t\t: fpu sse avx avx2 fma\n\nprocessor\t: 1\n")
+    amx = tmp_path / "amx"
+    amx.write_text("processor\t: 0\nflags\t\t: fpu avx2 avx512f avx512_bf16 amx_bf16\n")
+    (tmp_path / "none").write_text("processor\t: 0\n")
+    assert native_bf16(amd) is False and native_bf16(amx) is True
+    assert native_bf16(tmp_path / "none") is None
+    assert native_bf16(tmp_path / "missing") is None
+    caplog.set_level(logging.WARNING, logger="trainer")
+    cfg = TrainConfig(hidden=32, n_cycles=1, n_batches=1, batch_size=32, bf16=True)
+    monkeypatch.setattr(train_mod, "native_bf16", lambda: native_bf16(amd))
+    train_mod.Trainer(cfg, tmp_path / "run", progress=False)
+    assert "no native bfloat16" in caplog.text and "--no-bf16" in caplog.text
+    caplog.clear()
+    monkeypatch.setattr(train_mod, "native_bf16", lambda: native_bf16(amx))
+    train_mod.Trainer(cfg, tmp_path / "run2", progress=False)
+    assert "no native bfloat16" not in caplog.text

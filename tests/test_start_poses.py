@@ -8,7 +8,13 @@ import numpy as np
 import pytest
 
 from trainer.evaluation import start_poses as sp
-from trainer.rotation.quaternion import angle_between, quat_from_axis_angle, quat_mul, tilt
+from trainer.rotation.quaternion import (
+    angle_between,
+    quat_from_axis_angle,
+    quat_mul,
+    tilt,
+    tipped,
+)
 
 
 @pytest.mark.parametrize(("quat", "expected"), [
@@ -24,6 +30,24 @@ from trainer.rotation.quaternion import angle_between, quat_from_axis_angle, qua
 ])
 def test_tilt_is_the_angle_to_the_nearest_face_down_pose(quat, expected):
     assert tilt(quat) == pytest.approx(expected, abs=1e-9)
+
+
+@pytest.mark.parametrize(("quat", "expected", "off_start"), [
+    (quat_from_axis_angle("z", 2.0), 0.0, False),  # any yaw: every primitive's start
+    (quat_from_axis_angle("x", 0.2), 0.2, False),  # the palm's own settling tilt
+    (quat_from_axis_angle("x", 0.8), 0.8, True),  # on an edge
+    (quat_from_axis_angle("y", np.pi / 2), np.pi / 2, True),  # flat, but on a side face
+    (quat_mul(quat_from_axis_angle("z", 1.0), quat_from_axis_angle("x", -np.pi / 2)),
+     np.pi / 2, True),
+    (quat_from_axis_angle("x", np.pi), np.pi, True),  # upside down
+])
+def test_tipped_tells_the_faces_apart_and_routes_what_tilt_calls_flat(quat, expected,
+                                                                      off_start):
+    from trainer.chain.planner import starts_tilted
+
+    assert tipped(quat) == pytest.approx(expected, abs=1e-7)
+    assert tipped(-quat) == pytest.approx(expected, abs=1e-7)  # q and -q: one orientation
+    assert starts_tilted(quat) is off_start
 
 
 @pytest.fixture(scope="module")

@@ -28,7 +28,7 @@ from trainer.rotation.decompose import (
     axis_name,
     decompose,
 )
-from trainer.rotation.quaternion import SUCCESS_THRESHOLD, tilt
+from trainer.rotation.quaternion import SUCCESS_THRESHOLD, tipped
 from trainer.rotation.validation import RequestError
 
 if TYPE_CHECKING:
@@ -79,9 +79,17 @@ def select_primitives(models: Mapping[str, Policy], chosen: Mapping[str, str] | 
 
 
 TILTED_ABOVE = 0.3
-"""Tilt (rad from face-down) over which a stage starts "tilted" and a chain-aware variant,
-when one is loaded, runs it: the primitives' own training starts stay under ~0.25 (p90),
-third stages of a-b-a chains start at ~0.5 (median; ``results/start_poses``)."""
+"""Angle (rad) of the cube's own z axis from upright over which a stage starts "tilted" and
+a chain-aware variant, when one is loaded, runs it: every plain primitive trained from
+upright starts (under ~0.25 rad, p90, ``results/start_poses``)."""
+
+
+def starts_tilted(current: np.ndarray) -> bool:
+    """Whether a stage from orientation ``current`` is off its plain primitive's training
+    start. Measured by ``tipped`` (own z axis from upright), not ``tilt`` (nearest face from
+    flat): after a quarter turn about x or y the cube lies flat on a side face, which ``tilt``
+    calls flat and the plain primitives fail (``benchmarks/tilted_routing_rule.py``)."""
+    return tipped(current) > TILTED_ABOVE
 
 
 TILTED_FALLBACK = "rotate-xyz"
@@ -254,12 +262,12 @@ class Planner:
                   tilted: Policy | str = AUTO_TILTED) -> Policy:
         """The policy that runs ``stage`` from the cube's ``current`` orientation.
 
-        A stage that starts tilted over ``TILTED_ABOVE`` goes to ``tilted`` when it is a
+        A stage that ``starts_tilted`` goes to ``tilted`` when it is a
         policy (a request's ``tilted_stages`` model), else, with "auto", to the axis's
         chain-aware variant when one is loaded; every other stage to the plain primitive
         (``plan`` has refused plans without one).
         """
-        if current is not None and tilted != PLAIN_TILTED and tilt(current) > TILTED_ABOVE:
+        if current is not None and tilted != PLAIN_TILTED and starts_tilted(current):
             if not isinstance(tilted, str):
                 return tilted
             if stage.axis in self.tilted:

@@ -72,7 +72,7 @@ class EpisodeRequest:
     budget: int | None = None
     """Total steps for closed loop and end-to-end; None = CHAIN_LENGTH * steps_per_stage."""
     tilted_stages: str = AUTO_TILTED
-    """Who runs a chained stage that starts tilted (``planner.TILTED_ABOVE``): "auto" (the
+    """Who runs a chained stage that starts tilted (``planner.starts_tilted``): "auto" (the
     axis's chain-aware variant when one is loaded, else the end-to-end ``rotate-xyz`` when
     it is, else the primitive: ``planner.select_tilted``), "plain" (always the primitive,
     the paper's chain) or the name of a loaded end-to-end model, for every axis."""

@@ -14,7 +14,11 @@ A row is reused only when nothing that decides its episode changed. Its digest c
   end-to-end row depends on its one model);
 - the source of every ``trainer`` module the episode path imports (found by reading
   their imports, so an edit to the planner re-runs rows, an edit to the learner does not);
-- the pinned versions (mujoco, torch, ...), since trajectories differ between them.
+- the pinned versions (mujoco, torch, ...), since trajectories differ between them;
+- the CPU's arithmetic (``cpu_platform``): the same episode, code and models on an AVX-512
+  Intel machine and an AVX2 AMD one parted after three stages of a z-y-z case (rounding
+  in the policy's products, grown through the contacts), so rows are reused on their own
+  kind of CPU only. Tables are alike across kinds in distribution, not row for row.
 
 Rows also carry their digest into the committed per-case file (``write_rows``), which a
 run reads like a journal, so a finished evaluation resumes on a machine that never had
@@ -95,12 +99,34 @@ def episode_modules(entries: Sequence[str] = EPISODE_ENTRY_MODULES) -> dict[str,
 
 
 @functools.cache
+def cpu_platform() -> dict[str, str]:
+    """The machine's arithmetic: architecture, CPU vendor, and the SIMD level torch's
+    kernels dispatch to (``AVX2``, ``AVX512``...)."""
+    import platform
+
+    import torch
+
+    vendor = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("vendor_id"):
+                vendor = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"machine": platform.machine(), "vendor": vendor,
+            "simd": torch.backends.cpu.get_cpu_capability()}
+
+
+@functools.cache
 def episode_code_digest() -> str:
-    """sha256 over the episode path's sources (names and bytes), and the pinned versions."""
+    """sha256 over the episode path's sources (names and bytes), the pinned versions and
+    the CPU platform."""
     h = hashlib.sha256()
     for name, path in episode_modules().items():
         h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
     h.update(json.dumps(versions(), sort_keys=True).encode())
+    h.update(json.dumps(cpu_platform(), sort_keys=True).encode())
     return h.hexdigest()
 
 

@@ -292,6 +292,10 @@ def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any],
 
     lines += ["", "Models: " + ", ".join(f"{name} `{m['sha256'][:12]}`{trained(m)}"
                                          for name, m in sorted(meta["models"].items())) + "."]
+    if meta.get("platform"):
+        cpu = meta["platform"]
+        lines += ["", f"Measured on {cpu['vendor']} {cpu['machine']} ({cpu['simd']}): another kind "
+                      "of CPU reproduces the rates, not every episode (``journal.cpu_platform``)."]
     untrained = sorted(n for n, m in meta["models"].items() if m.get("untrained"))
     if untrained:
         lines += ["", f"**Untrained models: {', '.join(untrained)}** (a smoke run, not results)."]
@@ -377,6 +381,7 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
             "episodes": len(rows), "env_steps": sum(r["steps"] for r in rows),
             "reused": sum(j.digest in done for j in jobs),
             "episode_code": journal.episode_code_digest(),
+            "platform": journal.cpu_platform(),
             "wall_s": round(time.monotonic() - t0, 1), **(extra_meta or {})}
     doc = {"meta": meta, "tables": tables, "losses": loss_entries, "cases": rows}
     out.mkdir(parents=True, exist_ok=True)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import copy
 from collections.abc import Iterable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -33,6 +34,24 @@ def _adam(params: Iterable[torch.nn.Parameter], lr: float, impl: str) -> torch.o
     if impl == "single":
         return torch.optim.Adam(params, lr=lr, foreach=False)
     raise ValueError(f"unknown Adam kernel {impl!r}")
+
+
+BF16_FLAGS = ("avx512_bf16", "amx_bf16")
+"""CPU flags (``/proc/cpuinfo``) of a native bfloat16 matrix unit. Without one, torch's bf16
+autocast falls back to converting loops: an update of the fast presets (batch 1024) took
+23x its fp32 time on an AVX2-only AMD EPYC (``benchmarks/bench_update.py``, 2.8 s vs 0.12 s);
+on the AMX machine the presets were measured on it took 0.65x."""
+
+
+def native_bf16(cpuinfo: str | Path = "/proc/cpuinfo") -> bool | None:
+    """Whether this CPU multiplies bfloat16 natively; None where it cannot be told."""
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return None
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines()
+                  if line.startswith("flags")), None)
+    return None if flags is None else any(f in flags for f in BF16_FLAGS)
 
 
 class DDPGLearner:

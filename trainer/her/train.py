@@ -40,7 +40,7 @@ from trainer.hand.constants import ACTION_DIM, GOAL_DIM, OBS_DIM, task_spec
 from trainer.hand.env import make_env
 from trainer.her.buffer_store import BufferMismatch, new_run_id
 from trainer.her.config import TrainConfig
-from trainer.her.ddpg import DDPGLearner
+from trainer.her.ddpg import BF16_FLAGS, DDPGLearner, native_bf16
 from trainer.her.networks import network_inputs
 from trainer.her.presets import preset_name
 from trainer.her.replay import EpisodeBuffer, sample_her
@@ -134,6 +134,9 @@ class Trainer:
         self.keep_buffer = keep_buffer
         self.spec = task_spec(cfg.task)
         torch.set_num_threads(cfg.torch_threads)
+        if cfg.bf16 and native_bf16() is False:
+            log.warning("bf16 is on but this CPU has no native bfloat16 (%s): updates run "
+                        "many times slower than fp32; pass --no-bf16", "/".join(BF16_FLAGS))
         self.learner = DDPGLearner(cfg)
         self.buffer = EpisodeBuffer(cfg.buffer_size, cfg.episode_steps,
                                     {"o": OBS_DIM, "g": GOAL_DIM, "u": ACTION_DIM})

@@ -53,6 +53,15 @@ def tilt(q: np.ndarray) -> float:
     return float(np.arccos(np.clip(np.abs(row).max(), 0.0, 1.0)))
 
 
+def tipped(q: np.ndarray) -> float:
+    """Angle (rad) between the cube's own z axis and the world vertical: 0 upright, pi/2
+    flat on a side face, pi upside down. Unlike ``tilt`` it tells the faces apart, which
+    is what a primitive trained from upright starts only cares about: flat on another face
+    is as far from its training start as a cube can lie."""
+    _, x, y, _ = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return float(np.arccos(np.clip(1 - 2 * (x * x + y * y), -1.0, 1.0)))
+
+
 _COS_HALF_THRESHOLD = float(np.cos(SUCCESS_THRESHOLD / 2.0))
 
 
