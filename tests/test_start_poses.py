@@ -74,6 +74,7 @@ def test_stage_starts_read_each_stage_where_the_previous_one_left_the_cube(zxz_r
     for row, stage in zip(rows, stages, strict=True):
         assert row["offset"] == pytest.approx(float(angle_between(quats[t], nominal)))
         assert row["tilt"] == pytest.approx(tilt(quats[t]))
+        assert row["tipped"] == pytest.approx(tipped(quats[t]))
         assert row["spin"] == pytest.approx(float(np.linalg.norm(obs[t, 51:54])))
         assert row["success"] == stage["success"]
         t += stage["steps"]
@@ -109,6 +110,8 @@ def test_cli_writes_histograms_for_every_stage_and_training_start(tiny_models, t
                            "rotate-z training start"}
     assert all(g["tilt"]["n"] == 2 for k, g in groups.items() if "stage" in k)
     assert groups["rotate-z training start"]["spin"]["n"] == 3
+    # every primitive trained upright: its own z axis within the settling tilt
+    assert groups["rotate-z training start"]["tipped"]["p90"] < 0.3
     assert set(data["meta"]["models"]) == {"rotate-x", "rotate-y", "rotate-z"}
     assert "stage 3 (z)" in capsys.readouterr().out
 

@@ -9,6 +9,9 @@ this measures it on the test set before anything is trained:
 - ``tilt``: the angle to the nearest face-down pose (0 when a face lies flat on the
   palm, up to ~0.96 rad on a corner). Every primitive's training start is flat up to
   the palm's own settling tilt.
+- ``tipped``: the angle of the cube's own z axis from upright (0 upright, pi/2 flat on a
+  side face, pi upside down). ``tilt`` calls a cube flat on any face flat; the primitives
+  all trained upright, and ``planner.starts_tilted`` routes by this one.
 - ``offset``: the angle from the stage's nominal start (the previous stage's goal,
   or the settled start for the first stage) to where the cube actually is.
 - ``spin``: the cube's angular speed (rad/s) at the stage's first step, read from the
@@ -32,11 +35,12 @@ from trainer.backends import BACKENDS
 from trainer.evaluation.runners import Runner, available_models, make_runner, run_requests
 from trainer.evaluation.testset import Case, load_testset
 from trainer.hand.constants import CUBE_QVEL, PRIMITIVE_AXES
-from trainer.rotation.quaternion import angle_between, tilt
+from trainer.rotation.quaternion import angle_between, tilt, tipped
 
-QUANTITIES = ("tilt", "offset", "spin")
+QUANTITIES = ("tilt", "tipped", "offset", "spin")
 BINS: dict[str, np.ndarray] = {
     "tilt": np.linspace(0.0, 1.0, 26),
+    "tipped": np.linspace(0.0, np.pi, 37),
     "offset": np.linspace(0.0, 1.5, 31),
     "spin": np.linspace(0.0, 6.0, 31),
 }
@@ -60,7 +64,7 @@ def stage_starts(record: dict[str, Any]) -> list[dict[str, Any]]:
         q = quats[t]
         out.append({
             "stage": k + 1, "axis": stage["axis"], "angle": float(stage["angle"]),
-            "tilt": tilt(q), "offset": float(angle_between(q, nominal)),
+            "tilt": tilt(q), "tipped": tipped(q), "offset": float(angle_between(q, nominal)),
             "spin": float(np.linalg.norm(obs[t, ANGULAR])),
             "success": bool(stage["success"]), "angle_error": float(stage["angle_error"]),
         })
@@ -78,7 +82,7 @@ def training_starts(task: str, episodes: int, seed: int = 10_000_000) -> list[di
     for i in range(episodes):
         obs = env.reset(seed=seed + i)[0]["observation"]
         q = env.cube_pose()[3:]
-        out.append({"tilt": tilt(q), "offset": 0.0,
+        out.append({"tilt": tilt(q), "tipped": tipped(q), "offset": 0.0,
                     "spin": float(np.linalg.norm(obs[ANGULAR]))})
     env.close()
     return out
@@ -112,8 +116,9 @@ def plot(summary: dict[str, Any], path: str | Path, title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(QUANTITIES), figsize=(13, 3.8), dpi=110)
-    units = {"tilt": "rad from face-down", "offset": "rad from nominal start",
+    fig, axes = plt.subplots(1, len(QUANTITIES), figsize=(17, 3.8), dpi=110)
+    units = {"tilt": "rad from face-down", "tipped": "rad, own z axis from upright",
+             "offset": "rad from nominal start",
              "spin": "rad/s at the stage's first step"}
     for ax, quantity in zip(axes, QUANTITIES, strict=True):
         for name, entry in summary.items():
