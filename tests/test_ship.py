@@ -88,3 +88,42 @@ def test_a_second_ship_reuses_the_recorded_evaluation(tmp_path, monkeypatch):
     assert not result["shipped"]  # same weights: not better than itself
     recorded = json.loads((run / "manifest.json").read_text())["evaluations"]["rotate-z"]
     assert recorded["episodes"] == 3
+
+
+def test_a_later_snapshot_that_measures_better_ships_in_place_of_the_candidate(
+        tmp_path, monkeypatch, capsys):
+    """The candidate is chosen on 20-episode tests and can stick; --snapshots N lets the
+    run's last snapshots compete on the same held-out episodes."""
+    import trainer.evaluation.ship as ship_mod
+
+    run = tmp_path / "rotate-z"
+    _as_candidate(run, seed=1)
+    for steps, seed in ((1000, 4), (2000, 5), (3000, 6)):
+        save_untrained(run / "snapshots" / f"{steps:09d}", "rotate-z", seed=seed)
+    sha = {d: read_manifest(run / d)["sha256"] for d in
+           ("candidate", "snapshots/000001000", "snapshots/000002000", "snapshots/000003000")}
+    rates = {sha["candidate"]: 0.6, sha["snapshots/000001000"]: 0.9,
+             sha["snapshots/000002000"]: 0.8, sha["snapshots/000003000"]: 0.7}
+    seen = []
+
+    def fake_eval(model_dir, episodes, workers, seed_base):
+        h = read_manifest(model_dir)["sha256"]
+        seen.append(h)
+        return {"task": "rotate-z", "sha256": h, "success_rate": rates.get(h, 0.5),
+                "episodes": episodes, "mean_angle_error": 0.1,
+                "seeds": [seed_base, seed_base + episodes - 1], "bins": [], "drop_rate": 0.0}
+
+    monkeypatch.setattr(ship_mod, "evaluate_policy", fake_eval)
+    monkeypatch.setattr(ship_mod, "_recorded", lambda *a: None)
+    result = ship(run, episodes=4, snapshots=2)  # the last two: 2000 and 3000, not 1000
+    assert sha["snapshots/000001000"] not in seen
+    assert result["shipped"] and result["source"] == "snapshots/000002000"
+    assert read_manifest(run)["sha256"] == sha["snapshots/000002000"]
+    assert read_manifest(run)["name"] == "rotate-z"
+    Policy.load(run)  # the shipped copy loads, hash checked
+    assert [c["source"] for c in result["contenders"]] == [
+        "candidate", "snapshots/000003000", "snapshots/000002000"]
+    assert main(["ship", "--run", str(run), "--episodes", "4", "--snapshots", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "best: snapshots/000001000" in out and "shipped snapshots/000001000" in out
+    assert read_manifest(run)["sha256"] == sha["snapshots/000001000"]

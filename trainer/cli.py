@@ -76,7 +76,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def cmd_ship(args: argparse.Namespace) -> int:
     from trainer.evaluation.ship import describe, ship
 
-    result = ship(args.run, episodes=args.episodes, workers=args.workers)
+    result = ship(args.run, episodes=args.episodes, workers=args.workers,
+                  snapshots=args.snapshots)
     print(describe(result))
     return 0
 
@@ -122,6 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--run", required=True, help="run directory, e.g. models/rotate-x")
     s.add_argument("--episodes", type=int, default=200)
     s.add_argument("--workers", type=int, default=1)
+    s.add_argument("--snapshots", type=int, default=0,
+                   help="also measure the run's last N snapshots; the best contender competes")
     s.set_defaults(func=cmd_ship)
 
     add_tables(sub)

@@ -7,6 +7,11 @@ policy on the same held-out seeds, and replaces ``<run>/policy.safetensors`` and
 ``manifest.json`` only when the candidate succeeds more often (equal success: lower
 mean final error). Either way the measured evaluation is recorded in the
 candidate's manifest, so asking again costs nothing until the candidate changes.
+
+``snapshots=N`` puts the run's last N snapshots beside the candidate. The candidate is the
+best mean of three 20-episode tests, and a run that once scored three perfect epochs keeps
+that candidate for good (``rotate-xyz``: 6.96M, never replaced up to 10M); a later
+snapshot may measure better on 200 episodes, and only measuring tells.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from trainer.evaluation.held_out import (
     record_evaluation,
 )
 from trainer.files import atomic_write_bytes, write_json
-from trainer.her.run_dir import CANDIDATE
+from trainer.her.run_dir import CANDIDATE, SNAPSHOTS
 from trainer.policy import MANIFEST, WEIGHTS, read_manifest
 
 log = logging.getLogger("trainer")
@@ -59,38 +64,64 @@ def _better(new: dict[str, Any], old: dict[str, Any]) -> bool:
     return new["mean_angle_error"] < old["mean_angle_error"]
 
 
+def last_snapshots(run: Path, n: int) -> list[Path]:
+    """The run's ``n`` latest snapshot directories (by env steps), oldest first."""
+    if n <= 0 or not (run / SNAPSHOTS).is_dir():
+        return []
+    found = sorted((d for d in (run / SNAPSHOTS).iterdir() if (d / MANIFEST).is_file()),
+                   key=lambda d: int(d.name))
+    return found[-n:]
+
+
 def ship(run_dir: str | Path, episodes: int = 200, workers: int = 1,
-         seed_base: int = EVAL_SEED_BASE) -> dict[str, Any]:
-    """Measure, compare, and replace the shipped policy if the candidate is better."""
+         seed_base: int = EVAL_SEED_BASE, snapshots: int = 0) -> dict[str, Any]:
+    """Measure, compare, and replace the shipped policy if the best contender is better.
+
+    The contenders are the candidate and the last ``snapshots`` snapshots; the best of them
+    on the held-out episodes (ties: lower error, then the candidate and later snapshots
+    first) is compared with the shipped policy.
+    """
     run = Path(run_dir)
     candidate = run / CANDIDATE
     if not (candidate / MANIFEST).is_file():
         raise FileNotFoundError(f"{candidate}: no candidate policy (has the run saved one?)")
-    new = _measure(candidate, episodes, workers, seed_base)
+    contenders = [candidate, *reversed(last_snapshots(run, snapshots))]
+    measured = [(d, _measure(d, episodes, workers, seed_base)) for d in contenders]
+    source, new = measured[0]
+    for d, rec in measured[1:]:
+        if _better(rec, new):
+            source, new = d, rec
     old = _measure(run, episodes, workers, seed_base) if (run / MANIFEST).is_file() else None
     shipped = old is None or _better(new, old)
     if shipped:
-        weights = (candidate / WEIGHTS).read_bytes()
-        manifest = json.loads((candidate / MANIFEST).read_text())
+        weights = (source / WEIGHTS).read_bytes()
+        manifest = json.loads((source / MANIFEST).read_text())
         digest = hashlib.sha256(weights).hexdigest()
         if digest != new["sha256"] or \
                 manifest["sha256"] != new["sha256"]:
-            raise CandidateChanged(f"{candidate} changed while it was measured (the run saved a "
-                               "better one); run ship again")
+            raise CandidateChanged(f"{source} changed while it was measured (the run saved a "
+                                   "better one); run ship again")
         manifest["name"] = run.name
         atomic_write_bytes(run / WEIGHTS, weights)  # weights first, manifest (and hash) last
         write_json(run / MANIFEST, manifest)
-    return {"shipped": shipped, "candidate": new, "previous": old}
+    return {"shipped": shipped, "candidate": new, "previous": old,
+            "source": str(source.relative_to(run)),
+            "contenders": [{"source": str(d.relative_to(run)), "sha256": r["sha256"],
+                            "success_rate": r["success_rate"],
+                            "mean_angle_error": r["mean_angle_error"]} for d, r in measured]}
 
 
 def describe(result: dict[str, Any]) -> str:
     new, old = result["candidate"], result["previous"]
-    lines = [f"candidate {new['sha256'][:12]}: {new['success_rate']:.1%} over "
-             f"{new['episodes']} held-out episodes (seeds {new['seeds'][0]}..{new['seeds'][1]})",
-             format_report(new)]
+    contenders = result["contenders"]
+    lines = [f"{c['source']:<20} {c['sha256'][:12]}: {c['success_rate']:.1%}, mean error "
+             f"{c['mean_angle_error']:.3f} rad" for c in contenders] if len(contenders) > 1 else []
+    lines += [f"best: {result['source']} {new['sha256'][:12]}: {new['success_rate']:.1%} over "
+              f"{new['episodes']} held-out episodes (seeds {new['seeds'][0]}..{new['seeds'][1]})",
+              format_report(new)]
     if old is not None:
-        lines.append(f"shipped   {old['sha256'][:12]}: {old['success_rate']:.1%}, mean error "
+        lines.append(f"shipped {old['sha256'][:12]}: {old['success_rate']:.1%}, mean error "
                      f"{old['mean_angle_error']:.3f} rad")
-    lines.append("shipped the candidate" if result["shipped"] else
-                 "kept the shipped policy: the candidate is not better")
+    lines.append(f"shipped {result['source']}" if result["shipped"] else
+                 f"kept the shipped policy: {result['source']} is not better")
     return "\n".join(lines)
