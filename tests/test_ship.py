@@ -92,7 +92,7 @@ def test_a_second_ship_reuses_the_recorded_evaluation(tmp_path, monkeypatch):
 
 def test_a_later_snapshot_that_measures_better_ships_in_place_of_the_candidate(
         tmp_path, monkeypatch, capsys):
-    """The candidate is chosen on 20-episode tests and can stick; --snapshots N lets the
+    """The candidate is chosen on 20-episode tests and sticks; --snapshots N lets the
     run's last snapshots compete on the same held-out episodes."""
     import trainer.evaluation.ship as ship_mod
 

@@ -9,9 +9,9 @@ mean final error). Either way the measured evaluation is recorded in the
 candidate's manifest, so asking again costs nothing until the candidate changes.
 
 ``snapshots=N`` puts the run's last N snapshots beside the candidate. The candidate is the
-best mean of three 20-episode tests, and a run that once scored three perfect epochs keeps
-that candidate for good (``rotate-xyz``: 6.96M, never replaced up to 10M); a later
-snapshot may measure better on 200 episodes, and only measuring tells.
+best mean of three 20-episode tests, and once three epochs in a row score 100% only
+another such streak replaces it (``rotate-xyz``: its 6.96M candidate); a later snapshot
+may measure better on 200 episodes, and only measuring tells.
 """
 
 from __future__ import annotations
