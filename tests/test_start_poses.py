@@ -122,3 +122,21 @@ def test_cli_refuses_a_selection_without_cases(tiny_models, tmp_path, capsys):
     assert main(["start-poses", "--models", str(tiny_models), "--sequences", "abc",
                  "--out", str(tmp_path)]) == 2
     assert "no test cases" in capsys.readouterr().err
+
+
+def test_every_stage_runs_on_its_plain_primitive_whatever_else_is_loaded(tiny_models):
+    """The paper's chain: with rotate-xyz loaded, "auto" would hand it the tilted stages and
+    measure a hybrid's starts instead."""
+    from trainer.evaluation.runners import InProcessRunner
+    from trainer.evaluation.testset import load_testset
+
+    inner = InProcessRunner(tiny_models)
+    asked = []
+
+    def runner(requests):
+        asked.extend(requests)
+        return inner(requests)
+
+    cases = [c for c in load_testset(limit=1) if c.sequence == "zxz" and c.n_rotations == 3]
+    sp.measure(cases, runner, progress=False)
+    assert asked and {r.tilted_stages for r in asked} == {"plain"}

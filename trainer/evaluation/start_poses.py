@@ -17,8 +17,9 @@ this measures it on the test set before anything is trained:
 - ``spin``: the cube's angular speed (rad/s) at the stage's first step, read from the
   observation (training starts come after a 10-step settle with the hand at rest).
 
-Episodes run open loop through the chained executor (``record="full"``), so these
-are exactly the poses the paper's method hands to each stage.
+Episodes run open loop through the chained executor (``record="full"``), every stage on
+its plain primitive (``tilted_stages="plain"``, whatever else is loaded), so these are
+exactly the poses the paper's method hands to each stage.
 """
 
 from __future__ import annotations
@@ -155,10 +156,11 @@ def measure(cases: Sequence[Case], runner: Runner, parallel: int = 1, chunk: int
 
     Group names read ``"<suite> <sequence> stage <k> (<axis>)"``.
     """
-    from trainer.chain.request import EpisodeRequest
+    from trainer.chain.request import PLAIN_TILTED, EpisodeRequest
 
     requests = [EpisodeRequest(rotation=c.rotation, seed=c.seed, sequence=c.sequence,
-                               mode="open_loop", record="full") for c in cases]
+                               mode="open_loop", record="full", tilted_stages=PLAIN_TILTED)
+                for c in cases]
     records = run_requests(requests, runner, parallel, chunk, progress, desc="start-poses")
     groups: dict[str, list[dict[str, Any]]] = {}
     for case, record in zip(cases, records, strict=True):
