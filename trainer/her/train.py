@@ -252,8 +252,11 @@ class Trainer:
         succ = np.concatenate([p["success"] for p in parts])
         err = np.concatenate([p["angle_error"] for p in parts])
         return {"test_success": float(succ.mean()), "test_angle_error": float(err.mean()),
-                "train_success": float(np.mean(train_succ)), "critic_loss": float(np.mean(closs)),
-                "actor_loss": float(np.mean(aloss)), "buffer_episodes": self.buffer.size}
+                "train_success": float(np.mean(train_succ)),
+                # an epoch spent refilling the buffer has no update and so no loss
+                "critic_loss": float(np.mean(closs)) if closs else float("nan"),
+                "actor_loss": float(np.mean(aloss)) if aloss else float("nan"),
+                "buffer_episodes": self.buffer.size}
 
     def _store(self, episodes: dict[str, np.ndarray]) -> None:
         """Store episodes and update the normaliser from their HER-relabelled samples."""
