@@ -88,7 +88,8 @@ def starts_tilted(current: np.ndarray) -> bool:
     """Whether a stage from orientation ``current`` is off its plain primitive's training
     start. Measured by ``tipped`` (own z axis from upright), not ``tilt`` (nearest face from
     flat): after a quarter turn about x or y the cube lies flat on a side face, which ``tilt``
-    calls flat and the plain primitives fail (``benchmarks/tilted_routing_rule.py``)."""
+    calls flat and the plain primitives fail (Parallel y-z-y, two rotations, open loop: all
+    22 failures at the z stage, ``results/paper_tables.md``)."""
     return tipped(current) > TILTED_ABOVE
 
 

@@ -57,7 +57,7 @@ def tipped(q: np.ndarray) -> float:
     """Angle (rad) between the cube's own z axis and the world vertical: 0 upright, pi/2
     flat on a side face, pi upside down. Unlike ``tilt`` it tells the faces apart, which
     is what a primitive trained from upright starts only cares about: flat on another face
-    is as far from its training start as a cube can lie."""
+    is a start it never saw."""
     _, x, y, _ = np.asarray(q, np.float64) / np.linalg.norm(q)
     return float(np.arccos(np.clip(1 - 2 * (x * x + y * y), -1.0, 1.0)))
 
