@@ -702,11 +702,13 @@ components:
           title: Tilted Stages
           description: 'Who runs a chained stage that starts tilted, its cube''s own z axis over 0.3 rad
             from upright (every primitive trained upright): ''auto'' (the axis''s chain-aware variant
-            when loaded, else rotate-xyz when loaded; /models ''tilted'' says which), ''plain'' (the primitive,
-            as in the paper) or an end-to-end model''s name (it then runs every axis''s tilted stages).'
+            when loaded, else rotate-xyz when loaded; /models ''tilted'' says which), ''aware'' (the chain-aware
+            variant when loaded, never an end-to-end model), ''plain'' (the primitive, as in the paper)
+            or an end-to-end model''s name (it then runs every axis''s tilted stages).'
           default: auto
           examples:
           - auto
+          - aware
           - plain
           - rotate-xyz
       additionalProperties: false

@@ -89,6 +89,7 @@ def paper_tables_main(argv: Sequence[str]) -> int:
     from trainer.evaluation.paper_tables import (
         add_parser,
         command_line,
+        parse_sequences,
         run_paper_tables,
         variants_from_args,
     )
@@ -112,13 +113,17 @@ def paper_tables_main(argv: Sequence[str]) -> int:
         parser.error("--limit must be positive")
     if args.workers < 1 or args.chunk < 1:
         parser.error("--workers and --chunk must be positive")
+    try:
+        sequences = parse_sequences(args.sequences)
+    except ValueError as exc:
+        parser.error(str(exc))
     runner = HttpEpisodeRunner(args.url, api_key=args.api_key, concurrency=1,
                                timeout=args.timeout, retry_deadline=args.timeout)
     try:
         models = remote_models(runner.client)
         doc = run_paper_tables(
             models, runner, args.out, parallel=args.workers, testset=args.testset,
-            limit=args.limit, variants=variants_from_args(args),
+            limit=args.limit, variants=variants_from_args(args), sequences=sequences,
             steps_per_stage=args.steps_per_stage, chunk=args.chunk,
             progress=not args.no_progress, resume=not args.fresh,
             extra_meta={"backend": "http", "url": args.url, "workers": args.workers,

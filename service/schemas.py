@@ -248,11 +248,12 @@ class EpisodeBody(Strict):
     seed: int = Field(0, ge=0, le=2**63 - 1)
     record: Literal["summary", "trajectory", "full"] = "trajectory"
     tilted_stages: str = Field(
-        "auto", min_length=1, max_length=200, examples=["auto", "plain", "rotate-xyz"],
+        "auto", min_length=1, max_length=200, examples=["auto", "aware", "plain", "rotate-xyz"],
         description=("Who runs a chained stage that starts tilted, its cube's own z axis "
                      "over 0.3 rad from upright (every primitive trained upright): 'auto' "
                      "(the axis's chain-aware variant when loaded, else "
-                     "rotate-xyz when loaded; /models 'tilted' says which), 'plain' (the "
+                     "rotate-xyz when loaded; /models 'tilted' says which), 'aware' (the "
+                     "chain-aware variant when loaded, never an end-to-end model), 'plain' (the "
                      "primitive, as in the paper) or an end-to-end model's name (it then "
                      "runs every axis's tilted stages)."))
 

@@ -235,3 +235,20 @@ def test_a_stage_that_starts_tilted_goes_to_the_chain_aware_variant():
     alone = Planner(select_primitives({"rotate-x": models["rotate-x"]}),
                     tilted=select_tilted(models))
     assert alone.tilted == {} and alone.candidates == ()
+
+
+def test_aware_routes_tilted_stages_to_chain_aware_variants_only_never_the_fallback():
+    models = {f"rotate-{a}": Stub(f"rotate-{a}", f"rotate-{a}", a) for a in "xyz"}
+    models["rotate-z-tilted"] = Stub("rotate-z-tilted", "rotate-z-tilted", "z")
+    models["rotate-xyz"] = Stub("rotate-xyz", "rotate-xyz")
+    p = Planner(select_primitives(models), tilted=select_tilted(models))
+    _, stages = p.plan(quat_mul(YAW, TILT), IDENTITY, EpisodeRequest(target=(1, 0, 0, 0),
+                                                                       sequence="zxz"))
+    z_stage = next(s for s in stages if s.axis == "z")
+    x_stage = next(s for s in stages if s.axis == "x")
+    route = {mode: (p.primitive(z_stage, TILT, mode).name, p.primitive(x_stage, TILT, mode).name)
+             for mode in ("auto", "aware", "plain")}
+    assert route == {"auto": ("rotate-z-tilted", "rotate-xyz"),
+                     "aware": ("rotate-z-tilted", "rotate-x"),
+                     "plain": ("rotate-z", "rotate-x")}
+    assert p.primitive(z_stage, IDENTITY, "aware").name == "rotate-z"  # upright: plain

@@ -324,6 +324,10 @@ def test_tilted_stages_a_request_hands_to_an_end_to_end_model_or_to_no_one(model
     assert plain[0] == ("z", True, "rotate-z")
     assert all(m == f"rotate-{a}" for a, _, m in plain)
     assert run("auto")[0] == ("z", True, "rotate-z-tilted")
+    aware = run("aware")  # the variant on its axis; no end-to-end model on any
+    assert aware[0] == ("z", True, "rotate-z-tilted")
+    assert all(m == ("rotate-z-tilted" if a == "z" and tilted else f"rotate-{a}")
+               for a, tilted, m in aware)
     for bad, why in (("rotate-x", "one-axis model"), ("rotate-z-tilted", "one-axis model"),
                      ("nope", "not a loaded model"), ("", "tilted_stages must be")):
         for policy in ("chained", "rotate-xyz"):  # refused before any step, either way

@@ -86,9 +86,10 @@ def test_flags_choose_the_row_families_and_converge_rows_say_so():
     assert names() == ["open", "e2e-3", "e2e-1"]
     assert names(converge=True) == ["open", "converge", "e2e-3", "e2e-1"]
     assert names(all_variants=True) == ["open", "split", "closed", "closed+split", "converge",
-                                        "converge+split", "open+e2e", "converge+e2e", "e2e-3",
-                                        "e2e-1"]
+                                        "converge+split", "open+aware", "converge+aware",
+                                        "open+e2e", "converge+e2e", "e2e-3", "e2e-1"]
     assert names(hybrid=True) == ["open", "open+e2e", "converge+e2e", "e2e-3", "e2e-1"]
+    assert names(aware=True) == ["open", "open+aware", "converge+aware", "e2e-3", "e2e-1"]
     assert CONVERGE.label("zyz", 100) == "z-y-z (converging)"
 
 
@@ -187,3 +188,45 @@ def test_a_retrained_model_reruns_the_rows_that_use_it_only(models_dir):
 
     assert changed("rotate-y") == {"open", "converge+e2e"}
     assert changed("rotate-xyz") == {"converge+e2e", "e2e-3"}
+
+
+def test_chain_aware_rows_name_the_variant_and_loading_it_reruns_no_other_row(models_dir):
+    from trainer.evaluation.paper_tables import CONVERGE_AWARE, CONVERGE_HYBRID, OPEN_AWARE
+
+    models = available_models(models_dir)
+    cases = [c for c in load_testset(limit=1) if c.suite == "xyz"][:3]
+    variants = [OPEN, OPEN_AWARE, CONVERGE_AWARE, CONVERGE_HYBRID, E2E_FULL]
+    jobs, notes = build_jobs(cases, variants, models, SPS)
+    assert {j.variant.name for j in jobs} == {"open", "converge+e2e", "e2e-3"}
+    assert "no chain-aware model (e.g. rotate-z-tilted): open+aware rows skipped" in notes
+
+    aware = {"task": "rotate-z-tilted", "sha256": "a" * 64, "untrained": True,
+             "env_steps": 1}
+    more, notes = build_jobs(cases, variants, {**models, "rotate-z-tilted": aware}, SPS)
+    assert not notes
+    assert {j.variant.name: j.request.tilted_stages for j in more} == {
+        "open": "plain", "open+aware": "aware", "converge+aware": "aware",
+        "converge+e2e": "rotate-xyz", "e2e-3": "auto"}
+    before = {j.key: j.digest for j in jobs}
+    assert all(before[j.key] == j.digest for j in more if j.key in before)
+    # a copy under another name is not what "aware" runs, so it is no chain-aware model
+    _, notes = build_jobs(cases, [OPEN_AWARE], {**models, "spare": aware}, SPS)
+    assert notes and "open+aware rows skipped" in notes[0]
+    assert OPEN_AWARE.label("zyz", 100) == "z-y-z (chain-aware on tilted stages)"
+
+
+def test_sequences_narrow_every_row_and_a_bad_one_is_refused(models_dir, tmp_path, capsys):
+    out = tmp_path / "zyz"
+    rc = main(["paper-tables", "--models", str(models_dir), "--limit", "1", "--workers", "1",
+               "--steps-per-stage", str(SPS), "--out", str(out), "--no-progress",
+               "--sequences", "z-y-z"])
+    assert rc == 0
+    doc = json.loads((out / "paper_tables.json").read_text())
+    assert doc["meta"]["sequences"] == ["zyz"]
+    rows = read_rows(out / CASES)
+    assert rows and {r["sequence"] for r in rows} == {"zyz"}
+    assert len(rows) == sum(c.sequence == "zyz" for c in load_testset(limit=1)) + 2 * sum(
+        c.sequence == "zyz" and c.suite == "xyz" for c in load_testset(limit=1))
+    assert main(["paper-tables", "--models", str(models_dir), "--sequences", "zyx",
+                 "--out", str(tmp_path / "bad")]) == 2
+    assert "--sequences takes 'all' or some of" in capsys.readouterr().err

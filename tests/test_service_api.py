@@ -312,7 +312,8 @@ def test_episode_records_and_policies(client):
                                                            "yzy")
     dav = client.post("/episode", json=episode_body(axes=["z", "x", "z"])).json()
     assert dav["sequence"] == "davenport"
-    for who in ("plain", "rotate-xyz"):  # accepted; which stages start tilted is the executor's
+    # accepted; which stages start tilted is the executor's
+    for who in ("plain", "aware", "rotate-xyz"):
         assert client.post("/episode", json=episode_body(tilted_stages=who)).status_code == 200
 
 

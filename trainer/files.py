@@ -26,6 +26,20 @@ def versions() -> dict[str, str]:
     return out
 
 
+def cpuinfo_field(name: str, cpuinfo: str | Path = "/proc/cpuinfo") -> str | None:
+    """The first ``name : value`` of ``/proc/cpuinfo`` (the first core's); None where the
+    file or the field is missing (not Linux, a container that hides it)."""
+    try:
+        text = Path(cpuinfo).read_text()
+    except OSError:
+        return None
+    for line in text.splitlines():
+        key, sep, value = line.partition(":")
+        if sep and key.strip() == name:
+            return value.strip()
+    return None
+
+
 def sha256_file(path: str | Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

@@ -19,6 +19,7 @@ from trainer.chain.episodes import episode
 from trainer.chain.planner import Planner, select_primitives, select_tilted
 from trainer.chain.request import (
     AUTO_TILTED,
+    AWARE_TILTED,
     CHAINED,
     PLAIN_TILTED,
     EpisodeRecord,
@@ -101,21 +102,22 @@ class Executor:
         self.planner.check(request)
 
     def tilted_policy(self, name: str) -> Policy | str:
-        """A request's ``tilted_stages`` resolved: "auto", "plain", or the model it names.
+        """A request's ``tilted_stages`` resolved: "auto", "aware", "plain", or the model it
+        names.
 
         A named model runs the tilted stages of every axis, so it must pursue any
         orientation goal: an end-to-end model. A one-axis model (a primitive or a
         chain-aware variant, which "auto" already uses for its own axis) learned goals
         about that axis only, so it is refused.
         """
-        if name in (AUTO_TILTED, PLAIN_TILTED):
+        if name in (AUTO_TILTED, AWARE_TILTED, PLAIN_TILTED):
             return name
         policy = self._find(name)
         if policy is None or policy.axis is not None:
             known = sorted(n for n, p in self.models.items() if p.axis is None)
             why = "a one-axis model" if policy is not None else "not a loaded model"
             raise RequestError("tilted_stages", f"tilted_stages: {name!r} is {why}; "
-                               f"'{AUTO_TILTED}', '{PLAIN_TILTED}' or one of: "
+                               f"'{AUTO_TILTED}', '{AWARE_TILTED}', '{PLAIN_TILTED}' or one of: "
                                f"{', '.join(known) or '(none loaded)'}")
         return policy
 

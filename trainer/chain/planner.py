@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from trainer.chain.request import AUTO_TILTED, PLAIN_TILTED, EpisodeRequest
+from trainer.chain.request import AUTO_TILTED, AWARE_TILTED, PLAIN_TILTED, EpisodeRequest
 from trainer.hand.constants import PRIMITIVE_AXES, TASKS
 from trainer.rotation.decompose import (
     ANGLE_TOL,
@@ -99,6 +99,12 @@ of that axis is loaded: it learned goals in every orientation, so it has met til
 (``results/paper_tables.md``: 63.8% -> 90.0% on three rotations, six-sequence mean)."""
 
 
+def is_chain_aware(policy: Policy) -> bool:
+    """Whether ``policy`` is a one-axis variant trained from tilted starts (not a fallback)."""
+    spec = TASKS.get(policy.task)
+    return spec is not None and spec.start == "tilted" and spec.axis is not None
+
+
 def select_tilted(models: Mapping[str, Policy]) -> dict[str, Policy]:
     """axis -> the model that runs that axis's stages starting tilted ("auto").
 
@@ -113,7 +119,7 @@ def select_tilted(models: Mapping[str, Policy]) -> dict[str, Policy]:
         spec = TASKS.get(policy.task)
         if spec is None or name != policy.task:
             continue
-        if spec.start == "tilted" and spec.axis:
+        if spec.axis is not None and is_chain_aware(policy):
             out[spec.axis] = policy
         elif name == TILTED_FALLBACK:
             fallback = policy
@@ -265,14 +271,16 @@ class Planner:
 
         A stage that ``starts_tilted`` goes to ``tilted`` when it is a
         policy (a request's ``tilted_stages`` model), else, with "auto", to the axis's
-        chain-aware variant when one is loaded; every other stage to the plain primitive
-        (``plan`` has refused plans without one).
+        ``select_tilted`` model, and with "aware" to it only when it is the axis's
+        chain-aware variant (not the end-to-end fallback); every other stage to the plain
+        primitive (``plan`` has refused plans without one).
         """
         if current is not None and tilted != PLAIN_TILTED and starts_tilted(current):
             if not isinstance(tilted, str):
                 return tilted
-            if stage.axis in self.tilted:
-                return self.tilted[stage.axis]
+            chosen = self.tilted.get(stage.axis)
+            if chosen is not None and (tilted != AWARE_TILTED or is_chain_aware(chosen)):
+                return chosen
         policy = self.primitives.get(stage.axis)
         if policy is None:
             raise RequestError("axes", f"axes: no primitive for axis {stage.axis}; "

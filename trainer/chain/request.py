@@ -20,6 +20,10 @@ AUTO_TILTED = "auto"
 """``tilted_stages``: a tilted stage runs on ``planner.select_tilted``'s model, if any."""
 PLAIN_TILTED = "plain"
 """``tilted_stages``: every stage runs on its axis's plain primitive (the paper's chain)."""
+AWARE_TILTED = "aware"
+"""``tilted_stages``: a tilted stage runs on its axis's chain-aware variant when one is
+loaded, else on the plain primitive; never on an end-to-end model, so a row of chain-aware
+primitives is charged their budget only (#12)."""
 MODES = ("open_loop", "closed_loop", "converge")
 RECORDS = ("summary", "trajectory", "full")
 CHAINED = "chained"
@@ -74,8 +78,9 @@ class EpisodeRequest:
     tilted_stages: str = AUTO_TILTED
     """Who runs a chained stage that starts tilted (``planner.starts_tilted``): "auto" (the
     axis's chain-aware variant when one is loaded, else the end-to-end ``rotate-xyz`` when
-    it is, else the primitive: ``planner.select_tilted``), "plain" (always the primitive,
-    the paper's chain) or the name of a loaded end-to-end model, for every axis."""
+    it is, else the primitive: ``planner.select_tilted``), "aware" (the chain-aware variant
+    when loaded, else the primitive), "plain" (always the primitive, the paper's chain) or
+    the name of a loaded end-to-end model, for every axis."""
 
     def validate(self) -> None:
         """Refuse anything that would be unbounded work or an ambiguous episode."""
@@ -111,7 +116,8 @@ class EpisodeRequest:
                                          "end-to-end model")
         if not isinstance(self.tilted_stages, str) or not self.tilted_stages:
             raise RequestError("tilted_stages", f"tilted_stages must be '{AUTO_TILTED}', "
-                                                f"'{PLAIN_TILTED}' or a model's name")
+                                                f"'{AWARE_TILTED}', '{PLAIN_TILTED}' or a "
+                                                f"model's name")
 
     @property
     def total_budget(self) -> int:

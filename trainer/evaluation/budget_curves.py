@@ -90,6 +90,7 @@ from trainer.evaluation.paper_tables import (
     build_jobs,
     cell,
     check_run_args,
+    parse_sequences,
     run_jobs,
 )
 from trainer.evaluation.runners import Runner, make_runner
@@ -543,17 +544,6 @@ def format_points(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _sequences(text: str) -> list[str]:
-    if text == "all":
-        return list(PROPER)
-    out = [s.strip().replace("-", "") for s in text.split(",") if s.strip()]
-    bad = [s for s in out if s not in PROPER]
-    if bad or not out:
-        raise ValueError(f"--sequences takes 'all' or some of {', '.join(PROPER)}, "
-                         f"not {text!r}")
-    return out
-
-
 def cmd_budget_curves(args: argparse.Namespace,
                       runner_factory: Callable[..., Any] | None = None) -> int:
     """The CLI entry; ``runner_factory`` (same signature as ``make_runner``) swaps the backend."""
@@ -561,7 +551,7 @@ def cmd_budget_curves(args: argparse.Namespace,
     budgets = [parse_steps(b) for b in args.budgets.split(",")] if args.budgets else None
     doc = run_budget_curves(
         args.models, args.out, suites=SUITES if args.suite == "both" else (args.suite,),
-        sequences=_sequences(args.sequences), limit=args.limit, choice=args.choice,
+        sequences=parse_sequences(args.sequences), limit=args.limit, choice=args.choice,
         shares=args.shares, budgets=budgets, variant=CHAINED_VARIANTS[args.variant],
         steps_per_stage=args.steps_per_stage, backend=args.backend, workers=args.workers,
         address=args.address, chunk=args.chunk, testset=args.testset,

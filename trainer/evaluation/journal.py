@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from trainer.files import versions
+from trainer.files import cpuinfo_field, versions
 
 log = logging.getLogger(__name__)
 
@@ -106,15 +106,7 @@ def cpu_platform() -> dict[str, str]:
 
     import torch
 
-    vendor = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("vendor_id"):
-                vendor = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"machine": platform.machine(), "vendor": vendor,
+    return {"machine": platform.machine(), "vendor": cpuinfo_field("vendor_id") or "unknown",
             "simd": torch.backends.cpu.get_cpu_capability()}
 
 

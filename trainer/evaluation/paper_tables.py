@@ -46,12 +46,18 @@ from pathlib import Path
 from typing import Any
 
 from trainer.backends import BACKENDS, default_workers
-from trainer.chain.request import AUTO_TILTED, CHAINED, PLAIN_TILTED, EpisodeRequest
+from trainer.chain.request import (
+    AUTO_TILTED,
+    AWARE_TILTED,
+    CHAINED,
+    PLAIN_TILTED,
+    EpisodeRequest,
+)
 from trainer.evaluation import journal, losses
 from trainer.evaluation.runners import Runner, available_models, make_runner, run_requests
 from trainer.evaluation.testset import DEFAULT_PATH, PROPER, Case, load_testset
 from trainer.files import sha256_file, versions
-from trainer.hand.constants import PRIMITIVE_AXES
+from trainer.hand.constants import PRIMITIVE_AXES, TASKS
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +83,8 @@ CASES = "paper_tables.cases.jsonl.gz"
 """Every per-case row of the last run (committed: it also resumes the next run)."""
 JOURNAL = "paper_tables.journal.jsonl"
 """Finished episodes, appended as they come (``journal``); not committed."""
+BY_E2E = "e2e"
+"""``Variant.tilted`` of a hybrid row: the suite's end-to-end model runs the tilted stages."""
 
 
 @dataclass(frozen=True)
@@ -90,9 +98,10 @@ class Variant:
     split_large: bool = False
     stages: int = 3
     """End-to-end budget in stage budgets (3 = the chain's total, 1 = one stage's)."""
-    tilted_by_e2e: bool = False
-    """Chained, with the suite's end-to-end model on the stages that start tilted
-    (``EpisodeRequest.tilted_stages``); the plain rows say "plain": the paper's chain."""
+    tilted: str = PLAIN_TILTED
+    """Who runs a chained stage that starts tilted (``EpisodeRequest.tilted_stages``):
+    "plain" (the paper's chain), "aware" (the loaded chain-aware variants, #12) or
+    ``BY_E2E`` (the suite's end-to-end model: a hybrid, charged its budget too)."""
 
     def label(self, sequence: str, steps_per_stage: int) -> str:
         if self.policy != CHAINED:
@@ -100,7 +109,9 @@ class Variant:
         extras = [t for t, on in (("closed loop", self.mode == "closed_loop"),
                                   ("converging", self.mode == "converge"),
                                   ("split large", self.split_large),
-                                  ("e2e on tilted stages", self.tilted_by_e2e)) if on]
+                                  ("chain-aware on tilted stages",
+                                   self.tilted == AWARE_TILTED),
+                                  ("e2e on tilted stages", self.tilted == BY_E2E)) if on]
         name = "-".join(sequence)
         return f"{name} ({', '.join(extras)})" if extras else name
 
@@ -111,15 +122,17 @@ CLOSED = Variant("closed", mode="closed_loop")
 CLOSED_SPLIT = Variant("closed+split", mode="closed_loop", split_large=True)
 CONVERGE = Variant("converge", mode="converge")
 CONVERGE_SPLIT = Variant("converge+split", mode="converge", split_large=True)
-OPEN_HYBRID = Variant("open+e2e", tilted_by_e2e=True)
-CONVERGE_HYBRID = Variant("converge+e2e", mode="converge", tilted_by_e2e=True)
+OPEN_AWARE = Variant("open+aware", tilted=AWARE_TILTED)
+CONVERGE_AWARE = Variant("converge+aware", mode="converge", tilted=AWARE_TILTED)
+OPEN_HYBRID = Variant("open+e2e", tilted=BY_E2E)
+CONVERGE_HYBRID = Variant("converge+e2e", mode="converge", tilted=BY_E2E)
 E2E_FULL = Variant("e2e-3", policy="e2e", stages=3)
 E2E_ONE = Variant("e2e-1", policy="e2e", stages=1)
 
 
 def choose_variants(split_large: bool = False, closed_loop: bool = False,
                     all_variants: bool = False, converge: bool = False,
-                    hybrid: bool = False) -> list[Variant]:
+                    hybrid: bool = False, aware: bool = False) -> list[Variant]:
     """Open loop and both end-to-end budgets always; the rest when flagged."""
     out = [OPEN]
     if split_large or all_variants:
@@ -132,6 +145,8 @@ def choose_variants(split_large: bool = False, closed_loop: bool = False,
         out.append(CONVERGE)
     if all_variants:
         out.append(CONVERGE_SPLIT)
+    if aware or all_variants:
+        out += [OPEN_AWARE, CONVERGE_AWARE]
     if hybrid or all_variants:
         out += [OPEN_HYBRID, CONVERGE_HYBRID]
     return [*out, E2E_FULL, E2E_ONE]
@@ -140,7 +155,7 @@ def choose_variants(split_large: bool = False, closed_loop: bool = False,
 def variants_from_args(args: argparse.Namespace) -> list[Variant]:
     """The rows ``paper-tables`` (here or through the service) was asked for."""
     return choose_variants(args.split_large, args.closed_loop, args.all_variants, args.converge,
-                           args.hybrid)
+                           args.hybrid, args.aware)
 
 
 @dataclass(frozen=True)
@@ -162,18 +177,28 @@ def _e2e_model(models: dict[str, dict[str, Any]], suite: str) -> str | None:
     return task if task in names else (names[0] if names else None)
 
 
+def _chain_aware(name: str, model: dict[str, Any]) -> bool:
+    """A loaded chain-aware variant the executor uses ("auto"/"aware": named after its task)."""
+    spec = TASKS.get(model["task"])
+    return spec is not None and spec.start == "tilted" and name == model["task"]
+
+
 def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dict[str, Any]],
                steps_per_stage: int = 100) -> tuple[list[Job], list[str]]:
     """Every (variant, case) the loaded models can run, and notes on what they cannot."""
     axes = {PRIMITIVE_AXES[m["task"]] for m in models.values() if m["task"] in PRIMITIVE_AXES}
-    # a chained row may run any loaded model but an end-to-end one (its tilted stages are
-    # "plain"); a hybrid row adds its end-to-end model's hash below
-    chain_hashes = [m["sha256"] for m in models.values()
-                    if m["task"] not in SUITE_E2E_TASK.values()]
+    # a row's digest names the models it can run: a plain chained row the primitives only,
+    # so loading a chain-aware variant or an end-to-end model re-runs none of it
+    primitive_hashes = [m["sha256"] for m in models.values() if m["task"] in PRIMITIVE_AXES]
+    aware_hashes = [m["sha256"] for name, m in models.items() if _chain_aware(name, m)]
     jobs, notes = [], []
     for variant in variants:
+        if variant.tilted == AWARE_TILTED and not aware_hashes:
+            notes.append(f"no chain-aware model (e.g. rotate-z-tilted): {variant.name} rows "
+                         f"skipped")
+            continue
         for suite in sorted({c.suite for c in cases}):
-            needs_e2e = variant.policy != CHAINED or variant.tilted_by_e2e
+            needs_e2e = variant.policy != CHAINED or variant.tilted == BY_E2E
             suite_e2e = _e2e_model(models, suite) if needs_e2e else None
             if needs_e2e and suite_e2e is None:
                 note = (f"no {SUITE_E2E_TASK[suite]} model: end-to-end and hybrid rows of "
@@ -194,11 +219,13 @@ def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dic
                     policy=e2e or CHAINED, mode=variant.mode, split_large=variant.split_large,
                     steps_per_stage=steps_per_stage, record="summary",
                     budget=variant.stages * steps_per_stage if e2e else None,
-                    tilted_stages=suite_e2e if variant.tilted_by_e2e and suite_e2e
-                    else PLAIN_TILTED if variant.policy == CHAINED else AUTO_TILTED)
+                    tilted_stages=(suite_e2e if variant.tilted == BY_E2E and suite_e2e
+                                   else variant.tilted if variant.policy == CHAINED
+                                   else AUTO_TILTED))
                 request.validate()  # here, not in a worker halfway through the run
-                hashes = [models[e2e]["sha256"]] if e2e else chain_hashes + (
-                    [models[suite_e2e]["sha256"]] if variant.tilted_by_e2e and suite_e2e else [])
+                hashes = ([models[e2e]["sha256"]] if e2e else primitive_hashes
+                          + (aware_hashes if variant.tilted == AWARE_TILTED else [])
+                          + ([models[suite_e2e]["sha256"]] if suite_e2e else []))
                 jobs.append(Job(variant, case, request,
                                 journal.job_digest(request, case.case_id, hashes)))
     return jobs, notes
@@ -351,6 +378,7 @@ def plot(tables: dict[str, list[dict[str, Any]]], path: Path) -> None:
 def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir: str | Path, *,
                      parallel: int = 1, testset: str | Path | None = None,
                      limit: int | None = None, variants: list[Variant] | None = None,
+                     sequences: Sequence[str] = PROPER,
                      steps_per_stage: int = 100, chunk: int = DEFAULT_CHUNK,
                      progress: bool = True, extra_meta: dict[str, Any] | None = None,
                      resume: bool = True) -> dict[str, Any]:
@@ -364,7 +392,7 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     """
     variants = variants or choose_variants()
     path = Path(testset) if testset is not None else DEFAULT_PATH
-    cases = load_testset(path, limit)
+    cases = [c for c in load_testset(path, limit) if c.sequence in sequences]
     jobs, notes = build_jobs(cases, variants, models, steps_per_stage)
     for note in notes:
         log.warning(note)
@@ -376,7 +404,7 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     tables = summarize(rows, variants, steps_per_stage)
     loss_entries = losses.breakdown(rows, [v.name for v in variants if v.policy == CHAINED])
     meta = {"testset": path.name, "testset_sha256": sha256_file(path), "cases": len(cases),
-            "limit": limit, "steps_per_stage": steps_per_stage,
+            "limit": limit, "sequences": list(sequences), "steps_per_stage": steps_per_stage,
             "variants": [v.name for v in variants], "models": models, "notes": notes,
             "episodes": len(rows), "env_steps": sum(r["steps"] for r in rows),
             "reused": sum(j.digest in done for j in jobs),
@@ -392,6 +420,18 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     if tables:
         plot(tables, out / "paper_tables.png")
     return doc
+
+
+def parse_sequences(text: str) -> list[str]:
+    """``--sequences``: "all" or comma-separated proper sequences ("zyz,z-x-z")."""
+    if text == "all":
+        return list(PROPER)
+    out = [s.strip().replace("-", "") for s in text.split(",") if s.strip()]
+    bad = [s for s in out if s not in PROPER]
+    if bad or not out:
+        raise ValueError(f"--sequences takes 'all' or some of {', '.join(PROPER)}, "
+                         f"not {text!r}")
+    return out
 
 
 def command_line(package: str, argv: Sequence[str]) -> str:
@@ -413,13 +453,15 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
                      ) -> int:
     """The CLI entry; ``runner_factory`` (same signature as ``make_runner``) swaps the backend."""
     check_run_args(args)
+    sequences = parse_sequences(args.sequences)
     models = available_models(args.models)
     variants = variants_from_args(args)
     factory = runner_factory or make_runner
     with factory(args.backend, args.models, args.workers, args.address) as (runner, parallel):
         doc = run_paper_tables(
             models, runner, args.out, parallel=parallel, testset=args.testset, limit=args.limit,
-            variants=variants, steps_per_stage=args.steps_per_stage, chunk=args.chunk,
+            variants=variants, sequences=sequences, steps_per_stage=args.steps_per_stage,
+            chunk=args.chunk,
             progress=not args.no_progress, resume=not args.fresh,
             extra_meta={"backend": args.backend, "workers": args.workers, "versions": versions(),
                         "command": command_line("trainer", getattr(args, "argv", []))})
@@ -459,8 +501,15 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--hybrid", action="store_true",
                    help="add open loop and converge with the suite's end-to-end model on the "
                         "stages that start tilted")
+    p.add_argument("--aware", action="store_true",
+                   help="add open loop and converge with the loaded chain-aware variants "
+                        "(rotate-z-tilted) on the stages that start tilted")
     p.add_argument("--all-variants", action="store_true",
-                   help="split, closed loop, converge, each with split, and the hybrids")
+                   help="split, closed loop, converge, each with split, the chain-aware rows "
+                        "and the hybrids")
+    p.add_argument("--sequences", default="all",
+                   help="comma-separated proper sequences (zyz,zxz) or all: the chained rows "
+                        "and the cases of every row")
     add_run_arguments(p)
     p.set_defaults(func=cmd_paper_tables)
     return p

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from trainer.files import cpuinfo_field
 from trainer.hand.constants import ACTION_DIM, GOAL_DIM, OBS_DIM
 from trainer.her.config import TrainConfig
 from trainer.her.networks import Actor, Critic, preprocess
@@ -45,13 +46,8 @@ on the AMX machine the presets were measured on it took 0.65x."""
 
 def native_bf16(cpuinfo: str | Path = "/proc/cpuinfo") -> bool | None:
     """Whether this CPU multiplies bfloat16 natively; None where it cannot be told."""
-    try:
-        text = Path(cpuinfo).read_text()
-    except OSError:
-        return None
-    flags = next((line.split(":", 1)[1].split() for line in text.splitlines()
-                  if line.startswith("flags")), None)
-    return None if flags is None else any(f in flags for f in BF16_FLAGS)
+    flags = cpuinfo_field("flags", cpuinfo)
+    return None if flags is None else any(f in flags.split() for f in BF16_FLAGS)
 
 
 class DDPGLearner:
