@@ -87,9 +87,11 @@ def test_flags_choose_the_row_families_and_converge_rows_say_so():
     assert names(converge=True) == ["open", "converge", "e2e-3", "e2e-1"]
     assert names(all_variants=True) == ["open", "split", "closed", "closed+split", "converge",
                                         "converge+split", "open+aware", "converge+aware",
-                                        "open+e2e", "converge+e2e", "e2e-3", "e2e-1"]
+                                        "converge+auto", "open+e2e", "converge+e2e", "e2e-3",
+                                        "e2e-1"]
     assert names(hybrid=True) == ["open", "open+e2e", "converge+e2e", "e2e-3", "e2e-1"]
-    assert names(aware=True) == ["open", "open+aware", "converge+aware", "e2e-3", "e2e-1"]
+    assert names(aware=True) == ["open", "open+aware", "converge+aware", "converge+auto",
+                                 "e2e-3", "e2e-1"]
     assert CONVERGE.label("zyz", 100) == "z-y-z (converging)"
 
 
@@ -191,11 +193,16 @@ def test_a_retrained_model_reruns_the_rows_that_use_it_only(models_dir):
 
 
 def test_chain_aware_rows_name_the_variant_and_loading_it_reruns_no_other_row(models_dir):
-    from trainer.evaluation.paper_tables import CONVERGE_AWARE, CONVERGE_HYBRID, OPEN_AWARE
+    from trainer.evaluation.paper_tables import (
+        CONVERGE_AUTO,
+        CONVERGE_AWARE,
+        CONVERGE_HYBRID,
+        OPEN_AWARE,
+    )
 
     models = available_models(models_dir)
     cases = [c for c in load_testset(limit=1) if c.suite == "xyz"][:3]
-    variants = [OPEN, OPEN_AWARE, CONVERGE_AWARE, CONVERGE_HYBRID, E2E_FULL]
+    variants = [OPEN, OPEN_AWARE, CONVERGE_AWARE, CONVERGE_AUTO, CONVERGE_HYBRID, E2E_FULL]
     jobs, notes = build_jobs(cases, variants, models, SPS)
     assert {j.variant.name for j in jobs} == {"open", "converge+e2e", "e2e-3"}
     assert "no chain-aware model (e.g. rotate-z-tilted): open+aware rows skipped" in notes
@@ -206,9 +213,19 @@ def test_chain_aware_rows_name_the_variant_and_loading_it_reruns_no_other_row(mo
     assert not notes
     assert {j.variant.name: j.request.tilted_stages for j in more} == {
         "open": "plain", "open+aware": "aware", "converge+aware": "aware",
-        "converge+e2e": "rotate-xyz", "e2e-3": "auto"}
+        "converge+auto": "auto", "converge+e2e": "rotate-xyz", "e2e-3": "auto"}
     before = {j.key: j.digest for j in jobs}
     assert all(before[j.key] == j.digest for j in more if j.key in before)
+
+    def changed(name: str) -> set[str]:
+        both = {**models, "rotate-z-tilted": aware}
+        again, _ = build_jobs(cases, variants, {**both, name: {**both[name], "sha256": "0" * 64}},
+                              SPS)
+        return {j.variant.name for j, k in zip(more, again, strict=True) if j.digest != k.digest}
+
+    # the service's default (auto) runs rotate-xyz where no variant is loaded: it counts
+    assert changed("rotate-z-tilted") == {"open+aware", "converge+aware", "converge+auto"}
+    assert changed("rotate-xyz") == {"converge+auto", "converge+e2e", "e2e-3"}
     # a copy under another name is not what "aware" runs, so it is no chain-aware model
     _, notes = build_jobs(cases, [OPEN_AWARE], {**models, "spare": aware}, SPS)
     assert notes and "open+aware rows skipped" in notes[0]

@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Any
 
 from trainer.backends import BACKENDS, default_workers
+from trainer.chain.planner import TILTED_FALLBACK
 from trainer.chain.request import (
     AUTO_TILTED,
     AWARE_TILTED,
@@ -100,8 +101,9 @@ class Variant:
     """End-to-end budget in stage budgets (3 = the chain's total, 1 = one stage's)."""
     tilted: str = PLAIN_TILTED
     """Who runs a chained stage that starts tilted (``EpisodeRequest.tilted_stages``):
-    "plain" (the paper's chain), "aware" (the loaded chain-aware variants, #12) or
-    ``BY_E2E`` (the suite's end-to-end model: a hybrid, charged its budget too)."""
+    "plain" (the paper's chain), "aware" (the loaded chain-aware variants, #12), "auto"
+    (those, else ``rotate-xyz``: what ``/episode`` does by default) or ``BY_E2E`` (the
+    suite's end-to-end model: a hybrid, charged its budget too)."""
 
     def label(self, sequence: str, steps_per_stage: int) -> str:
         if self.policy != CHAINED:
@@ -111,6 +113,7 @@ class Variant:
                                   ("split large", self.split_large),
                                   ("chain-aware on tilted stages",
                                    self.tilted == AWARE_TILTED),
+                                  ("auto on tilted stages", self.tilted == AUTO_TILTED),
                                   ("e2e on tilted stages", self.tilted == BY_E2E)) if on]
         name = "-".join(sequence)
         return f"{name} ({', '.join(extras)})" if extras else name
@@ -124,6 +127,8 @@ CONVERGE = Variant("converge", mode="converge")
 CONVERGE_SPLIT = Variant("converge+split", mode="converge", split_large=True)
 OPEN_AWARE = Variant("open+aware", tilted=AWARE_TILTED)
 CONVERGE_AWARE = Variant("converge+aware", mode="converge", tilted=AWARE_TILTED)
+CONVERGE_AUTO = Variant("converge+auto", mode="converge", tilted=AUTO_TILTED)
+"""The service's default episode: chain-aware variants, and rotate-xyz where none is."""
 OPEN_HYBRID = Variant("open+e2e", tilted=BY_E2E)
 CONVERGE_HYBRID = Variant("converge+e2e", mode="converge", tilted=BY_E2E)
 E2E_FULL = Variant("e2e-3", policy="e2e", stages=3)
@@ -146,7 +151,7 @@ def choose_variants(split_large: bool = False, closed_loop: bool = False,
     if all_variants:
         out.append(CONVERGE_SPLIT)
     if aware or all_variants:
-        out += [OPEN_AWARE, CONVERGE_AWARE]
+        out += [OPEN_AWARE, CONVERGE_AWARE, CONVERGE_AUTO]
     if hybrid or all_variants:
         out += [OPEN_HYBRID, CONVERGE_HYBRID]
     return [*out, E2E_FULL, E2E_ONE]
@@ -191,9 +196,12 @@ def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dic
     # so loading a chain-aware variant or an end-to-end model re-runs none of it
     primitive_hashes = [m["sha256"] for m in models.values() if m["task"] in PRIMITIVE_AXES]
     aware_hashes = [m["sha256"] for name, m in models.items() if _chain_aware(name, m)]
+    fallback = models.get(TILTED_FALLBACK)
+    auto_hashes = aware_hashes + ([fallback["sha256"]] if fallback is not None
+                                  and fallback["task"] == TILTED_FALLBACK else [])
     jobs, notes = [], []
     for variant in variants:
-        if variant.tilted == AWARE_TILTED and not aware_hashes:
+        if variant.tilted in (AWARE_TILTED, AUTO_TILTED) and not aware_hashes:
             notes.append(f"no chain-aware model (e.g. rotate-z-tilted): {variant.name} rows "
                          f"skipped")
             continue
@@ -224,7 +232,8 @@ def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dic
                                    else AUTO_TILTED))
                 request.validate()  # here, not in a worker halfway through the run
                 hashes = ([models[e2e]["sha256"]] if e2e else primitive_hashes
-                          + (aware_hashes if variant.tilted == AWARE_TILTED else [])
+                          + {AWARE_TILTED: aware_hashes, AUTO_TILTED: auto_hashes}.get(
+                              variant.tilted, [])
                           + ([models[suite_e2e]["sha256"]] if suite_e2e else []))
                 jobs.append(Job(variant, case, request,
                                 journal.job_digest(request, case.case_id, hashes)))
@@ -503,7 +512,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "stages that start tilted")
     p.add_argument("--aware", action="store_true",
                    help="add open loop and converge with the loaded chain-aware variants "
-                        "(rotate-z-tilted) on the stages that start tilted")
+                        "(rotate-z-tilted) on the stages that start tilted, and converge "
+                        "with 'auto' (the service's default)")
     p.add_argument("--all-variants", action="store_true",
                    help="split, closed loop, converge, each with split, the chain-aware rows "
                         "and the hybrids")
