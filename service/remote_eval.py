@@ -115,6 +115,7 @@ def paper_tables_main(argv: Sequence[str]) -> int:
         parser.error("--workers and --chunk must be positive")
     try:
         sequences = parse_sequences(args.sequences)
+        variants = variants_from_args(args)
     except ValueError as exc:
         parser.error(str(exc))
     runner = HttpEpisodeRunner(args.url, api_key=args.api_key, concurrency=1,
@@ -123,7 +124,7 @@ def paper_tables_main(argv: Sequence[str]) -> int:
         models = remote_models(runner.client)
         doc = run_paper_tables(
             models, runner, args.out, parallel=args.workers, testset=args.testset,
-            limit=args.limit, variants=variants_from_args(args), sequences=sequences,
+            limit=args.limit, variants=variants, sequences=sequences,
             steps_per_stage=args.steps_per_stage, chunk=args.chunk,
             progress=not args.no_progress, resume=not args.fresh,
             extra_meta={"backend": "http", "url": args.url, "workers": args.workers,

@@ -15,6 +15,7 @@ from trainer.chain.planner import (
     MIN_STAGE_ANGLE,
     UNMEASURED_SUCCESS,
     Planner,
+    halves_pay,
     kept,
     likeliest_rule,
     select_primitives,
@@ -213,6 +214,36 @@ def test_unmeasured_primitives_make_the_likeliest_rule_prefer_fewer_stages():
     chosen = rule(target, IDENTITY, PROPER_SEQUENCES)
     n = len([s for s in decompose(target, IDENTITY, chosen).stages if abs(s.angle) >= 0.05])
     assert n == 2 and UNMEASURED_SUCCESS < 1.0  # x-z-x does it in two, a-b-a others in three
+
+
+def test_a_turn_is_halved_only_where_two_half_turns_are_measured_likelier():
+    # the plain rotate-z's shape: sure up to a quarter turn, 91% beyond
+    z = _measured("z", (1.0, 1.0, 0.91, 0.91))
+    assert [a for a in (0.6, 1.2, 1.5, 1.7, 2.4, 2.9, -2.9, np.pi) if halves_pay(z, a)] == [
+        1.7, 2.4, 2.9, -2.9, np.pi]
+    # rotate-y's shape: 0.98 squared is no surer than 0.94 by more than the bins' noise
+    assert not any(halves_pay(_measured("y", (0.98, 0.98, 0.95, 0.94)), a)
+                   for a in np.linspace(0.1, np.pi, 12))
+    stale = _measured("z", (1.0, 1.0, 0.91, 0.91), sha="1" * 64)  # of other weights
+    e2e = Stub("rotate-xyz", "rotate-xyz", None, manifest=z.manifest)  # bins of any goal
+    assert not halves_pay(stale, 2.9) and not halves_pay(e2e, 2.9)
+    assert not halves_pay(Stub("rotate-z", "rotate-z", "z"), 2.9)  # unmeasured
+
+
+def test_a_halved_stage_is_two_moves_the_second_to_the_stage_s_own_goal():
+    prims = {"z": _measured("z", (1.0, 1.0, 0.91, 0.91)), "x": _measured("x", (0.9,) * 4)}
+    p = Planner(prims)
+    start = quat_from_axis_angle("x", 0.05)  # settled slightly off flat
+    z_turn = decompose(quat_mul(quat_from_axis_angle("z", 2.8), start), start, "zxz").stages
+    assert [s.axis for s in z_turn] == ["z"]
+    first, second = p.moves(z_turn[0], start)
+    assert first.axis == second.axis == "z"
+    assert first.angle == pytest.approx(1.4) and second.angle == pytest.approx(1.4)
+    assert np.allclose(first.goal, quat_mul(quat_from_axis_angle("z", 1.4), start))
+    assert second.goal == z_turn[0].goal  # wherever the first half ended
+    assert p.moves(first, start) == (first,)  # 1.4 rad: one turn is sure already
+    x_turn = decompose(quat_mul(quat_from_axis_angle("x", 2.8), start), start, "xzx").stages
+    assert p.moves(x_turn[0], start) == (x_turn[0],)  # a flat table never halves
 
 
 def test_a_stage_that_starts_tilted_goes_to_the_chain_aware_variant():

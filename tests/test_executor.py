@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -449,3 +450,28 @@ def test_closed_loop_with_missing_primitives_ends_as_a_failure_with_a_reason(z_o
     assert b.reason is None and b.steps == 30 and all(s.axis == "z" for s in b.stages)
     assert c.reason is None and [s.axis for s in c.stages] == ["z"]
     assert _same(a, z_only.run(stopped)) and _same(b, z_only.run(runs_on))
+
+
+def test_converge_halves_a_turn_its_primitive_is_measured_to_make_better_in_halves(
+        models, tiny_models):
+    z = Policy.load(tiny_models / "rotate-z")  # its own manifest: the fixtures' stay clean
+    edges = np.linspace(0.0, np.pi, 5)
+    z.manifest["evaluations"] = {"rotate-z": {"sha256": z.sha256, "bins": [
+        {"goal_angle": [lo, hi], "episodes": 50, "success_rate": r}
+        for lo, hi, r in zip(edges[:-1], edges[1:], (1.0, 1.0, 0.91, 0.91), strict=True)]}}
+    measured = Executor({**models, "rotate-z": z})
+    turn = quat_from_axis_angle("z", 2.8)
+    req = EpisodeRequest(rotation=turn, sequence="zxz", steps_per_stage=SPS, seed=3,
+                         mode="converge")
+    rec = measured.run(req)
+    whole = decompose(rec.target, rec.initial, "zxz").stages[0]
+    assert whole.axis == "z" and abs(whole.angle) > 2.7
+    first, second = rec.stages[:2]
+    assert first.axis == second.axis == "z" and first.attempt == second.attempt == 0
+    assert first.angle == pytest.approx(whole.angle / 2)
+    assert angle_between(np.array(first.goal), np.array(rec.initial)) == pytest.approx(
+        abs(whole.angle) / 2)
+    assert second.goal == whole.goal  # no re-plan between the halves
+    # open loop is the paper's chain: it never halves; unmeasured primitives never do
+    assert measured.run(replace(req, mode="open_loop")).stages[0].angle == whole.angle
+    assert Executor(models).run(req).stages[0].angle == pytest.approx(whole.angle)

@@ -247,3 +247,22 @@ def test_sequences_narrow_every_row_and_a_bad_one_is_refused(models_dir, tmp_pat
     assert main(["paper-tables", "--models", str(models_dir), "--sequences", "zyx",
                  "--out", str(tmp_path / "bad")]) == 2
     assert "--sequences takes 'all' or some of" in capsys.readouterr().err
+
+
+def test_rows_run_exactly_the_named_families_and_a_bad_name_is_refused(models_dir, tmp_path,
+                                                                      capsys):
+    out = tmp_path / "rows"
+    rc = main(["paper-tables", "--models", str(models_dir), "--limit", "1", "--workers", "1",
+               "--steps-per-stage", str(SPS), "--out", str(out), "--no-progress",
+               "--sequences", "zyz", "--rows", "converge,open,converge"])
+    assert rc == 0
+    doc = json.loads((out / "paper_tables.json").read_text())
+    assert doc["meta"]["variants"] == ["converge", "open"]  # no end-to-end rows unasked
+    rows = read_rows(out / CASES)
+    n = sum(c.sequence == "zyz" for c in load_testset(limit=1))
+    assert sorted({r["variant"] for r in rows}) == ["converge", "open"] and len(rows) == 2 * n
+    assert main(["paper-tables", "--models", str(models_dir), "--rows", "converge+magic",
+                 "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err
+    assert "--rows takes some of" in err and "converge+aware" in err
+    assert not (tmp_path / "bad").exists()  # refused before any work

@@ -120,6 +120,15 @@ def test_paper_tables_over_http_equal_the_local_run(server, executor, tmp_path):
     assert remote["cases"] == local["cases"] and remote["tables"] == local["tables"]
 
 
+def test_remote_paper_tables_refuse_an_unknown_row_before_any_request(capsys):
+    from service.__main__ import main
+
+    with pytest.raises(SystemExit) as exc:  # no server: refused while parsing
+        main(["paper-tables", "--url", "http://127.0.0.1:9", "--rows", "open,best"])
+    assert exc.value.code == 2
+    assert "--rows takes some of" in capsys.readouterr().err
+
+
 def test_healthz_is_fast_while_the_pool_is_saturated(server):
     body = {"rotation": ROT, "steps_per_stage": 150, "record": "summary"}
     codes: list[int] = []

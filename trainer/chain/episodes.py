@@ -220,6 +220,9 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
 
     - a stage ends as soon as its goal has held for ``HOLD_STEPS`` steps, so what a
       quick stage leaves of its ``steps_per_stage`` goes to later stages;
+    - a stage whose policy is measured likelier to make it as two half turns runs as
+      those two (``planner.moves``: the plain rotate-z beyond a quarter turn), each with
+      its own ``steps_per_stage``, and the re-plan comes after both;
     - after every stage the rest is re-planned with the sequence the loaded primitives
       most likely complete (``planner.likeliest_rule``: their measured success by
       angle), not the request's; a re-plan's leading stages under the success bar wait
@@ -235,11 +238,14 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
     budget = req.total_budget
     attempt = 0
     while plan and budget > 0:
-        steps, dropped, obs = yield from run.planned_stage(
-            planner, plan[0], min(req.steps_per_stage, budget), obs, attempt, HOLD_STEPS)
-        budget -= steps
-        if dropped:
-            return sequence, True, None
+        for move in planner.moves(plan[0], run.env.cube_pose()[3:], run.tilted):
+            if budget <= 0:
+                break
+            steps, dropped, obs = yield from run.planned_stage(
+                planner, move, min(req.steps_per_stage, budget), obs, attempt, HOLD_STEPS)
+            budget -= steps
+            if dropped:
+                return sequence, True, None
         current = run.env.cube_pose()[3:]
         if angle_between(current, target) < SUCCESS_THRESHOLD:
             break

@@ -14,12 +14,13 @@ axis the goal does not need.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from trainer.chain.request import AUTO_TILTED, AWARE_TILTED, PLAIN_TILTED, EpisodeRequest
-from trainer.hand.constants import PRIMITIVE_AXES, TASKS
+from trainer.hand.constants import PRIMITIVE_AXES, TASKS, is_chain_aware
 from trainer.rotation.decompose import (
     ANGLE_TOL,
     PROPER_SEQUENCES,
@@ -27,6 +28,7 @@ from trainer.rotation.decompose import (
     Stage,
     axis_name,
     decompose,
+    first_half,
 )
 from trainer.rotation.quaternion import SUCCESS_THRESHOLD, tipped
 from trainer.rotation.validation import RequestError
@@ -99,12 +101,6 @@ of that axis is loaded: it learned goals in every orientation, so it has met til
 (``results/paper_tables.md``: 63.8% -> 90.0% on three rotations, six-sequence mean)."""
 
 
-def is_chain_aware(policy: Policy) -> bool:
-    """Whether ``policy`` is a one-axis variant trained from tilted starts (not a fallback)."""
-    spec = TASKS.get(policy.task)
-    return spec is not None and spec.start == "tilted" and spec.axis is not None
-
-
 def select_tilted(models: Mapping[str, Policy]) -> dict[str, Policy]:
     """axis -> the model that runs that axis's stages starting tilted ("auto").
 
@@ -119,7 +115,7 @@ def select_tilted(models: Mapping[str, Policy]) -> dict[str, Policy]:
         spec = TASKS.get(policy.task)
         if spec is None or name != policy.task:
             continue
-        if spec.axis is not None and is_chain_aware(policy):
+        if spec.axis is not None and is_chain_aware(policy.task):
             out[spec.axis] = policy
         elif name == TILTED_FALLBACK:
             fallback = policy
@@ -146,6 +142,37 @@ def success_by_angle(policy: Policy) -> list[tuple[float, float, float]]:
             for b in record.get("bins", []) if b.get("episodes")]
 
 
+def rate_at(table: Sequence[tuple[float, float, float]], angle: float) -> float | None:
+    """The measured success at |angle| from ``success_by_angle``'s bins (None: no bin has it).
+
+    The top bin ends at pi, so a turn a float's width over it still counts as in it."""
+    a = abs(angle)
+    for lo, hi, rate in table:
+        if lo <= a < hi or (a >= hi and hi >= np.pi - ANGLE_TOL):
+            return rate
+    return None
+
+
+HALVING_GAIN = 0.05
+"""How much likelier (absolute success) two half turns must be measured than one whole
+before ``converge`` halves a stage: over the bins' own noise (about 0.04 for a 0.92 rate
+on 50 episodes), so a flat table (rotate-x, rotate-y) never halves on a coin's toss."""
+
+
+def halves_pay(policy: Policy, angle: float) -> bool:
+    """Whether ``policy`` is measured likelier to make two turns of angle/2 than one of angle.
+
+    The plain rotate-z succeeds at every held-out goal up to a quarter turn and at 91-92%
+    beyond (its manifest), so a turn of 2.9 rad is better made as two of 1.45. Only one-axis
+    models: their bins measure turns about that axis, an end-to-end model's do not.
+    """
+    if policy.axis is None:
+        return False
+    table = success_by_angle(policy)
+    whole, half = rate_at(table, angle), rate_at(table, angle / 2)
+    return whole is not None and half is not None and half * half >= whole + HALVING_GAIN
+
+
 def likeliest_rule(primitives: Mapping[str, Policy]) -> SequenceRule:
     """An "auto" rule: among the plans with the fewest stages of at least the success bar,
     the one the loaded primitives most likely complete.
@@ -163,13 +190,10 @@ def likeliest_rule(primitives: Mapping[str, Policy]) -> SequenceRule:
     tables = {axis: success_by_angle(p) for axis, p in primitives.items()}
 
     def p_stage(axis: str, angle: float) -> float:
-        a = abs(angle)
-        if a < MIN_STAGE_ANGLE:
+        if abs(angle) < MIN_STAGE_ANGLE:
             return 1.0
-        for lo, hi, rate in tables.get(axis, []):
-            if lo <= a < hi or (a >= hi and hi >= np.pi - ANGLE_TOL):
-                return rate
-        return UNMEASURED_SUCCESS if axis in tables else 0.0
+        rate = rate_at(tables.get(axis, []), angle)
+        return (UNMEASURED_SUCCESS if axis in tables else 0.0) if rate is None else rate
 
     def key(target: object, initial: object, name: str) -> tuple[bool, int, float]:
         """Smaller is better: runnable at all, then fewer large stages, then likelier."""
@@ -265,6 +289,22 @@ class Planner:
                                       f"loaded: {self.loaded()}")
         return dec.sequence, stages
 
+    def moves(self, stage: Stage, current: np.ndarray, tilted: Policy | str = AUTO_TILTED
+              ) -> tuple[Stage, ...]:
+        """``stage`` as ``converge`` runs it from ``current``: two half turns, the second to
+        the stage's own goal, when the policy that would run it makes them likelier than one
+        (``halves_pay``); else the stage itself.
+
+        Both halves run before the next re-plan: re-planned half way, the likeliest rule
+        took another sequence's route from there (z-x-z's large x turn instead of the rest of
+        z-y-z's z), and four of five three-rotation goals lost that way dropped the cube.
+        """
+        policy = self.primitive(stage, current, tilted)
+        if not halves_pay(policy, stage.angle):
+            return (stage,)
+        half = first_half(stage, current)
+        return half, replace(half, angle=stage.angle - half.angle, goal=stage.goal)
+
     def primitive(self, stage: Stage, current: np.ndarray | None = None,
                   tilted: Policy | str = AUTO_TILTED) -> Policy:
         """The policy that runs ``stage`` from the cube's ``current`` orientation.
@@ -279,7 +319,7 @@ class Planner:
             if not isinstance(tilted, str):
                 return tilted
             chosen = self.tilted.get(stage.axis)
-            if chosen is not None and (tilted != AWARE_TILTED or is_chain_aware(chosen)):
+            if chosen is not None and (tilted != AWARE_TILTED or is_chain_aware(chosen.task)):
                 return chosen
         policy = self.primitives.get(stage.axis)
         if policy is None:

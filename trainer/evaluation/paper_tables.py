@@ -58,7 +58,7 @@ from trainer.evaluation import journal, losses
 from trainer.evaluation.runners import Runner, available_models, make_runner, run_requests
 from trainer.evaluation.testset import DEFAULT_PATH, PROPER, Case, load_testset
 from trainer.files import sha256_file, versions
-from trainer.hand.constants import PRIMITIVE_AXES, TASKS
+from trainer.hand.constants import PRIMITIVE_AXES, is_chain_aware
 
 log = logging.getLogger(__name__)
 
@@ -133,6 +133,10 @@ OPEN_HYBRID = Variant("open+e2e", tilted=BY_E2E)
 CONVERGE_HYBRID = Variant("converge+e2e", mode="converge", tilted=BY_E2E)
 E2E_FULL = Variant("e2e-3", policy="e2e", stages=3)
 E2E_ONE = Variant("e2e-1", policy="e2e", stages=1)
+VARIANTS = {v.name: v for v in (OPEN, SPLIT, CLOSED, CLOSED_SPLIT, CONVERGE, CONVERGE_SPLIT,
+                                OPEN_AWARE, CONVERGE_AWARE, CONVERGE_AUTO, OPEN_HYBRID,
+                                CONVERGE_HYBRID, E2E_FULL, E2E_ONE)}
+"""Every row family by name, for ``--rows``."""
 
 
 def choose_variants(split_large: bool = False, closed_loop: bool = False,
@@ -157,8 +161,20 @@ def choose_variants(split_large: bool = False, closed_loop: bool = False,
     return [*out, E2E_FULL, E2E_ONE]
 
 
+def parse_rows(text: str) -> list[Variant]:
+    """``--rows``: comma-separated row family names, exactly those and in that order."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    bad = [n for n in names if n not in VARIANTS]
+    if bad or not names:
+        raise ValueError(f"--rows takes some of {', '.join(VARIANTS)}, not {text!r}")
+    return [VARIANTS[n] for n in dict.fromkeys(names)]
+
+
 def variants_from_args(args: argparse.Namespace) -> list[Variant]:
-    """The rows ``paper-tables`` (here or through the service) was asked for."""
+    """The rows ``paper-tables`` (here or through the service) was asked for: ``--rows``
+    exactly, else the flags' families."""
+    if args.rows is not None:
+        return parse_rows(args.rows)
     return choose_variants(args.split_large, args.closed_loop, args.all_variants, args.converge,
                            args.hybrid, args.aware)
 
@@ -182,12 +198,6 @@ def _e2e_model(models: dict[str, dict[str, Any]], suite: str) -> str | None:
     return task if task in names else (names[0] if names else None)
 
 
-def _chain_aware(name: str, model: dict[str, Any]) -> bool:
-    """A loaded chain-aware variant the executor uses ("auto"/"aware": named after its task)."""
-    spec = TASKS.get(model["task"])
-    return spec is not None and spec.start == "tilted" and name == model["task"]
-
-
 def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dict[str, Any]],
                steps_per_stage: int = 100) -> tuple[list[Job], list[str]]:
     """Every (variant, case) the loaded models can run, and notes on what they cannot."""
@@ -195,7 +205,8 @@ def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dic
     # a row's digest names the models it can run: a plain chained row the primitives only,
     # so loading a chain-aware variant or an end-to-end model re-runs none of it
     primitive_hashes = [m["sha256"] for m in models.values() if m["task"] in PRIMITIVE_AXES]
-    aware_hashes = [m["sha256"] for name, m in models.items() if _chain_aware(name, m)]
+    aware_hashes = [m["sha256"] for name, m in models.items()  # used when named after the task
+                    if is_chain_aware(m["task"]) and name == m["task"]]
     fallback = models.get(TILTED_FALLBACK)
     auto_hashes = aware_hashes + ([fallback["sha256"]] if fallback is not None
                                   and fallback["task"] == TILTED_FALLBACK else [])
@@ -463,8 +474,8 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
     """The CLI entry; ``runner_factory`` (same signature as ``make_runner``) swaps the backend."""
     check_run_args(args)
     sequences = parse_sequences(args.sequences)
-    models = available_models(args.models)
     variants = variants_from_args(args)
+    models = available_models(args.models)
     factory = runner_factory or make_runner
     with factory(args.backend, args.models, args.workers, args.address) as (runner, parallel):
         doc = run_paper_tables(
@@ -517,6 +528,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--all-variants", action="store_true",
                    help="split, closed loop, converge, each with split, the chain-aware rows "
                         "and the hybrids")
+    p.add_argument("--rows", default=None,
+                   help="comma-separated row families, exactly these instead of the flags' "
+                        f"(e.g. converge+aware for one row on the whole test set): "
+                        f"{', '.join(VARIANTS)}")
     p.add_argument("--sequences", default="all",
                    help="comma-separated proper sequences (zyz,zxz) or all: the chained rows "
                         "and the cases of every row")

@@ -67,8 +67,17 @@ TASKS: dict[str, TaskSpec] = {
     "rotate-xyz": TaskSpec("rotate-xyz", "xyz", "upstream", None, "DavenportRotateXYZ-v1"),
 }
 
+
+
+def is_chain_aware(task: str) -> bool:
+    """Whether ``task`` is a one-axis variant trained from tilted starts (#12): it runs the
+    chain's stages that start tilted, never the upright ones its plain primitive learned."""
+    spec = TASKS.get(task)
+    return spec is not None and spec.axis is not None and spec.start == "tilted"
+
+
 PRIMITIVE_AXES: dict[str, str] = {name: spec.axis for name, spec in TASKS.items()
-                                  if spec.axis is not None and spec.start != "tilted"}
+                                  if spec.axis is not None and not is_chain_aware(name)}
 """Task name -> axis of the one-axis primitives the chained executor runs. The chain-aware
 ``rotate-z-tilted`` is one-axis too but not among them: it is meant for the stages that
 start tilted only, and the planner hands it those (``planner.select_tilted``,

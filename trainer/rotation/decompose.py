@@ -365,6 +365,15 @@ def split_large_stages(dec: Decomposition) -> Decomposition:
     return replace(dec, stages=stages, recomposition_error=_error(reached, np.asarray(dec.target)))
 
 
+def first_half(stage: Stage, initial: Any) -> Stage:
+    """The first half of ``stage``, run from ``initial`` (where the cube is now).
+
+    A closed loop that halves a stage runs this and re-plans the rest from wherever
+    the cube ends, so no second half is planned here."""
+    return _stages(np.asarray(initial, np.float64),
+                   [(np.asarray(stage.axis_vector, np.float64), stage.angle / 2)])[0]
+
+
 def fewest_stages_rule(target: Any, initial: Any, candidates: Sequence[str]) -> str:
     """The default "auto" rule: fewest stages, then smallest total |angle|, then order.
 
