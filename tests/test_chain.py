@@ -207,6 +207,25 @@ def test_the_likeliest_rule_takes_no_detour_through_better_measured_primitives()
         assert [s.axis for s in large] == ["x"], (residual, chosen)
 
 
+def test_a_re_plan_keeps_its_route_unless_another_is_clearly_likelier():
+    target = quat_mul(quat_from_axis_angle("z", 0.7),
+                      quat_mul(quat_from_axis_angle("y", 1.2), quat_from_axis_angle("z", -0.9)))
+    for seq in ("zyz", "zxz"):  # three large stages either way: the score decides
+        assert len([s for s in decompose(target, IDENTITY, seq).stages if abs(s.angle) >= 0.1]
+                   ) == 3
+    close = likeliest_rule({"x": _measured("x", (0.96,) * 4), "y": _measured("y", (0.94,) * 4),
+                            "z": _measured("z", (1.0,) * 4)})
+    assert close(target, IDENTITY, ("zyz", "zxz")) == "zxz"  # x measures 0.02 better
+    assert close.keeping("zyz")(target, IDENTITY, ("zyz", "zxz")) == "zyz"  # within the noise
+    assert close.keeping("zxz")(target, IDENTITY, ("zyz", "zxz")) == "zxz"
+    clear = likeliest_rule({"x": _measured("x", (0.96,) * 4), "y": _measured("y", (0.85,) * 4),
+                            "z": _measured("z", (1.0,) * 4)})
+    assert clear.keeping("zyz")(target, IDENTITY, ("zyz", "zxz")) == "zxz"  # 0.11 better
+    # fewer large stages win whatever the route: a pure x turn leaves z-y-z
+    x_turn = quat_from_axis_angle("x", 1.2)
+    assert close.keeping("zyz")(x_turn, IDENTITY, ("zyz", "zxz")) == "zxz"
+
+
 def test_unmeasured_primitives_make_the_likeliest_rule_prefer_fewer_stages():
     prims = {a: Stub(f"rotate-{a}", f"rotate-{a}", a) for a in "xyz"}
     rule = likeliest_rule(prims)

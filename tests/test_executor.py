@@ -233,10 +233,10 @@ def test_converge_re_plans_with_the_likeliest_sequence_and_spends_the_budget(exe
         assert rec.steps == 3 * SPS  # no passes: it runs until the budget is spent
     quat = rec.trajectory["quaternion"]
     rule = executor.planner.likeliest_rule
-    t = 0
+    t, route = 0, rec.sequence
     for k, (prev, stage) in enumerate(zip(rec.stages, rec.stages[1:], strict=False)):
         t += prev.steps
-        seq = rule(rec.target, quat[t], executor.candidates)
+        seq = route = rule.keeping(route)(rec.target, quat[t], executor.candidates)
         plan = [s for s in decompose(rec.target, quat[t], seq).stages
                 if abs(s.angle) >= MIN_STAGE_ANGLE]
         while len(plan) > 1 and abs(plan[0].angle) < SUCCESS_THRESHOLD:

@@ -225,16 +225,18 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
       its own ``steps_per_stage``, and the re-plan comes after both;
     - after every stage the rest is re-planned with the sequence the loaded primitives
       most likely complete (``planner.likeliest_rule``: their measured success by
-      angle), not the request's; a re-plan's leading stages under the success bar wait
-      while a larger one follows (the large stage moves the cube more than they would
-      correct it; open loop, which never corrects, beat closed loop's immediate
-      corrections), so small residuals are corrected at the end, in short stages
-      (under ``MIN_STAGE_ANGLE`` dropped, as in closed loop);
+      angle), not the request's, though the route it is on stays unless another is
+      clearly likelier (``planner.ROUTE_MARGIN``); a re-plan's leading stages under the
+      success bar wait while a larger one follows (the large stage moves the cube more
+      than they would correct it; open loop, which never corrects, beat closed loop's
+      immediate corrections), so small residuals are corrected at the end, in short
+      stages (under ``MIN_STAGE_ANGLE`` dropped, as in closed loop);
     - there are no passes: stages run while budget is left, and the episode ends once
       the target has held at a stage's end.
     """
     sequence, plan = planner.plan(target, start, req, MIN_STAGE_ANGLE)
     replan = req if req.axes is not None else replace(req, sequence="auto")
+    route = sequence  # the sequence being followed: a re-plan keeps it unless clearly worse
     budget = req.total_budget
     attempt = 0
     while plan and budget > 0:
@@ -251,8 +253,8 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
             break
         attempt += 1
         try:
-            _, plan = planner.plan(target, current, replan, MIN_STAGE_ANGLE,
-                                   rule=planner.likeliest_rule)
+            route, plan = planner.plan(target, current, replan, MIN_STAGE_ANGLE,
+                                       rule=planner.likeliest_rule.keeping(route))
         except ValueError as exc:
             return sequence, False, f"re-plan after stage {len(run.records)}: {exc}"
         while len(plan) > 1 and abs(plan[0].angle) < SUCCESS_THRESHOLD:

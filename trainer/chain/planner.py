@@ -173,7 +173,15 @@ def halves_pay(policy: Policy, angle: float) -> bool:
     return whole is not None and half is not None and half * half >= whole + HALVING_GAIN
 
 
-def likeliest_rule(primitives: Mapping[str, Policy]) -> SequenceRule:
+ROUTE_MARGIN = 0.05
+"""How much likelier (measured) another sequence's plan must be before a re-plan leaves the
+route it is on: score gaps under the bins' noise are no evidence. On the whole z-y-z test set
+(``results/zyz-full``) the re-plans that left z-y-z for a large x turn scored x's flat 0.96
+against y's 0.94 and then failed more often (80.4% against 93.9% on Parallel's three
+rotations, 72 of 521 dropped)."""
+
+
+class LikeliestRule:
     """An "auto" rule: among the plans with the fewest stages of at least the success bar,
     the one the loaded primitives most likely complete.
 
@@ -185,27 +193,45 @@ def likeliest_rule(primitives: Mapping[str, Policy]) -> SequenceRule:
     turns, each stage starting from where the last one left the cube) and the budget ran
     out. On 60 two-rotation z-x-z goals, the same primitives, ``converge`` succeeded 46.7%
     of the time ranking by score alone and 70.0% with a stage count first. Stages under the
-    bar are corrections, not counted. Ties keep the earlier candidate.
+    bar are corrections, not counted. Ties keep the earlier candidate; ``keeping`` gives
+    the route an episode is on the benefit of ``ROUTE_MARGIN``.
     """
-    tables = {axis: success_by_angle(p) for axis, p in primitives.items()}
 
-    def p_stage(axis: str, angle: float) -> float:
+    def __init__(self, primitives: Mapping[str, Policy]) -> None:
+        self.tables = {axis: success_by_angle(p) for axis, p in primitives.items()}
+
+    def p_stage(self, axis: str, angle: float) -> float:
         if abs(angle) < MIN_STAGE_ANGLE:
             return 1.0
-        rate = rate_at(tables.get(axis, []), angle)
-        return (UNMEASURED_SUCCESS if axis in tables else 0.0) if rate is None else rate
+        rate = rate_at(self.tables.get(axis, []), angle)
+        return (UNMEASURED_SUCCESS if axis in self.tables else 0.0) if rate is None else rate
 
-    def key(target: object, initial: object, name: str) -> tuple[bool, int, float]:
+    def key(self, target: object, initial: object, name: str) -> tuple[bool, int, float]:
         """Smaller is better: runnable at all, then fewer large stages, then likelier."""
         stages = decompose(target, initial, name).stages
-        score = float(np.prod([p_stage(s.axis, s.angle) for s in stages]))
+        score = float(np.prod([self.p_stage(s.axis, s.angle) for s in stages]))
         n_large = sum(abs(s.angle) >= SUCCESS_THRESHOLD for s in stages)
         return score <= 0.0, n_large, -round(score, 12)
 
-    def rule(target: object, initial: object, candidates: Sequence[str]) -> str:
-        return min(candidates, key=lambda name: key(target, initial, name))  # first of ties
+    def __call__(self, target: object, initial: object, candidates: Sequence[str],
+                 incumbent: str | None = None) -> str:
+        keys = {name: self.key(target, initial, name) for name in candidates}
+        best = min(candidates, key=keys.__getitem__)  # first of ties
+        if incumbent in keys and incumbent != best:
+            mine, theirs = keys[incumbent], keys[best]
+            if mine[:2] == theirs[:2] and -mine[2] >= -theirs[2] - ROUTE_MARGIN:
+                return incumbent
+        return best
 
-    return rule
+    def keeping(self, incumbent: str) -> SequenceRule:
+        """This rule, but ``incumbent`` stays chosen unless another plan has fewer large
+        stages or is measured likelier by more than ``ROUTE_MARGIN``."""
+        return lambda target, initial, candidates: self(target, initial, candidates, incumbent)
+
+
+def likeliest_rule(primitives: Mapping[str, Policy]) -> LikeliestRule:
+    """The "auto" rule of the loaded primitives' measured success (``LikeliestRule``)."""
+    return LikeliestRule(primitives)
 
 
 class Planner:
