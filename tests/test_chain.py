@@ -14,10 +14,10 @@ from trainer.chain.driver import drive
 from trainer.chain.planner import (
     MIN_STAGE_ANGLE,
     UNMEASURED_SUCCESS,
+    LikeliestRule,
     Planner,
     halves_pay,
     kept,
-    likeliest_rule,
     select_primitives,
     select_tilted,
     success_by_angle,
@@ -172,7 +172,7 @@ def test_the_likeliest_rule_picks_the_plan_with_the_best_product_of_measured_suc
     # x is reliable only over small angles, z over all: the rule must weigh each stage's
     # own angle, which fewest-stages never looks at.
     prims = {"x": _measured("x", (0.95, 0.6, 0.2, 0.05)), "z": _measured("z", (0.9,) * 4)}
-    rule = likeliest_rule(prims)
+    rule = LikeliestRule(prims)
     rates = {"x": (0.95, 0.6, 0.2, 0.05), "z": (0.9,) * 4}
 
     def score(seq: str, target: np.ndarray) -> float:
@@ -199,7 +199,7 @@ def test_the_likeliest_rule_takes_no_detour_through_better_measured_primitives()
     success bar comes first, small corrections do not count."""
     prims = {"x": _measured("x", (0.9,) * 4), "y": _measured("y", (1.0,) * 4),
              "z": _measured("z", (1.0,) * 4)}
-    rule = likeliest_rule(prims)
+    rule = LikeliestRule(prims)
     for residual in (0.0, 0.07):
         target = quat_mul(quat_from_axis_angle("x", 1.0), quat_from_axis_angle("z", residual))
         chosen = rule(target, IDENTITY, PROPER_SEQUENCES)
@@ -213,12 +213,12 @@ def test_a_re_plan_keeps_its_route_unless_another_is_clearly_likelier():
     for seq in ("zyz", "zxz"):  # three large stages either way: the score decides
         assert len([s for s in decompose(target, IDENTITY, seq).stages if abs(s.angle) >= 0.1]
                    ) == 3
-    close = likeliest_rule({"x": _measured("x", (0.96,) * 4), "y": _measured("y", (0.94,) * 4),
+    close = LikeliestRule({"x": _measured("x", (0.96,) * 4), "y": _measured("y", (0.94,) * 4),
                             "z": _measured("z", (1.0,) * 4)})
     assert close(target, IDENTITY, ("zyz", "zxz")) == "zxz"  # x measures 0.02 better
     assert close.keeping("zyz")(target, IDENTITY, ("zyz", "zxz")) == "zyz"  # within the noise
     assert close.keeping("zxz")(target, IDENTITY, ("zyz", "zxz")) == "zxz"
-    clear = likeliest_rule({"x": _measured("x", (0.96,) * 4), "y": _measured("y", (0.85,) * 4),
+    clear = LikeliestRule({"x": _measured("x", (0.96,) * 4), "y": _measured("y", (0.85,) * 4),
                             "z": _measured("z", (1.0,) * 4)})
     assert clear.keeping("zyz")(target, IDENTITY, ("zyz", "zxz")) == "zxz"  # 0.11 better
     # fewer large stages win whatever the route: a pure x turn leaves z-y-z
@@ -228,7 +228,7 @@ def test_a_re_plan_keeps_its_route_unless_another_is_clearly_likelier():
 
 def test_unmeasured_primitives_make_the_likeliest_rule_prefer_fewer_stages():
     prims = {a: Stub(f"rotate-{a}", f"rotate-{a}", a) for a in "xyz"}
-    rule = likeliest_rule(prims)
+    rule = LikeliestRule(prims)
     target = quat_mul(quat_from_axis_angle("x", 0.7), quat_from_axis_angle("z", 0.9))
     chosen = rule(target, IDENTITY, PROPER_SEQUENCES)
     n = len([s for s in decompose(target, IDENTITY, chosen).stages if abs(s.angle) >= 0.05])

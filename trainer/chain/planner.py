@@ -229,11 +229,6 @@ class LikeliestRule:
         return lambda target, initial, candidates: self(target, initial, candidates, incumbent)
 
 
-def likeliest_rule(primitives: Mapping[str, Policy]) -> LikeliestRule:
-    """The "auto" rule of the loaded primitives' measured success (``LikeliestRule``)."""
-    return LikeliestRule(primitives)
-
-
 class Planner:
     """Plans chained episodes with the primitives it holds (axis -> policy).
 
@@ -246,7 +241,7 @@ class Planner:
         self.tilted = {a: p for a, p in (tilted or {}).items() if a in self.primitives}
         """axis -> chain-aware variant for stages that start tilted (only beside a plain one)."""
         self.rule = rule
-        self.likeliest_rule = likeliest_rule(self.primitives)
+        self.likeliest_rule = LikeliestRule(self.primitives)
         """The rule ``converge`` re-plans with: the loaded primitives' measured success."""
 
     @property

@@ -68,7 +68,6 @@ TASKS: dict[str, TaskSpec] = {
 }
 
 
-
 def is_chain_aware(task: str) -> bool:
     """Whether ``task`` is a one-axis variant trained from tilted starts (#12): it runs the
     chain's stages that start tilted, never the upright ones its plain primitive learned."""
