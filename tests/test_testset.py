@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import collections
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -95,3 +97,18 @@ def test_limit_keeps_the_first_cases_of_every_cell(cases):
                for c in small)
     with pytest.raises(ValueError, match="limit"):
         subset(cases, 0)
+
+
+def test_the_command_writes_a_second_draw_with_seeds_of_its_own(tmp_path):
+    path = tmp_path / "validation.npz"
+    done = subprocess.run([sys.executable, "-m", "trainer.evaluation.testset", str(path),
+                           "--seed", "1"], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == str(path)
+    other, stored = load_testset(path), load_testset()
+    assert [c.case_id for c in other] == [c.case_id for c in stored]
+    assert {c.seed for c in other}.isdisjoint(c.seed for c in stored)
+    free = [(a, b) for a, b in zip(other, stored, strict=True) if a.suite == "xyz"]
+    assert free and all(a.angles != b.angles for a, b in free)
+    bad = subprocess.run([sys.executable, "-m", "trainer.evaluation.testset", str(path),
+                          "--seed", "-1"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--seed" in bad.stderr

@@ -206,7 +206,25 @@ def load_testset(path: str | Path | None = None, limit: int | None = None) -> li
     return subset(_cases(read_arrays(path)), limit)
 
 
-if __name__ == "__main__":  # python -m trainer.evaluation.testset [path]: (re)write the stored file
-    import sys
+def main(argv: list[str] | None = None) -> int:
+    """``python -m trainer.evaluation.testset [path] [--seed N]``: write a test set.
 
-    print(save_testset(sys.argv[1] if len(sys.argv) > 1 else DEFAULT_PATH))
+    Seed 0 (re)writes the stored file. Another seed draws a second set of the same layout
+    with seeds of its own (``SEED_BASE + SEED_STRIDE * seed``), for checking on cases no
+    choice was tuned on: ``paper-tables --testset PATH``.
+    """
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m trainer.evaluation.testset",
+                                description="write the Table I test set drawn from a seed")
+    p.add_argument("path", nargs="?", default=str(DEFAULT_PATH), help="where to write it")
+    p.add_argument("--seed", type=int, default=0, help="the draw (0: the stored test set)")
+    args = p.parse_args(argv)
+    if args.seed < 0:
+        p.error("--seed must be non-negative")
+    print(save_testset(args.path, args.seed))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
