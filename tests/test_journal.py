@@ -71,3 +71,13 @@ def test_another_kind_of_cpu_is_another_digest(monkeypatch):
         assert journal.episode_code_digest() != before
     finally:
         journal.episode_code_digest.cache_clear()
+
+
+def test_the_code_digest_ignores_docstrings_comments_and_wrapping_but_not_code():
+    base = 'def f(x):\n    """Why."""\n    return x + 1  # one\n\n\nLIMIT = 3\n"""The limit."""\n'
+    reworded = ('def f(x):\n    """Why, said\n    otherwise."""\n    return (x\n'
+                '            + 1)\nLIMIT = 3\n"""Another word."""\n')
+    assert journal.code_form(base) == journal.code_form(reworded)
+    assert journal.code_form(base) != journal.code_form(base.replace("x + 1", "x + 2"))
+    assert journal.code_form(base) != journal.code_form(base.replace("LIMIT = 3", "LIMIT = 4"))
+    assert journal.code_form('s = "text"\n') != journal.code_form('s = "other"\n')

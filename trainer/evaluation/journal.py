@@ -12,8 +12,9 @@ A row is reused only when nothing that decides its episode changed. Its digest c
 - the sha256 of every model the executor could choose from (a chained plan picks among
   all loaded primitives, so a new or retrained one re-runs every chained row; an
   end-to-end row depends on its one model);
-- the source of every ``trainer`` module the episode path imports (found by reading
-  their imports, so an edit to the planner re-runs rows, an edit to the learner does not);
+- the code of every ``trainer`` module the episode path imports (found by reading
+  their imports, so an edit to the planner re-runs rows, an edit to the learner does not),
+  as its syntax tree without docstrings (``code_form``: rewording or re-wrapping keeps rows);
 - the pinned versions (mujoco, torch, ...), since trajectories differ between them;
 - the CPU's arithmetic (``cpu_platform``): the same episode, code and models on an AVX-512
   Intel machine and an AVX2 AMD one parted after three stages of a z-y-z case (rounding
@@ -35,6 +36,7 @@ import importlib.util
 import json
 import logging
 import os
+import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -110,13 +112,33 @@ def cpu_platform() -> dict[str, str]:
             "simd": torch.backends.cpu.get_cpu_capability()}
 
 
+class _NoDocstrings(ast.NodeTransformer):
+    """Drops every statement that is a bare string: docstrings, attribute docstrings."""
+
+    def visit_Expr(self, node: ast.Expr) -> ast.Expr | None:
+        is_text = isinstance(node.value, ast.Constant) and isinstance(node.value.value, str)
+        return None if is_text else node
+
+
+def code_form(source: str) -> str:
+    """A module's code without what cannot change an episode: its syntax tree with the
+    bare strings (docstrings) taken out; comments, blank lines and line breaks are not
+    in the tree.
+
+    So a reworded docstring or a re-wrapped line keeps every journal row; anything that
+    parses differently (a renamed function, a changed constant) re-runs them.
+    """
+    return ast.dump(_NoDocstrings().visit(ast.parse(source)), annotate_fields=False)
+
+
 @functools.cache
 def episode_code_digest() -> str:
-    """sha256 over the episode path's sources (names and bytes), the pinned versions and
-    the CPU platform."""
+    """sha256 over the episode path's code (module names and ``code_form``), the Python
+    version whose syntax trees those are, the pinned versions and the CPU platform."""
     h = hashlib.sha256()
+    h.update(f"python {sys.version_info[0]}.{sys.version_info[1]}".encode())
     for name, path in episode_modules().items():
-        h.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
+        h.update(name.encode() + b"\0" + code_form(path.read_text()).encode() + b"\0")
     h.update(json.dumps(versions(), sort_keys=True).encode())
     h.update(json.dumps(cpu_platform(), sort_keys=True).encode())
     return h.hexdigest()
