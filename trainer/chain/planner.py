@@ -175,10 +175,10 @@ def halves_pay(policy: Policy, angle: float) -> bool:
 
 ROUTE_MARGIN = 0.05
 """How much likelier (measured) another sequence's plan must be before a re-plan leaves the
-route it is on: score gaps under the bins' noise are no evidence. On the whole z-y-z test set
-(``results/zyz-full``) the re-plans that left z-y-z for a large x turn scored x's flat 0.96
-against y's 0.94 and then failed more often (80.4% against 93.9% on Parallel's three
-rotations, 72 of 521 dropped)."""
+route it is on: score gaps under the bins' noise are no evidence. On the whole z-y-z test set,
+before route keeping (``results/zyz-full/halving-only``, 1M rotate-z-tilted), the re-plans that
+left z-y-z for a large x turn scored x's flat 0.96 against y's 0.94 and then failed more
+often (80.4% against 93.9% on Parallel's three rotations, 72 of 521 dropped)."""
 
 
 class LikeliestRule:
