@@ -942,6 +942,14 @@ components:
           - type: integer
           - type: 'null'
           title: Env Steps
+          description: Env steps this model's own run trained.
+        budget_env_steps:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Budget Env Steps
+          description: 'Env steps its whole lineage trained: a model fine-tuned from another''s learner
+            counts its parent''s steps too (its training budget); null if not recorded.'
         success:
           anyOf:
           - type: number

@@ -114,6 +114,7 @@ class ModelInfo(TypedDict):
     task: str
     axis: str | None
     env_steps: int | None
+    budget_env_steps: int | None
     success: float | None
     evaluated_episodes: int | None
     untrained: bool

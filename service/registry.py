@@ -120,6 +120,7 @@ def model_info(name: str, policy: Policy) -> dict[str, Any]:
         "task": policy.task,
         "axis": policy.axis,
         "env_steps": manifest.get("env_steps"),
+        "budget_env_steps": manifest.get("budget_env_steps", manifest.get("env_steps")),
         "success": own.get("success_rate"),
         "evaluated_episodes": own.get("episodes"),
         "untrained": bool(manifest.get("untrained", False)),

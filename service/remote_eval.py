@@ -69,9 +69,13 @@ class HttpEpisodeRunner:
 
 # ------------------------------------------------------------------ python -m service paper-tables
 def remote_models(client: Client) -> dict[str, dict[str, Any]]:
-    """What the server can run, in the form ``trainer.evaluation.paper_tables`` plans with."""
+    """What the server can run, in the form ``trainer.evaluation.paper_tables`` plans with.
+
+    ``env_steps`` is the lineage's budget, as from local manifests; the server names no
+    runs, so a row's "trained" sums its models' budgets (``lineage``: errs high).
+    """
     return {m["name"]: {"task": m["task"], "sha256": m["sha256"], "untrained": m["untrained"],
-                        "env_steps": m.get("env_steps")}
+                        "env_steps": m.get("budget_env_steps")}
             for m in client.models()}
 
 

@@ -313,7 +313,11 @@ class ModelInfo(BaseModel):
     name: str
     task: str
     axis: str | None
-    env_steps: int | None
+    env_steps: int | None = Field(description="Env steps this model's own run trained.")
+    budget_env_steps: int | None = Field(
+        None, description="Env steps its whole lineage trained: a model fine-tuned from "
+                          "another's learner counts its parent's steps too (its training "
+                          "budget); null if not recorded.")
     success: float | None = Field(description="Measured success on its own task; null if none.")
     evaluated_episodes: int | None
     untrained: bool

@@ -53,6 +53,12 @@ def test_cli_writes_markdown_json_and_png(models_dir, tmp_path):
     e2e = [r for r in doc["cases"] if r["variant"] == "e2e-3"]
     assert all(r["steps"] == 3 * SPS or r["dropped"] for r in e2e)
     assert doc["tables"]["xyz"][0]["label"] == f"End-to-end HER ({3 * SPS} steps)"
+    # each row names the models its episodes ran and what they cost (untrained: 0 steps)
+    assert doc["tables"]["xyz"][0]["models_used"] == ["rotate-xyz"]
+    chained = [r for rows in doc["tables"].values() for r in rows if r["variant"] == "open"]
+    assert all(set(r["models_used"]) <= {"rotate-x", "rotate-y", "rotate-z"} and
+               r["models_used"] and r["budget_env_steps"] == 0 for r in chained)
+    assert "| trained |" in md and "| 0.00M |" in md
     assert doc["meta"]["models"]["rotate-z"]["sha256"]
     # where the chain loses: every chained cell, failures classified from the real records
     assert "## Where the chain loses" in md

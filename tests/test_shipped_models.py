@@ -57,5 +57,13 @@ def test_service_is_ready_on_the_shipped_models():
     app = create_app(Settings(models_dir=MODELS))
     with TestClient(app) as client:
         assert client.get("/readyz").status_code == 200
-        names = {m["name"] for m in client.get("/models").json()["models"]}
-        assert names == {p.name for p in SHIPPED}
+        models = {m["name"]: m for m in client.get("/models").json()["models"]}
+        assert set(models) == {p.name for p in SHIPPED}
+    for path in SHIPPED:  # a fine-tuned model's budget holds its parent's steps as well
+        manifest = read_manifest(path)
+        m = models[path.name]
+        assert m["env_steps"] == manifest["env_steps"]
+        assert m["budget_env_steps"] == manifest.get("budget_env_steps", m["env_steps"])
+        if manifest.get("init_from"):
+            assert m["budget_env_steps"] == m["env_steps"] + \
+                manifest["init_from"]["budget_env_steps"]

@@ -125,6 +125,23 @@ def test_init_from_starts_a_variant_from_another_runs_learner(tmp_path, capsys):
     g2 = json.loads((tmp_path / "g2" / "candidate" / "manifest.json").read_text())
     assert g2["init_from"]["budget_env_steps"] == 800 + 400
     assert g2["budget_env_steps"] == 400 + 1200
+    # what models cost together: each generation holds its parents' steps, counted once
+    from trainer.evaluation.lineage import spent_env_steps
+    from trainer.evaluation.runners import available_models
+
+    both = tmp_path / "models"
+    both.mkdir()
+    for name, run in (("rz", parent), ("tilted", tmp_path / "tilted"), ("g2", tmp_path / "g2")):
+        (both / name).symlink_to(run / "candidate", target_is_directory=True)
+    models = available_models(both)
+    assert spent_env_steps(models, ["rz"]) == 400
+    assert spent_env_steps(models, ["rz", "tilted"]) == 1200  # not 400 + 1200
+    assert spent_env_steps(models, ["g2"]) == spent_env_steps(models, ["rz", "g2"]) == 1600
+    assert spent_env_steps(models, ["rz", "tilted", "g2"]) == 1600
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    (alone / "g2").symlink_to(tmp_path / "g2" / "candidate", target_is_directory=True)
+    assert spent_env_steps(available_models(alone), ["g2"]) == 1600  # ancestry charged
 
 
 def test_init_from_the_same_task_lends_the_parents_buffer(tmp_path, caplog):

@@ -55,6 +55,7 @@ from trainer.chain.request import (
     EpisodeRequest,
 )
 from trainer.evaluation import journal, losses
+from trainer.evaluation.lineage import spent_env_steps
 from trainer.evaluation.runners import Runner, available_models, make_runner, run_requests
 from trainer.evaluation.testset import DEFAULT_PATH, PROPER, Case, load_testset
 from trainer.files import sha256_file, versions
@@ -297,9 +298,15 @@ def cell(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "dropped": sum(r["dropped"] for r in rows)}
 
 
-def summarize(rows: list[dict[str, Any]], variants: list[Variant],
-              steps_per_stage: int) -> dict[str, list[dict[str, Any]]]:
-    """Per suite, one table row per (variant, sequence) with success, episodes and drops by n."""
+def summarize(rows: list[dict[str, Any]], variants: list[Variant], steps_per_stage: int,
+              models: dict[str, dict[str, Any]] | None = None
+              ) -> dict[str, list[dict[str, Any]]]:
+    """Per suite, one table row per (variant, sequence) with success, episodes and drops by n.
+
+    With ``models`` (``available_models``), a row also says what the models its episodes
+    ran cost to train together (``lineage.spent_env_steps``): the issues bound the
+    budget, and a row that ran ``rotate-x`` in no episode did not spend its steps.
+    """
     tables: dict[str, list[dict[str, Any]]] = {}
     e2e = [(v, "end-to-end") for v in variants if v.policy != CHAINED]
     chained = [(v, seq) for seq in PROPER for v in variants if v.policy == CHAINED]
@@ -311,8 +318,11 @@ def summarize(rows: list[dict[str, Any]], variants: list[Variant],
             if not mine:
                 continue
             cells = {str(n): cell([r for r in mine if r["n_rotations"] == n]) for n in (1, 2, 3)}
+            used = sorted({name for r in mine for name in r["models"]})
             out.append({"label": variant.label(seq, steps_per_stage), "variant": variant.name,
-                        "sequence": seq, "cells": cells, "paper": list(PAPER[suite][seq])})
+                        "sequence": seq, "cells": cells, "paper": list(PAPER[suite][seq]),
+                        "models_used": used, "budget_env_steps":
+                            None if models is None else spent_env_steps(models, used)})
         if out:
             tables[suite] = out
     return tables
@@ -320,6 +330,10 @@ def summarize(rows: list[dict[str, Any]], variants: list[Variant],
 
 def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f}%"
+
+
+def _millions(steps: int | None) -> str:
+    return "-" if steps is None else f"{steps / 1e6:.2f}M"
 
 
 def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any],
@@ -350,14 +364,18 @@ def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any],
         lines += ["", f"Note: {note}."]
     for suite, rows in tables.items():
         lines += ["", f"## {TABLE_TITLE[suite]}", "",
-                  "| Method | 1 rotation | 2 rotations | 3 rotations | episodes | drops |",
-                  "|---|---|---|---|---|---|"]
+                  "| Method | 1 rotation | 2 rotations | 3 rotations | episodes | drops "
+                  "| trained |", "|---|---|---|---|---|---|---|"]
         for row in rows:
             cells = [f"{_pct(row['cells'][str(n)]['success'])} / {row['paper'][n - 1]:.2f}%"
                      for n in (1, 2, 3)]
             eps = sum(c["episodes"] for c in row["cells"].values())
             drops = sum(c["dropped"] for c in row["cells"].values())
-            lines.append(f"| {row['label']} | {' | '.join(cells)} | {eps} | {drops} |")
+            lines.append(f"| {row['label']} | {' | '.join(cells)} | {eps} | {drops} "
+                         f"| {_millions(row.get('budget_env_steps'))} |")
+    lines += ["", "Trained: the env steps the models a row's episodes ran were trained, a shared "
+              "ancestor once (a fine-tuned variant holds its parent's steps; "
+              "``lineage.spent_env_steps``). The paper's chain: 10M (4M + 4M + 2M)."]
     lines += ["", "Paper notes: its z-y-z 2-rotation 88.89% (Table II) is with the large-rotation "
               "split (67.05% without); the paper does not state the end-to-end step budget, "
               "so its number stands beside both of ours."]
@@ -421,7 +439,7 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
         out / JOURNAL, resume, journal.read_rows(out / CASES) if resume else ())
     t0 = time.monotonic()
     rows = run_jobs(jobs, runner, parallel, chunk, progress, store=store, done=done)
-    tables = summarize(rows, variants, steps_per_stage)
+    tables = summarize(rows, variants, steps_per_stage, models)
     loss_entries = losses.breakdown(rows, [v.name for v in variants if v.policy == CHAINED])
     meta = {"testset": path.name, "testset_sha256": sha256_file(path), "cases": len(cases),
             "limit": limit, "sequences": list(sequences), "steps_per_stage": steps_per_stage,

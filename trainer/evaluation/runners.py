@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from trainer.backends import check_backend, connect_ray
+from trainer.evaluation.lineage import manifest_lineage
 from trainer.policy import MANIFEST, read_manifest
 
 Runner = Callable[[list[Any]], list[dict[str, Any]]]
@@ -85,16 +86,17 @@ def model_dirs(models_dir: str | Path) -> dict[str, Path]:
 
 
 def available_models(models_dir: str | Path) -> dict[str, dict[str, Any]]:
-    """name -> {task, sha256, untrained, env_steps} from the manifests only (no torch).
+    """name -> {task, sha256, untrained, env_steps, run_id, own_env_steps, parent} from the
+    manifests only (no torch).
 
-    ``env_steps`` is what the model's whole lineage trained (``budget_env_steps``).
+    ``env_steps`` is what the model's whole lineage trained (``budget_env_steps``); the
+    rest place it on its run, so ``lineage.spent_env_steps`` counts a shared ancestor once.
     """
     out = {}
     for name, d in model_dirs(models_dir).items():
         m = read_manifest(d)
         out[name] = {"task": m["task"], "sha256": m["sha256"],
-                     "untrained": bool(m.get("untrained", False)),
-                     "env_steps": m.get("budget_env_steps", m.get("env_steps"))}
+                     "untrained": bool(m.get("untrained", False)), **manifest_lineage(m)}
     return out
 
 

@@ -370,7 +370,11 @@
         cell(tr, m.name, "mono");
         cell(tr, m.task);
         cell(tr, m.axis ?? "end-to-end");
-        cell(tr, m.env_steps == null ? "—" : m.env_steps.toLocaleString("en-US"));
+        // a fine-tuned model's own steps, and what its lineage trained when that is more
+        const own = m.env_steps == null ? "—" : m.env_steps.toLocaleString("en-US");
+        const budget = m.budget_env_steps;
+        cell(tr, budget != null && budget !== m.env_steps
+          ? `${own} (${budget.toLocaleString("en-US")} with its parent's)` : own);
         const measured = m.success == null ? "not measured"
           : `${(100 * m.success).toFixed(1)}% of ${m.evaluated_episodes} episodes`;
         cell(tr, measured + (m.untrained ? " (untrained)" : ""), "success-rate");
