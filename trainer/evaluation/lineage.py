@@ -85,9 +85,7 @@ def spent_env_steps(models: Mapping[str, Mapping[str, Any]], used: Iterable[str]
         return None
     for name in chosen:
         run, reach = keys[name], _count(models[name]["env_steps"]) or 0
-        while True:
-            if reach <= run.reach:
-                break
+        while reach > run.reach:  # up the tree until a run already reached this far
             run.reach = reach
             if run.parent is None:
                 break
