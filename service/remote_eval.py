@@ -110,7 +110,8 @@ def paper_tables_main(argv: Sequence[str]) -> int:
     args = parser.parse_args(list(argv))
     for flag, value, default in (("--backend", args.backend, "local"),
                                  ("--address", args.address, None),
-                                 ("--models", args.models, "models")):
+                                 ("--models", args.models, "models"),
+                                 ("--only", args.only, None)):
         if value != default:
             parser.error(f"{flag} does not apply with --url (the server runs the episodes)")
     if args.limit is not None and args.limit < 1:

@@ -272,3 +272,26 @@ def test_rows_run_exactly_the_named_families_and_a_bad_name_is_refused(models_di
     err = capsys.readouterr().err
     assert "--rows takes some of" in err and "converge+aware" in err
     assert not (tmp_path / "bad").exists()  # refused before any work
+
+
+def test_only_loads_just_the_named_models_and_a_name_not_there_is_refused(models_dir, tmp_path,
+                                                                         capsys):
+    """Without rotate-x loaded no plan takes an x stage, and the row's cost leaves it out."""
+    out = tmp_path / "yz"
+    rc = main(["paper-tables", "--models", str(models_dir), "--limit", "1", "--workers", "1",
+               "--steps-per-stage", str(SPS), "--out", str(out), "--no-progress",
+               "--sequences", "zyz", "--rows", "converge", "--only", "rotate-y,rotate-z"])
+    assert rc == 0
+    doc = json.loads((out / "paper_tables.json").read_text())
+    assert sorted(doc["meta"]["models"]) == ["rotate-y", "rotate-z"]
+    rows = read_rows(out / CASES)
+    assert rows and all(set(r["models"]) <= {"rotate-y", "rotate-z"} for r in rows)
+    assert all(st["axis"] != "x" for r in rows for st in r["stages"])
+    whole = available_models(models_dir)  # the links keep the hashes
+    assert all(doc["meta"]["models"][n]["sha256"] == whole[n]["sha256"] for n in whole
+               if n in doc["meta"]["models"])
+    assert main(["paper-tables", "--models", str(models_dir), "--only", "rotate-y,rotate-w",
+                 "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err
+    assert "--only names models under" in err and "rotate-xyz" in err and "rotate-w" in err
+    assert not (tmp_path / "bad").exists()

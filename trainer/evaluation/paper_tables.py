@@ -39,8 +39,10 @@ import argparse
 import json
 import logging
 import shlex
+import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -487,15 +489,41 @@ def check_run_args(args: argparse.Namespace) -> None:
         raise ValueError("--chunk must be positive")
 
 
+@contextmanager
+def only_models(models_dir: str | Path, only: str | None) -> Iterator[Path]:
+    """``models_dir``, or with ``--only`` a directory of links to just the named models in it.
+
+    A chain plans with every primitive loaded, so which models are loaded is part of the
+    method: without ``rotate-x`` every plan and re-plan of z-y-z goes through y and z, and
+    the row's training budget leaves x's steps out. The links keep the models' hashes, so
+    the journal's rows are the same as from a directory holding only those models.
+    """
+    if only is None:
+        yield Path(models_dir)
+        return
+    names = [n.strip() for n in only.split(",") if n.strip()]
+    found = available_models(models_dir)
+    unknown = sorted(set(names) - set(found))
+    if unknown or not names:
+        raise ValueError(f"--only names models under {models_dir}: "
+                         f"{', '.join(sorted(found)) or 'none there'}; not {only!r}")
+    with tempfile.TemporaryDirectory(prefix="davenport-only-") as tmp:
+        for name in names:
+            (Path(tmp) / name).symlink_to((Path(models_dir) / name).resolve(),
+                                          target_is_directory=True)
+        yield Path(tmp)
+
+
 def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any] | None = None
                      ) -> int:
     """The CLI entry; ``runner_factory`` (same signature as ``make_runner``) swaps the backend."""
     check_run_args(args)
     sequences = parse_sequences(args.sequences)
     variants = variants_from_args(args)
-    models = available_models(args.models)
     factory = runner_factory or make_runner
-    with factory(args.backend, args.models, args.workers, args.address) as (runner, parallel):
+    with only_models(args.models, args.only) as models_dir, \
+            factory(args.backend, models_dir, args.workers, args.address) as (runner, parallel):
+        models = available_models(models_dir)
         doc = run_paper_tables(
             models, runner, args.out, parallel=parallel, testset=args.testset, limit=args.limit,
             variants=variants, sequences=sequences, steps_per_stage=args.steps_per_stage,
@@ -553,6 +581,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--sequences", default="all",
                    help="comma-separated proper sequences (zyz,zxz) or all: the chained rows "
                         "and the cases of every row")
+    p.add_argument("--only", default=None,
+                   help="comma-separated model names under --models: load just these (e.g. "
+                        "rotate-y,rotate-z,rotate-z-tilted: the chain without an x primitive)")
     add_run_arguments(p)
     p.set_defaults(func=cmd_paper_tables)
     return p
