@@ -127,3 +127,33 @@ def test_a_later_snapshot_that_measures_better_ships_in_place_of_the_candidate(
     out = capsys.readouterr().out
     assert "best: snapshots/000001000" in out and "shipped snapshots/000001000" in out
     assert read_manifest(run)["sha256"] == sha["snapshots/000001000"]
+
+
+def test_a_shipped_chain_aware_variant_is_replaced_only_when_asked(tmp_path, monkeypatch, capsys):
+    """Its own task does not rank it in the chain: a better own-task score is recorded, and
+    the shipped policy stays until --replace-chain-aware says the chain was measured."""
+    import trainer.evaluation.ship as ship_mod
+
+    run = tmp_path / "rotate-z-tilted"
+    save_untrained(run / "candidate", "rotate-z-tilted", seed=1)
+    assert ship(run, episodes=2)["shipped"]  # nothing shipped yet: it ships
+    first = read_manifest(run)["sha256"]
+    save_untrained(run / "candidate", "rotate-z-tilted", seed=2)
+    rates = {first: 0.5, read_manifest(run / "candidate")["sha256"]: 0.9}
+
+    def fake_eval(model_dir, episodes, workers, seed_base):
+        h = read_manifest(model_dir)["sha256"]
+        return {"task": "rotate-z-tilted", "sha256": h, "success_rate": rates[h],
+                "episodes": episodes, "mean_angle_error": 0.1,
+                "seeds": [seed_base, seed_base + episodes - 1], "bins": [], "drop_rate": 0.0}
+
+    monkeypatch.setattr(ship_mod, "evaluate_policy", fake_eval)
+    monkeypatch.setattr(ship_mod, "_recorded", lambda *a: None)
+    assert main(["ship", "--run", str(run), "--episodes", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "chain-aware and the chain decides" in out
+    assert read_manifest(run)["sha256"] == first
+    assert read_manifest(run / "candidate")["evaluations"]["rotate-z-tilted"]["success_rate"] \
+        == 0.9  # measured and recorded all the same
+    assert main(["ship", "--run", str(run), "--episodes", "2", "--replace-chain-aware"]) == 0
+    assert read_manifest(run)["sha256"] == read_manifest(run / "candidate")["sha256"] != first

@@ -77,7 +77,7 @@ def cmd_ship(args: argparse.Namespace) -> int:
     from trainer.evaluation.ship import describe, ship
 
     result = ship(args.run, episodes=args.episodes, workers=args.workers,
-                  snapshots=args.snapshots)
+                  snapshots=args.snapshots, replace_chain_aware=args.replace_chain_aware)
     print(describe(result))
     return 0
 
@@ -125,6 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=1)
     s.add_argument("--snapshots", type=int, default=0,
                    help="also measure the run's last N snapshots; the best contender competes")
+    s.add_argument("--replace-chain-aware", action="store_true",
+                   help="replace a shipped chain-aware variant (rotate-z-tilted) by a contender "
+                        "that measures better on its own task; without it the chain decides "
+                        "(measure both with paper-tables first)")
     s.set_defaults(func=cmd_ship)
 
     add_tables(sub)

@@ -12,6 +12,13 @@ candidate's manifest, so asking again costs nothing until the candidate changes.
 best mean of three 20-episode tests, and once three epochs in a row score 100% only
 another such streak replaces it (``rotate-xyz``: its 6.96M candidate); a later snapshot
 may measure better on 200 episodes, and only measuring tells.
+
+A chain-aware variant (``rotate-z-tilted``) is shipped for the chain, and its own task does
+not rank it there: its 2M snapshot measured 94.5% against the shipped 1.8M candidate's 91.0%
+and lost 292 whole-test-set z-y-z cases to it while winning 183
+(``results/zyz-full/tilted-2m/``). So once one is shipped, a contender that only measures
+better on its own task is recorded, not shipped, unless ``replace_chain_aware`` says the
+chain was measured with it (``paper-tables``) and it won there.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ from trainer.evaluation.held_out import (
     record_evaluation,
 )
 from trainer.files import atomic_write_bytes, write_json
+from trainer.hand.constants import is_chain_aware
 from trainer.her.run_dir import CANDIDATE, SNAPSHOTS
 from trainer.policy import MANIFEST, WEIGHTS, read_manifest
 
@@ -74,12 +82,14 @@ def last_snapshots(run: Path, n: int) -> list[Path]:
 
 
 def ship(run_dir: str | Path, episodes: int = 200, workers: int = 1,
-         seed_base: int = EVAL_SEED_BASE, snapshots: int = 0) -> dict[str, Any]:
+         seed_base: int = EVAL_SEED_BASE, snapshots: int = 0,
+         replace_chain_aware: bool = False) -> dict[str, Any]:
     """Measure, compare, and replace the shipped policy if the best contender is better.
 
     The contenders are the candidate and the last ``snapshots`` snapshots; the best of them
     on the held-out episodes (ties: lower error, then the candidate and later snapshots
-    first) is compared with the shipped policy.
+    first) is compared with the shipped policy. A shipped chain-aware variant is replaced
+    only with ``replace_chain_aware`` (``held`` in the result says one was not).
     """
     run = Path(run_dir)
     candidate = run / CANDIDATE
@@ -92,7 +102,9 @@ def ship(run_dir: str | Path, episodes: int = 200, workers: int = 1,
         if _better(rec, new):
             source, new = d, rec
     old = _measure(run, episodes, workers, seed_base) if (run / MANIFEST).is_file() else None
-    shipped = old is None or _better(new, old)
+    better = old is None or _better(new, old)
+    held = better and old is not None and is_chain_aware(new["task"]) and not replace_chain_aware
+    shipped = better and not held
     if shipped:
         weights = (source / WEIGHTS).read_bytes()
         manifest = json.loads((source / MANIFEST).read_text())
@@ -104,7 +116,7 @@ def ship(run_dir: str | Path, episodes: int = 200, workers: int = 1,
         manifest["name"] = run.name
         atomic_write_bytes(run / WEIGHTS, weights)  # weights first, manifest (and hash) last
         write_json(run / MANIFEST, manifest)
-    return {"shipped": shipped, "candidate": new, "previous": old,
+    return {"shipped": shipped, "held": held, "candidate": new, "previous": old,
             "source": str(source.relative_to(run)),
             "contenders": [{"source": str(d.relative_to(run)), "sha256": r["sha256"],
                             "success_rate": r["success_rate"],
@@ -122,6 +134,12 @@ def describe(result: dict[str, Any]) -> str:
     if old is not None:
         lines.append(f"shipped {old['sha256'][:12]}: {old['success_rate']:.1%}, mean error "
                      f"{old['mean_angle_error']:.3f} rad")
-    lines.append(f"shipped {result['source']}" if result["shipped"] else
-                 f"kept the shipped policy: {result['source']} is not better")
+    if result["shipped"]:
+        lines.append(f"shipped {result['source']}")
+    elif result.get("held"):
+        lines.append(f"kept the shipped policy: {result['source']} measures better on its own "
+                     f"task, but {new['task']} is chain-aware and the chain decides; measure "
+                     "both with paper-tables, and ship --replace-chain-aware if it wins there")
+    else:
+        lines.append(f"kept the shipped policy: {result['source']} is not better")
     return "\n".join(lines)
