@@ -76,17 +76,31 @@ def test_stage_starts_read_each_stage_where_the_previous_one_left_the_cube(zxz_r
         assert row["tilt"] == pytest.approx(tilt(quats[t]))
         assert row["tipped"] == pytest.approx(tipped(quats[t]))
         assert row["spin"] == pytest.approx(float(np.linalg.norm(obs[t, 51:54])))
+        moved = obs[t, :24] - obs[0, :24]
+        assert row["hand"] == pytest.approx(float(np.sqrt(np.mean(moved**2))))
+        assert row["fingers"] == pytest.approx(float(np.sqrt(np.mean(obs[t, 24:48] ** 2))))
         assert row["success"] == stage["success"]
         t += stage["steps"]
         nominal = np.asarray(stage["goal"])
     assert rows[0]["offset"] < 1e-9  # the first stage starts where the plan started
     assert rows[1]["offset"] > 0.0  # an untrained z stage does not reach its goal
+    assert rows[0]["hand"] == 0.0 and rows[1]["hand"] > 0.01  # 20 steps moved the fingers
 
 
 def test_stage_starts_need_observations(zxz_record):
     slim = {**zxz_record, "trajectory": {"quaternion": zxz_record["trajectory"]["quaternion"]}}
     with pytest.raises(ValueError, match="record='full'"):
         sp.stage_starts(slim)
+
+
+def test_success_by_thirds_ranks_stages_by_the_quantity():
+    rows = [{"hand": h, "success": ok} for h, ok in
+            [(0.3, False), (0.0, True), (0.2, True), (0.1, True), (0.25, False), (0.05, True)]]
+    thirds = sp.success_by_thirds(rows, "hand")
+    assert [(t["from"], t["to"], t["n"], t["success"]) for t in thirds] == [
+        (0.0, 0.05, 2, 1.0), (0.1, 0.2, 2, 1.0), (0.25, 0.3, 2, 0.0)]
+    assert sp.success_by_thirds(rows[:1], "hand") == [
+        {"from": 0.3, "to": 0.3, "n": 1, "success": 0.0}]
 
 
 def test_histogram_keeps_overflow_in_the_last_bin():
@@ -110,10 +124,14 @@ def test_cli_writes_histograms_for_every_stage_and_training_start(tiny_models, t
                            "rotate-z training start"}
     assert all(g["tilt"]["n"] == 2 for k, g in groups.items() if "stage" in k)
     assert groups["rotate-z training start"]["spin"]["n"] == 3
+    assert groups["rotate-z training start"]["hand"]["n"] == 3
+    assert groups["xyz zxz stage 1 (z)"]["hand"]["p90"] == 0.0  # the settled reset itself
     # every primitive trained upright: its own z axis within the settling tilt
     assert groups["rotate-z training start"]["tipped"]["p90"] < 0.3
     assert set(data["meta"]["models"]) == {"rotate-x", "rotate-y", "rotate-z"}
-    assert "stage 3 (z)" in capsys.readouterr().out
+    assert sum(t["n"] for t in groups["xyz zxz stage 2 (x)"]["success_by_hand"]) == 2
+    printed = capsys.readouterr().out
+    assert "stage 3 (z)" in printed and "stage success by hand third" in printed
 
 
 def test_cli_refuses_a_selection_without_cases(tiny_models, tmp_path, capsys):

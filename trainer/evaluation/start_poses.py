@@ -16,6 +16,12 @@ this measures it on the test set before anything is trained:
   or the settled start for the first stage) to where the cube actually is.
 - ``spin``: the cube's angular speed (rad/s) at the stage's first step, read from the
   observation (training starts come after a 10-step settle with the hand at rest).
+- ``hand``: how far the fingers are from a training start: the RMS over the 24 joints of
+  their angle from the episode's own settled reset (rad), which is where every training
+  episode starts them. A stage after the first starts wherever the last one left them,
+  with a cube that may look like a training start's. For training starts it is the RMS
+  from the mean of the resets measured (their own spread).
+- ``fingers``: the RMS joint speed (rad/s) at the stage's first step.
 
 Episodes run open loop through the chained executor (``record="full"``), every stage on
 its plain primitive (``tilted_stages="plain"``, whatever else is loaded), so these are
@@ -35,15 +41,17 @@ import numpy as np
 from trainer.backends import BACKENDS
 from trainer.evaluation.runners import Runner, available_models, make_runner, run_requests
 from trainer.evaluation.testset import Case, load_testset
-from trainer.hand.constants import CUBE_QVEL, PRIMITIVE_AXES
+from trainer.hand.constants import CUBE_QVEL, JOINT_QPOS, JOINT_QVEL, PRIMITIVE_AXES
 from trainer.rotation.quaternion import angle_between, tilt, tipped
 
-QUANTITIES = ("tilt", "tipped", "offset", "spin")
+QUANTITIES = ("tilt", "tipped", "offset", "spin", "hand", "fingers")
 BINS: dict[str, np.ndarray] = {
     "tilt": np.linspace(0.0, 1.0, 26),
     "tipped": np.linspace(0.0, np.pi, 37),
     "offset": np.linspace(0.0, 1.5, 31),
     "spin": np.linspace(0.0, 6.0, 31),
+    "hand": np.linspace(0.0, 0.6, 31),
+    "fingers": np.linspace(0.0, 3.0, 31),
 }
 """Histogram edges per quantity; values past the last edge count in the last bin."""
 ANGULAR = slice(CUBE_QVEL.start + 3, CUBE_QVEL.stop)
@@ -58,6 +66,7 @@ def stage_starts(record: dict[str, Any]) -> list[dict[str, Any]]:
     quats = np.asarray(traj["quaternion"], np.float64)
     obs = np.asarray(traj["observation"], np.float64)
     nominal = np.asarray(record["initial"], np.float64)
+    reset = obs[0, JOINT_QPOS]
     out, t = [], 0
     for k, stage in enumerate(record["stages"]):
         if t >= len(quats):
@@ -67,6 +76,7 @@ def stage_starts(record: dict[str, Any]) -> list[dict[str, Any]]:
             "stage": k + 1, "axis": stage["axis"], "angle": float(stage["angle"]),
             "tilt": tilt(q), "tipped": tipped(q), "offset": float(angle_between(q, nominal)),
             "spin": float(np.linalg.norm(obs[t, ANGULAR])),
+            "hand": _rms(obs[t, JOINT_QPOS] - reset), "fingers": _rms(obs[t, JOINT_QVEL]),
             "success": bool(stage["success"]), "angle_error": float(stage["angle_error"]),
         })
         t += int(stage["steps"])
@@ -74,18 +84,27 @@ def stage_starts(record: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
+def _rms(v: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(v))))
+
+
 def training_starts(task: str, episodes: int, seed: int = 10_000_000) -> list[dict[str, float]]:
     """The same quantities at the reset of ``episodes`` seeded episodes of a training task."""
     from trainer.hand.env import make_env
 
     env = make_env(task)
-    out = []
+    out, joints = [], []
     for i in range(episodes):
         obs = env.reset(seed=seed + i)[0]["observation"]
         q = env.cube_pose()[3:]
+        joints.append(obs[JOINT_QPOS])
         out.append({"tilt": tilt(q), "tipped": tipped(q), "offset": 0.0,
-                    "spin": float(np.linalg.norm(obs[ANGULAR]))})
+                    "spin": float(np.linalg.norm(obs[ANGULAR])),
+                    "fingers": _rms(obs[JOINT_QVEL])})
     env.close()
+    mean = np.mean(joints, axis=0) if joints else None
+    for row, j in zip(out, joints, strict=True):
+        row["hand"] = _rms(j - mean)
     return out
 
 
@@ -99,6 +118,16 @@ def histogram(values: Iterable[float], quantity: str) -> dict[str, Any]:
             "median": q[0], "p90": q[1], "p99": q[2]}
 
 
+def success_by_thirds(rows: Sequence[dict[str, Any]], quantity: str) -> list[dict[str, Any]]:
+    """Stage success in each third of ``rows`` ranked by ``quantity``: whether a start
+    that differs more from training is a stage that fails more (a cause to train for)."""
+    ranked = sorted(rows, key=lambda r: r[quantity])
+    thirds = np.array_split(np.arange(len(ranked)), 3)
+    return [{"from": ranked[int(ix[0])][quantity], "to": ranked[int(ix[-1])][quantity],
+             "n": len(ix), "success": float(np.mean([ranked[int(i)]["success"] for i in ix]))}
+            for ix in thirds if len(ix)]
+
+
 def summarize(groups: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     """Histograms of every quantity per group, plus stage success for chained groups."""
     out: dict[str, Any] = {}
@@ -106,6 +135,8 @@ def summarize(groups: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
         entry: dict[str, Any] = {q: histogram((r[q] for r in rows), q) for q in QUANTITIES}
         if rows and "success" in rows[0]:
             entry["stage_success"] = float(np.mean([r["success"] for r in rows]))
+            if len({r["hand"] for r in rows}) > 1:  # a first stage starts at the reset itself
+                entry["success_by_hand"] = success_by_thirds(rows, "hand")
         out[name] = entry
     return out
 
@@ -117,10 +148,13 @@ def plot(summary: dict[str, Any], path: str | Path, title: str = "") -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(QUANTITIES), figsize=(17, 3.8), dpi=110)
+    fig, grid = plt.subplots(2, len(QUANTITIES) // 2, figsize=(15, 7.2), dpi=110)
+    axes = grid.ravel()
     units = {"tilt": "rad from face-down", "tipped": "rad, own z axis from upright",
              "offset": "rad from nominal start",
-             "spin": "rad/s at the stage's first step"}
+             "spin": "rad/s at the stage's first step",
+             "hand": "rad RMS, joints from the settled reset",
+             "fingers": "rad/s RMS, joint speed"}
     for ax, quantity in zip(axes, QUANTITIES, strict=True):
         for name, entry in summary.items():
             h = entry[quantity]
@@ -205,6 +239,10 @@ def format_summary(summary: dict[str, Any]) -> str:
         cells = " ".join(f"{entry[q]['median']:>7.2f}/{entry[q]['p90']:<8.2f}" for q in QUANTITIES)
         ok = f"{100 * entry['stage_success']:7.1f}%" if "stage_success" in entry else ""
         lines.append(f"{name:<34} {entry['tilt']['n']:>5} {cells} {ok}")
+        if entry.get("success_by_hand"):
+            lines.append(f"{'':<34} stage success by hand third: " + ", ".join(
+                f"{t['from']:.2f}-{t['to']:.2f} rad {100 * t['success']:.0f}% ({t['n']})"
+                for t in entry["success_by_hand"]))
     return "\n".join(lines)
 
 
