@@ -11,6 +11,7 @@ import sys
 from trainer.backends import BACKENDS
 from trainer.evaluation.budget_curves import add_parser as add_budget_curves
 from trainer.evaluation.paper_tables import add_parser as add_tables
+from trainer.evaluation.record_handovers import add_parser as add_handovers
 from trainer.evaluation.start_poses import add_parser as add_start_poses
 from trainer.her.config import TrainConfig
 from trainer.her.presets import PRESETS
@@ -134,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_tables(sub)
     add_budget_curves(sub)
     add_start_poses(sub)
+    add_handovers(sub)
     return parser
 
 

@@ -115,7 +115,7 @@ def select_tilted(models: Mapping[str, Policy]) -> dict[str, Policy]:
         spec = TASKS.get(policy.task)
         if spec is None or name != policy.task:
             continue
-        if spec.axis is not None and is_chain_aware(policy.task):
+        if spec.axis is not None and spec.start == "tilted":
             out[spec.axis] = policy
         elif name == TILTED_FALLBACK:
             fallback = policy

@@ -40,7 +40,7 @@ it only rejects a start that fell through or off, and keeping upstream's value k
 reset's random draws, and so every seeded start, what they were."""
 
 GoalMode = Literal["x", "y", "z", "parallel", "xyz"]
-StartMode = Literal["identity", "yaw", "quarter", "upstream", "tilted"]
+StartMode = Literal["identity", "yaw", "quarter", "upstream", "tilted", "handover"]
 
 
 @dataclass(frozen=True)
@@ -61,6 +61,8 @@ TASKS: dict[str, TaskSpec] = {
     "rotate-z": TaskSpec("rotate-z", "z", "upstream", "z", "DavenportRotateZ-v1"),
     "rotate-z-tilted": TaskSpec("rotate-z-tilted", "z", "tilted", "z",
                                 "DavenportRotateZTilted-v1"),
+    "rotate-y-handover": TaskSpec("rotate-y-handover", "y", "handover", "y",
+                                  "DavenportRotateYHandover-v1"),
     "rotate-parallel": TaskSpec(
         "rotate-parallel", "parallel", "upstream", None, "DavenportRotateParallel-v1"
     ),
@@ -68,11 +70,17 @@ TASKS: dict[str, TaskSpec] = {
 }
 
 
+CHAIN_STARTS = ("tilted", "handover")
+"""Starts that only a chain's later stages see: the cube tilted, or the hand where the last
+stage left it (``trainer.hand.handovers``)."""
+
+
 def is_chain_aware(task: str) -> bool:
-    """Whether ``task`` is a one-axis variant trained from tilted starts (#12): it runs the
-    chain's stages that start tilted, never the upright ones its plain primitive learned."""
+    """Whether ``task`` is a one-axis variant trained from starts the chain hands over (#12):
+    it is meant for the stages that start so, never the first stage its plain primitive
+    learned. Only the tilted ones are routed yet (``planner.select_tilted``)."""
     spec = TASKS.get(task)
-    return spec is not None and spec.axis is not None and spec.start == "tilted"
+    return spec is not None and spec.axis is not None and spec.start in CHAIN_STARTS
 
 
 PRIMITIVE_AXES: dict[str, str] = {name: spec.axis for name, spec in TASKS.items()

@@ -26,10 +26,16 @@ random yaw, then a uniform angle about world x or y, as the third stage of an a-
 chain about z receives the cube; the goal is a uniform yaw of that start. Measured
 (``results/start_poses``): the plain z primitive, trained from flat starts only,
 completes 6% of such third stages.
+
+And ``handover`` (task ``rotate-y-handover``), for a one-axis task: the hand and the cube
+as a recorded chained episode handed them to a stage about that axis (``trainer.hand.
+handovers``): fingers where the previous stage left them, not at a settled reset. The goal
+is a uniform turn about the axis from that start.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import mujoco
@@ -47,15 +53,18 @@ from trainer.hand.constants import (
     ACTION_DIM,
     CUBE_POSE,
     CUBE_POSITION,
+    CUBE_QVEL,
     DROP_HEIGHT,
     GOAL_QUAT,
     JOINT_QPOS,
+    JOINT_QVEL,
     ON_PALM_HEIGHT,
     SETTLE_STEPS,
     GoalMode,
     StartMode,
     task_spec,
 )
+from trainer.hand.handovers import default_bank, load_bank
 from trainer.rotation.quaternion import quat_from_axis_angle, quat_mul, within_threshold
 
 
@@ -69,25 +78,35 @@ class HandRotateEnv(MujocoHandBlockEnv):
         render_mode: str | None = None,
         width: int = 480,
         height: int = 480,
+        handovers: str | Path | None = None,
     ) -> None:
         if goal_mode not in ("x", "y", "z", "parallel", "xyz"):
             raise ValueError(f"goal_mode must be x, y, z, parallel or xyz, not {goal_mode!r}")
-        if start not in ("identity", "yaw", "quarter", "upstream", "tilted"):
-            raise ValueError("start must be identity, yaw, quarter, upstream or tilted, "
-                             f"not {start!r}")
+        if start not in ("identity", "yaw", "quarter", "upstream", "tilted", "handover"):
+            raise ValueError("start must be identity, yaw, quarter, upstream, tilted or "
+                             f"handover, not {start!r}")
         if start == "tilted" and goal_mode != "z":
             raise ValueError("the tilted start is defined for the z task only")
-        if start not in ("upstream", "tilted") and goal_mode not in ("x", "y"):
+        if start == "handover" and goal_mode not in ("x", "y", "z"):
+            raise ValueError("the handover start is for the one-axis tasks only")
+        if start not in ("upstream", "tilted", "handover") and goal_mode not in ("x", "y"):
             raise ValueError("identity, yaw and quarter starts are for the x and y tasks only")
         if start == "upstream" and goal_mode in ("x", "y"):
             start = "yaw"
         self.goal_mode = goal_mode
         self.start = start
         self._start_quat = np.array([1.0, 0.0, 0.0, 0.0])
+        self.handovers = None
+        if start == "handover":
+            bank = load_bank(handovers if handovers is not None else default_bank(goal_mode))
+            if bank.meta["axis"] != goal_mode:
+                raise ValueError(f"a bank of {bank.meta['axis']} stages' hand-overs for a "
+                                 f"{goal_mode} task")
+            self.handovers = bank
         # The parent only knows five rotation modes and hard-wires its start
-        # randomisation to yaw; x/y tasks and the tilted z task pass 'z' and draw
-        # their own start and goal.
-        custom = goal_mode in ("x", "y") or start == "tilted"
+        # randomisation to yaw; x/y tasks and the tilted and handover starts pass 'z'
+        # and draw their own start and goal.
+        custom = goal_mode in ("x", "y") or start in ("tilted", "handover")
         self._custom = custom
         super().__init__(
             target_position="ignore",
@@ -171,6 +190,8 @@ class HandRotateEnv(MujocoHandBlockEnv):
         self.data.time = self.initial_time
         self.data.qpos[:] = self.initial_qpos
         self.data.qvel[:] = self.initial_qvel
+        if self.handovers is not None:
+            return self._restore_handover(int(self.np_random.integers(len(self.handovers))))
         mujoco.mj_forward(self.model, self.data)
         pos = self.data.qpos[self._obj_qpos][:3].copy()
         quat = np.array([1.0, 0.0, 0.0, 0.0])
@@ -187,6 +208,21 @@ class HandRotateEnv(MujocoHandBlockEnv):
         self._start_quat = quat / np.linalg.norm(quat)
         self.data.qpos[self._obj_qpos] = np.concatenate([pos, self._start_quat])
         self._settle()
+        return bool(self.data.site_xpos[self._center_site, 2] > ON_PALM_HEIGHT)
+
+    def _restore_handover(self, i: int) -> bool:
+        """Hand and cube as the bank's ``i``-th hand-over left them, moving as they were and
+        the actuators holding the last action: no settle, since the point is a hand that
+        is not at rest."""
+        obs, action = self.handovers.observation[i], self.handovers.action[i]
+        self.data.qpos[self._robot_qpos_idx] = obs[JOINT_QPOS]
+        self.data.qvel[self._robot_qvel_idx] = obs[JOINT_QVEL]
+        self.data.qpos[self._obj_qpos] = obs[CUBE_POSE]
+        self.data.qvel[self._obj_qvel] = obs[CUBE_QVEL]
+        self._set_action(action)
+        mujoco.mj_forward(self.model, self.data)
+        quat = obs[CUBE_POSE][3:]
+        self._start_quat = quat / np.linalg.norm(quat)
         return bool(self.data.site_xpos[self._center_site, 2] > ON_PALM_HEIGHT)
 
     def _settle(self) -> None:
