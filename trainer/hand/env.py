@@ -64,7 +64,7 @@ from trainer.hand.constants import (
     StartMode,
     task_spec,
 )
-from trainer.hand.handovers import default_bank, load_bank
+from trainer.hand.handovers import Bank, default_bank, load_bank
 from trainer.rotation.quaternion import quat_from_axis_angle, quat_mul, within_threshold
 
 
@@ -96,7 +96,7 @@ class HandRotateEnv(MujocoHandBlockEnv):
         self.goal_mode = goal_mode
         self.start = start
         self._start_quat = np.array([1.0, 0.0, 0.0, 0.0])
-        self.handovers = None
+        self.handovers: Bank | None = None
         if start == "handover":
             bank = load_bank(handovers if handovers is not None else default_bank(goal_mode))
             if bank.meta["axis"] != goal_mode:
@@ -191,7 +191,8 @@ class HandRotateEnv(MujocoHandBlockEnv):
         self.data.qpos[:] = self.initial_qpos
         self.data.qvel[:] = self.initial_qvel
         if self.handovers is not None:
-            return self._restore_handover(int(self.np_random.integers(len(self.handovers))))
+            return self._restore_handover(self.handovers,
+                                          int(self.np_random.integers(len(self.handovers))))
         mujoco.mj_forward(self.model, self.data)
         pos = self.data.qpos[self._obj_qpos][:3].copy()
         quat = np.array([1.0, 0.0, 0.0, 0.0])
@@ -210,11 +211,11 @@ class HandRotateEnv(MujocoHandBlockEnv):
         self._settle()
         return bool(self.data.site_xpos[self._center_site, 2] > ON_PALM_HEIGHT)
 
-    def _restore_handover(self, i: int) -> bool:
+    def _restore_handover(self, bank: Bank, i: int) -> bool:
         """Hand and cube as the bank's ``i``-th hand-over left them, moving as they were and
         the actuators holding the last action: no settle, since the point is a hand that
         is not at rest."""
-        obs, action = self.handovers.observation[i], self.handovers.action[i]
+        obs, action = bank.observation[i], bank.action[i]
         self.data.qpos[self._robot_qpos_idx] = obs[JOINT_QPOS]
         self.data.qvel[self._robot_qvel_idx] = obs[JOINT_QVEL]
         self.data.qpos[self._obj_qpos] = obs[CUBE_POSE]
