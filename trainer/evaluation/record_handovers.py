@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from trainer.backends import BACKENDS
+from trainer.chain.request import AUTO_TILTED, EpisodeRequest
 from trainer.evaluation.paper_tables import only_models
 from trainer.evaluation.runners import available_models, make_runner, run_requests
 from trainer.evaluation.testset import SUITES, generate_testset, subset
@@ -33,8 +34,6 @@ def record_handovers(models_dir: str | Path, axis: str, out: str | Path, *,
                      backend: str = "local", workers: int = 1, address: str | None = None,
                      progress: bool = True, argv: Sequence[str] = ()) -> dict[str, Any]:
     """Run the episodes, write the bank; returns its meta (with ``handovers``, the count)."""
-    from trainer.chain.request import AUTO_TILTED, EpisodeRequest
-
     if axis not in ("x", "y", "z"):
         raise ValueError(f"--axis must be x, y or z, not {axis!r}")
     if seed in TEST_SET_SEEDS:
