@@ -194,3 +194,40 @@ def test_a_fine_tuned_run_counts_its_parents_snapshots_at_their_budget(tmp_path)
     write_json(run / "snapshots" / "001000000" / MANIFEST, manifest)
     got = [(c.kind, c.env_steps, c.sha256) for c in run_checkpoints(run, "rotate-y")]
     assert got == [("lineage", M, parent), ("snapshot", 3 * M, child)]
+
+
+def _on_run(path, run_id, own, budget=None, parent=None):
+    """Place a checkpoint on a training run, as a real run's manifests do."""
+    manifest = json.loads((path / MANIFEST).read_text())
+    manifest.update(run_id=run_id, env_steps=own, budget_env_steps=budget or own)
+    if parent is not None:
+        manifest["init_from"] = parent
+    write_json(path / MANIFEST, manifest)
+
+
+def test_an_aware_point_holds_the_variant_and_charges_its_parent_run_once(tmp_path):
+    """rotate-z-tilted forked from the plain z run at 2M: a point on z's 1M snapshot and the
+    variant spent z's run to 2M once, plus the variant's own 0.5M."""
+    root = tmp_path / "models"
+    x = root / "rotate-x" / "snapshots" / f"{M:09d}"
+    _checkpoint(x, "rotate-x", M, 1)
+    _on_run(x, "x-run", M)
+    for steps, seed in ((M, 2), (2 * M, 3)):
+        z = root / "rotate-z" / "snapshots" / f"{steps:09d}"
+        _checkpoint(z, "rotate-z", steps, seed)
+        _on_run(z, "z-run", steps)
+    tilted = root / "rotate-z-tilted"
+    _checkpoint(tilted, "rotate-z-tilted", M // 2, 4)
+    _on_run(tilted, "tilted-run", M // 2, 5 * M // 2,
+            {"run_id": "z-run", "env_steps": 2 * M, "budget_env_steps": 2 * M})
+    plain = [p for p in plan_points(root, ["xyz"], ["zxz"]).points if p.method == "chained"]
+    aware = [p for p in plan_points(root, ["xyz"], ["zxz"], aware=True).points
+             if p.method == "chained"]
+    assert [_picks(p) for p in aware] == [{**_picks(p), "rotate-z-tilted": 5 * M // 2}
+                                          for p in plain]
+    # x 1M + z 1M: plainly 2M; with the variant, z's run to the fork (2M) + its own 0.5M
+    assert [(p.env_steps, q.env_steps) for p, q in zip(plain, aware, strict=True)] == [
+        (2 * M, M + 2 * M + M // 2), (3 * M, M + 2 * M + M // 2)]
+    (tilted / MANIFEST).unlink()  # no shipped variant: the aware curve cannot be drawn
+    with pytest.raises(ValueError, match="shipped rotate-z-tilted"):
+        plan_points(root, ["xyz"], ["zxz"], aware=True)

@@ -36,6 +36,12 @@ Either way a point stands at the *sum of its checkpoints' env steps*, not at the
 T: a primitive whose run is shorter than its share stays at its last checkpoint, and the
 point shows the smaller total it really spent.
 
+**Chain-aware** (``--variant open+aware`` or ``converge+aware``): every chained point also
+holds the shipped chain-aware variant of each axis it chains (``rotate-z-tilted``, on the
+stages that start tilted), the same at every point, and stands at its models' env steps with
+shared ancestry counted once (``lineage.spent_env_steps``): the variant was forked from the
+plain z run, so a point on that run's 1M snapshot is charged the run to the fork once.
+
 **End to end**: every checkpoint of ``rotate-xyz`` (on the xyz suite) and of
 ``rotate-parallel`` (parallel suite), at its own env steps, run through the same
 executor as one stage with the chain's budget of 3 stages (300 steps), as paper-tables'
@@ -67,21 +73,24 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
 from trainer.backends import connect_ray
-from trainer.chain.request import CHAINED
+from trainer.chain.request import AWARE_TILTED, CHAINED
 from trainer.evaluation import journal
+from trainer.evaluation.lineage import manifest_lineage, spent_env_steps
 from trainer.evaluation.paper_tables import (
     CLOSED,
     CLOSED_SPLIT,
     CONVERGE,
+    CONVERGE_AWARE,
     CONVERGE_SPLIT,
     E2E_FULL,
     OPEN,
+    OPEN_AWARE,
     SPLIT,
     SUITE_E2E_TASK,
     TABLE_TITLE,
@@ -96,7 +105,7 @@ from trainer.evaluation.paper_tables import (
 from trainer.evaluation.runners import Runner, make_runner
 from trainer.evaluation.testset import DEFAULT_PATH, PROPER, SUITES, Case, load_testset
 from trainer.files import sha256_file, versions
-from trainer.hand.constants import PRIMITIVE_AXES
+from trainer.hand.constants import PRIMITIVE_AXES, TASKS
 from trainer.her.run_dir import CANDIDATE, LINEAGE, SNAPSHOTS
 from trainer.policy import MANIFEST, read_manifest
 
@@ -107,7 +116,7 @@ JOURNAL = "budget_curves.journal.jsonl"
 PRIMITIVE_TASKS = {axis: task for task, axis in PRIMITIVE_AXES.items()}
 """axis -> the primitive task that chains it."""
 CHAINED_VARIANTS = {v.name: v for v in (OPEN, SPLIT, CLOSED, CLOSED_SPLIT, CONVERGE,
-                                         CONVERGE_SPLIT)}
+                                         CONVERGE_SPLIT, OPEN_AWARE, CONVERGE_AWARE)}
 CHOICES = ("shares", "grid")
 PAPER_SHARES = "4:4:2"
 """x:y:z of the paper's budget: RotateX 4M, RotateY 4M, RotateZ 2M."""
@@ -128,6 +137,9 @@ class Checkpoint:
     """"snapshot", "lineage" (a parent run's snapshot, ``run_dir.LINEAGE``), "candidate",
     "shipped", or several joined by "+" (one file, two roles)."""
     untrained: bool = False
+    lineage: dict[str, Any] | None = field(default=None, compare=False)
+    """Where it stands on its run (``lineage.manifest_lineage``), so checkpoints that share
+    an ancestor are charged it once."""
 
     def to_dict(self, root: Path) -> dict[str, Any]:
         path = self.path.resolve()
@@ -145,11 +157,27 @@ class Point:
     checkpoints: tuple[Checkpoint, ...]
     budget: int | None = None
     """The nominal total T of a shares point (None: grid or end to end)."""
+    spent: int | None = None
+    """Its checkpoints' env steps with shared ancestry counted once (``with_spent``)."""
 
     @property
     def env_steps(self) -> int:
-        """Where the point stands: the env steps its checkpoints trained, summed."""
-        return sum(c.env_steps for c in self.checkpoints)
+        """Where the point stands: what its checkpoints trained, an ancestor two of them share
+        counted once (``spent``; a chain-aware variant holds its parent's run), else summed."""
+        return self.spent if self.spent is not None else sum(
+            c.env_steps for c in self.checkpoints)
+
+
+def with_spent(point: Point, known: Sequence[Checkpoint]) -> Point:
+    """``point`` with ``spent`` from its checkpoints' lineages (``lineage.spent_env_steps``),
+    parents followed through every ``known`` checkpoint: a chain-aware variant forked from
+    the plain run's 3.08M and that run's 1M snapshot share the first 1M."""
+    def key(c: Checkpoint) -> str:
+        return f"{c.task}@{c.sha256}"
+
+    models = {key(c): {**(c.lineage or {}), "env_steps": c.env_steps, "sha256": c.sha256}
+              for c in (*known, *point.checkpoints)}
+    return replace(point, spent=spent_env_steps(models, [key(c) for c in point.checkpoints]))
 
 
 def run_checkpoints(run: Path, task: str) -> list[Checkpoint]:
@@ -183,7 +211,8 @@ def run_checkpoints(run: Path, task: str) -> list[Checkpoint]:
     for sha, (kinds, d, m) in found.items():
         steps = m.get("budget_env_steps", m["env_steps"])
         by_steps.setdefault(steps, Checkpoint(
-            task, d, steps, sha, "+".join(kinds), bool(m.get("untrained", False))))
+            task, d, steps, sha, "+".join(kinds), bool(m.get("untrained", False)),
+            manifest_lineage(m)))
     return sorted(by_steps.values(), key=lambda c: c.env_steps)
 
 
@@ -288,8 +317,13 @@ class Plan:
 
 def plan_points(models_dir: str | Path, suites: Sequence[str], sequences: Sequence[str],
                 choice: str = "shares", shares: str = PAPER_SHARES,
-                budgets: Sequence[int] | None = None) -> Plan:
-    """The points to measure, from the runs under ``models_dir`` (no torch, no MuJoCo)."""
+                budgets: Sequence[int] | None = None, aware: bool = False) -> Plan:
+    """The points to measure, from the runs under ``models_dir`` (no torch, no MuJoCo).
+
+    With ``aware`` every chained point also holds the shipped chain-aware variants of the
+    axes it chains (``rotate-z-tilted``), for a variant that runs them on the stages that
+    start tilted; the point then stands at its models' env steps with the variant's
+    lineage (which holds its parent's run to the fork) counted once."""
     if choice not in CHOICES:
         raise ValueError(f"--choice must be one of {', '.join(CHOICES)}, not {choice!r}")
     if budgets is not None and choice != "shares":
@@ -312,6 +346,12 @@ def plan_points(models_dir: str | Path, suites: Sequence[str], sequences: Sequen
         notes += more
     else:
         points = grid_points(used) if used else []
+    if aware and points:
+        variants = aware_checkpoints(models_dir, {PRIMITIVE_AXES[t] for t in used})
+        known = [c for cks in find_runs(models_dir, [*used, *(c.task for c in variants)]
+                                        ).values() for c in cks]
+        points = [with_spent(Point(p.method, (*p.checkpoints, *variants), p.budget), known)
+                  for p in points]
     e2e = {t: available[t] for t in e2e_tasks if t in available}
     notes += [f"no {t} run: no end-to-end curve on {s}"
               for s, t in zip(suites, e2e_tasks, strict=True) if t not in e2e]
@@ -324,6 +364,21 @@ def plan_points(models_dir: str | Path, suites: Sequence[str], sequences: Sequen
                          f"{', '.join([*PRIMITIVE_TASKS.values(), *e2e_tasks])} in "
                          "<models>/<task>/)")
     return Plan(points, kept, available, notes)
+
+
+def aware_checkpoints(models_dir: str | Path, axes: set[str]) -> list[Checkpoint]:
+    """The shipped policy of every tilted-start chain-aware run of ``axes`` (at least one)."""
+    tasks = [t for t, spec in sorted(TASKS.items())
+             if spec.start == "tilted" and spec.axis in axes]
+    found = []
+    for cks in find_runs(models_dir, tasks).values():
+        shipped = [c for c in cks if "shipped" in c.kind.split("+")]
+        if shipped:
+            found.append(shipped[-1])
+    if not found:
+        raise ValueError(f"a chain-aware variant needs a shipped {' or '.join(tasks) or 'tilted'}"
+                         f" model in {models_dir}")
+    return found
 
 
 def _cases_for(point: Point, cases: list[Case]) -> list[Case]:
@@ -421,7 +476,8 @@ def run_budget_curves(models_dir: str | Path, out_dir: str | Path, *,
     already there are reused, so a new snapshot costs only its own points.
     """
     root = Path(models_dir)
-    plan = plan_points(root, suites, sequences, choice, shares, budgets)
+    plan = plan_points(root, suites, sequences, choice, shares, budgets,
+                       aware=variant.tilted == AWARE_TILTED)
     for note in plan.notes:
         log.warning(note)
     path = Path(testset) if testset is not None else DEFAULT_PATH
