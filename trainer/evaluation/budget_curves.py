@@ -170,8 +170,9 @@ class Point:
 
 def with_spent(point: Point, known: Sequence[Checkpoint]) -> Point:
     """``point`` with ``spent`` from its checkpoints' lineages (``lineage.spent_env_steps``),
-    parents followed through every ``known`` checkpoint: a chain-aware variant forked from
-    the plain run's 3.08M and that run's 1M snapshot share the first 1M."""
+    parents followed through every ``known`` checkpoint: beside a chain-aware variant forked
+    from the plain z run at 3.08M, a point on that run's 1M snapshot is charged the run once,
+    to the fork."""
     def key(c: Checkpoint) -> str:
         return f"{c.task}@{c.sha256}"
 
