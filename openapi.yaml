@@ -701,11 +701,13 @@ components:
           maxLength: 200
           minLength: 1
           title: Tilted Stages
-          description: 'Who runs a chained stage that starts tilted, its cube''s own z axis over 0.3 rad
-            from upright (every primitive trained upright): ''auto'' (the axis''s chain-aware variant
-            when loaded, else rotate-xyz when loaded; /models ''tilted'' says which), ''aware'' (the chain-aware
-            variant when loaded, never an end-to-end model), ''plain'' (the primitive, as in the paper)
-            or an end-to-end model''s name (it then runs every axis''s tilted stages).'
+          description: 'Who runs a chained stage that starts off its primitive''s training start: after
+            the episode''s first stage (where the last one left the hand), or tilted, its cube''s own
+            z axis over 0.3 rad from upright (every primitive trained upright). ''auto'' (the axis''s
+            chain-aware variant when loaded, /models ''handover'' and ''tilted''; else rotate-xyz for
+            a tilted stage when loaded), ''aware'' (the chain-aware variant when loaded, never an end-to-end
+            model), ''plain'' (the primitive, as in the paper) or an end-to-end model''s name (it then
+            runs every axis''s tilted stages; the others stay on the primitives).'
           default: auto
           examples:
           - auto
@@ -1012,6 +1014,15 @@ components:
           description: Axis -> the chain-aware variant (e.g. rotate-z-tilted) that runs the axis's stages
             whose cube's z axis starts over 0.3 rad from upright, in place of the primitive; the other
             stages stay on the primitive. Each stage's record in /episode names the model that ran it.
+        handover:
+          additionalProperties:
+            type: string
+          type: object
+          title: Handover
+          description: 'Axis -> the chain-aware variant (e.g. rotate-y-handover) that runs the axis''s
+            stages after an episode''s first, tilted or not, in place of the primitive and of ''tilted'':
+            it trained from where chained stages leave the hand. An episode''s first stage stays on the
+            primitive.'
       type: object
       required:
       - models

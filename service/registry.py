@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from trainer.chain.planner import select_tilted
+from trainer.chain.planner import select_handover, select_tilted
 from trainer.hand.constants import PRIMITIVE_AXES
 from trainer.policy import MANIFEST, Policy
 
@@ -24,24 +24,29 @@ log = logging.getLogger("service.models")
 class Registry:
     """Loaded policies by directory name, the refused directories and why, which
     model chains each axis (``primitives``) or why none does (``unresolved``), and which
-    chain-aware variant takes that axis's stages that start tilted (``tilted``)."""
+    chain-aware variant takes that axis's stages that start tilted (``tilted``) and its
+    stages after an episode's first (``handover``)."""
 
     models: dict[str, Policy] = field(default_factory=dict)
     refused: dict[str, str] = field(default_factory=dict)
     primitives: dict[str, str] = field(default_factory=dict)
     unresolved: dict[str, str] = field(default_factory=dict)
     tilted: dict[str, str] = field(default_factory=dict)
+    handover: dict[str, str] = field(default_factory=dict)
 
 
-def choose_tilted(models: dict[str, Policy], chosen: Mapping[str, str]) -> dict[str, str]:
-    """axis -> the model the executor runs that axis's tilted stages on by default.
+def choose_variants(models: dict[str, Policy], chosen: Mapping[str, str]
+                    ) -> tuple[dict[str, str], dict[str, str]]:
+    """axis -> the model the executor runs that axis's tilted stages on by default, and
+    axis -> the one it runs that axis's stages after an episode's first on.
 
-    The planner's own rule (``select_tilted``: the chain-aware variant, else the
-    end-to-end ``rotate-xyz``), kept to the axes that chain: it only ever stands in beside
-    a plain primitive, so /models shows what episodes use.
+    The planner's own rules (``select_tilted``: the chain-aware variant, else the
+    end-to-end ``rotate-xyz``; ``select_handover``), kept to the axes that chain: a variant
+    only ever stands in beside a plain primitive, so /models shows what episodes use.
     """
-    return {axis: policy.name for axis, policy in select_tilted(models).items()
-            if axis in chosen}
+    def kept(selected: Mapping[str, Policy]) -> dict[str, str]:
+        return {axis: policy.name for axis, policy in selected.items() if axis in chosen}
+    return kept(select_tilted(models)), kept(select_handover(models))
 
 
 def choose_primitives(models: dict[str, Policy], choice: Mapping[str, str] | None = None
@@ -108,7 +113,7 @@ def load_models(models_dir: Path, primitives: Mapping[str, str] | None = None) -
         log.info("loaded model %s (task %s, sha256 %s...)", sub.name, policy.task,
                  policy.sha256[:12])
     chosen, unresolved = choose_primitives(models, primitives)
-    return Registry(models, refused, chosen, unresolved, choose_tilted(models, chosen))
+    return Registry(models, refused, chosen, unresolved, *choose_variants(models, chosen))
 
 
 def model_info(name: str, policy: Policy) -> dict[str, Any]:

@@ -18,6 +18,7 @@ from trainer.chain.planner import (
     Planner,
     halves_pay,
     kept,
+    select_handover,
     select_primitives,
     select_tilted,
     success_by_angle,
@@ -302,3 +303,36 @@ def test_aware_routes_tilted_stages_to_chain_aware_variants_only_never_the_fallb
                      "aware": ("rotate-z-tilted", "rotate-x"),
                      "plain": ("rotate-z", "rotate-x")}
     assert p.primitive(z_stage, IDENTITY, "aware").name == "rotate-z"  # upright: plain
+
+
+def test_a_stage_after_the_first_goes_to_the_hand_over_variant_tilted_or_not():
+    models = {f"rotate-{a}": Stub(f"rotate-{a}", f"rotate-{a}", a) for a in "yz"}
+    models["rotate-y-handover"] = Stub("rotate-y-handover", "rotate-y-handover", "y")
+    models["spare"] = Stub("spare", "rotate-y-handover", "y")  # not under its task's name
+    models["rotate-xyz"] = Stub("rotate-xyz", "rotate-xyz")
+    assert {a: m.name for a, m in select_handover(models).items()} == {"y": "rotate-y-handover"}
+    p = Planner(select_primitives(models), tilted=select_tilted(models),
+                handover=select_handover(models))
+    assert p.primitives["y"].name == "rotate-y"  # the variant never chains y itself
+    _, stages = p.plan(quat_mul(quat_from_axis_angle("y", 1.0), YAW), IDENTITY,
+                       EpisodeRequest(target=(1, 0, 0, 0), sequence="zyz"))
+    y_stage = next(s for s in stages if s.axis == "y")
+    z_stage = next(s for s in stages if s.axis == "z")
+
+    def route(current, mode, handover):
+        return p.primitive(y_stage, current, mode, handover).name
+
+    assert [route(IDENTITY, m, False) for m in ("auto", "aware", "plain")] == ["rotate-y"] * 3
+    assert [route(IDENTITY, m, True) for m in ("auto", "aware", "plain")] == [
+        "rotate-y-handover", "rotate-y-handover", "rotate-y"]
+    # a tilted y stage: the first goes where tilted stages go, a later one to the variant
+    assert route(TILT, "auto", False) == "rotate-xyz" and route(TILT, "auto", True) == (
+        "rotate-y-handover")
+    assert route(TILT, "aware", False) == "rotate-y"
+    # an end-to-end model a request names runs tilted stages only; the rest stay plain
+    assert route(IDENTITY, models["rotate-xyz"], True) == "rotate-y"
+    assert route(TILT, models["rotate-xyz"], True) == "rotate-xyz"
+    assert p.primitive(z_stage, IDENTITY, "auto", True).name == "rotate-z"  # no z variant
+    alone = Planner(select_primitives({"rotate-z": models["rotate-z"]}),
+                    handover=select_handover(models))
+    assert alone.handover == {}  # a variant stands in beside a plain primitive only

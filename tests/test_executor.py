@@ -302,6 +302,35 @@ def test_stages_that_start_tilted_run_on_the_chain_aware_variant(models, tmp_pat
     assert names({**plain, "xyz-copy": models["rotate-xyz"]}) == {}  # not under its task name
 
 
+def test_stages_after_the_first_run_on_the_hand_over_variant(models, tmp_path):
+    save_untrained(tmp_path / "rotate-y-handover", "rotate-y-handover", hidden=32, seed=11)
+    ex = Executor({**models, "rotate-y-handover": Policy.load(tmp_path / "rotate-y-handover")})
+    zyz = quat_mul(quat_from_axis_angle("z", 0.7),
+                   quat_mul(quat_from_axis_angle("y", 1.2), quat_from_axis_angle("z", -0.5)))
+    yzy = quat_mul(quat_from_axis_angle("y", 0.6),
+                   quat_mul(quat_from_axis_angle("z", 1.2), quat_from_axis_angle("y", -0.5)))
+
+    def models_of(rotation, sequence, tilted_stages="auto", mode="open_loop"):
+        rec = ex.run(EpisodeRequest(rotation=rotation, sequence=sequence, mode=mode,
+                                    steps_per_stage=SPS, seed=3, tilted_stages=tilted_stages))
+        return [(s.axis, s.model) for s in rec.stages], rec.models
+
+    stages, used = models_of(zyz, "zyz")
+    assert stages == [("z", "rotate-z"), ("y", "rotate-y-handover"), ("z", "rotate-z")]
+    assert set(used) == {"rotate-z", "rotate-y-handover"}
+    # the first stage starts at the settled reset its plain primitive trained from
+    stages, _ = models_of(yzy, "yzy")
+    assert stages[0] == ("y", "rotate-y") and stages[2] == ("y", "rotate-y-handover")
+    assert models_of(zyz, "zyz", "aware")[0][1] == ("y", "rotate-y-handover")
+    assert all(m == f"rotate-{a}" for a, m in models_of(zyz, "zyz", "plain")[0])
+    # converge: an untrained y leaves the cube where it was, so the re-plans retry y: on
+    # the variant, as every stage after the first
+    stages, _ = models_of(yzy, "yzy", mode="converge")
+    assert stages[0] == ("y", "rotate-y") and len(stages) > 1
+    assert all(m == "rotate-y-handover" for a, m in stages[1:] if a == "y")
+    assert ("y", "rotate-y-handover") in stages[1:]
+
+
 def test_tilted_stages_a_request_hands_to_an_end_to_end_model_or_to_no_one(models, tmp_path):
     from trainer.chain.planner import starts_tilted
 

@@ -392,6 +392,25 @@ def test_models_names_the_chain_aware_variant_and_episodes_use_it(tmp_path):
         assert c.get("/models").json()["tilted"] == {"x": "rotate-xyz"}
 
 
+def test_models_names_the_hand_over_variant_and_later_stages_use_it(tmp_path):
+    for name, seed in (("rotate-y", 0), ("rotate-z", 1), ("rotate-y-handover", 2)):
+        save_untrained(tmp_path / name, name, hidden=16, seed=seed)
+    zyz = {"euler": {"sequence": "zyz", "angles": [0.4, 1.0, -0.3]}}
+    with TestClient(create_app(Settings(models_dir=tmp_path))) as c:
+        listing = c.get("/models").json()
+        assert listing["primitives"] == {"y": "rotate-y", "z": "rotate-z"}
+        assert listing["handover"] == {"y": "rotate-y-handover"} and listing["tilted"] == {}
+        for mode, y_model in (("auto", "rotate-y-handover"), ("plain", "rotate-y")):
+            r = c.post("/episode", json={"rotation": zyz, "sequence": "zyz", "mode": "open_loop",
+                                         "steps_per_stage": 3, "record": "summary",
+                                         "tilted_stages": mode})
+            assert r.status_code == 200, r.text
+            assert [s["model"] for s in r.json()["stages"]] == ["rotate-z", y_model, "rotate-z"]
+    (tmp_path / "rotate-y" / "manifest.json").unlink()  # no plain y: the variant chains nothing
+    with TestClient(create_app(Settings(models_dir=tmp_path))) as c:
+        assert c.get("/models").json()["handover"] == {}
+
+
 # --------------------------------------------------------------------------- 11: closed loop
 def test_closed_loop_with_one_primitive_fails_with_a_reason_not_a_422(tmp_path):
     save_untrained(tmp_path / "rotate-z", "rotate-z", hidden=16, seed=0)

@@ -18,4 +18,4 @@ async def list_models(state: ServiceDep) -> ModelsResponse:
     return ModelsResponse(models=[ModelInfo(**model_info(name, policy))
                                   for name, policy in sorted(registry.models.items())],
                           primitives=registry.primitives, unresolved=registry.unresolved,
-                          tilted=registry.tilted)
+                          tilted=registry.tilted, handover=registry.handover)

@@ -143,8 +143,10 @@ class Run:
     def planned_stage(self, planner: Planner, stage: Stage, steps: int, obs: np.ndarray,
                       attempt: int, hold: int | None = None
                       ) -> Generator[StepRequest, np.ndarray, tuple[int, bool, np.ndarray]]:
-        """One planned stage on the primitive the planner picks for the cube's pose, recorded."""
-        policy = planner.primitive(stage, self.env.cube_pose()[3:], self.tilted)
+        """One planned stage on the primitive the planner picks for the cube's pose and for
+        whether a stage ran before it (a hand-over), recorded."""
+        policy = planner.primitive(stage, self.env.cube_pose()[3:], self.tilted,
+                                   handover=bool(self.records))
         goal = np.asarray(stage.goal, np.float64)
         used, dropped, obs = yield from self.stage(policy, goal, steps, obs, hold)
         self.finish(policy, stage.axis, stage.angle, goal, used, attempt)
@@ -240,7 +242,8 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
     budget = req.total_budget
     attempt = 0
     while plan and budget > 0:
-        for move in planner.moves(plan[0], run.env.cube_pose()[3:], run.tilted):
+        for move in planner.moves(plan[0], run.env.cube_pose()[3:], run.tilted,
+                                  handover=bool(run.records)):
             if budget <= 0:
                 break
             steps, dropped, obs = yield from run.planned_stage(

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 from trainer.chain.driver import drive
 from trainer.chain.episodes import episode
-from trainer.chain.planner import Planner, select_primitives, select_tilted
+from trainer.chain.planner import Planner, select_handover, select_primitives, select_tilted
 from trainer.chain.request import (
     AUTO_TILTED,
     AWARE_TILTED,
@@ -53,7 +53,7 @@ class Executor:
         self.models = dict(models)
         self.max_batch = max_batch
         self.planner = Planner(select_primitives(self.models, primitives), rule,
-                               select_tilted(self.models))
+                               select_tilted(self.models), select_handover(self.models))
         self._free_envs: list[HandRotateEnv] = []
         self._lock = threading.Lock()
 

@@ -20,7 +20,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from trainer.chain.request import AUTO_TILTED, AWARE_TILTED, PLAIN_TILTED, EpisodeRequest
-from trainer.hand.constants import PRIMITIVE_AXES, TASKS, is_chain_aware
+from trainer.hand.constants import (
+    HANDOVER_START,
+    PRIMITIVE_AXES,
+    TASKS,
+    TILTED_START,
+    chain_start,
+    is_chain_aware,
+)
 from trainer.rotation.decompose import (
     ANGLE_TOL,
     PROPER_SEQUENCES,
@@ -101,28 +108,35 @@ of that axis is loaded: it learned goals in every orientation, so it has met til
 (``results/paper_tables.md``: 63.8% -> 90.0% on three rotations, six-sequence mean)."""
 
 
+def select_variants(models: Mapping[str, Policy], start: str) -> dict[str, Policy]:
+    """axis -> the loaded chain-aware variant that trained from ``start`` (``chain_start``).
+
+    Only a model named after its task counts (``rotate-z-tilted``), so a second copy under
+    another name never changes what the chain runs.
+    """
+    return {policy.axis or TASKS[policy.task].axis: policy
+            for name, policy in sorted(models.items())
+            if name == policy.task and chain_start(policy.task) == start}
+
+
 def select_tilted(models: Mapping[str, Policy]) -> dict[str, Policy]:
     """axis -> the model that runs that axis's stages starting tilted ("auto").
 
     The axis's chain-aware variant (a task with the ``tilted`` start) when one is loaded,
-    else the ``TILTED_FALLBACK`` end-to-end model when that is. Only a model named after
-    its task counts (``rotate-z-tilted``, ``rotate-xyz``), so a second copy under another
-    name never changes what the chain runs.
+    else the ``TILTED_FALLBACK`` end-to-end model when that is (named after its task).
     """
-    out: dict[str, Policy] = {}
-    fallback = None
-    for name, policy in sorted(models.items()):
-        spec = TASKS.get(policy.task)
-        if spec is None or name != policy.task:
-            continue
-        if spec.axis is not None and spec.start == "tilted":
-            out[spec.axis] = policy
-        elif name == TILTED_FALLBACK:
-            fallback = policy
-    if fallback is not None:
+    out = select_variants(models, TILTED_START)
+    fallback = models.get(TILTED_FALLBACK)
+    if fallback is not None and fallback.task == TILTED_FALLBACK:
         for axis in sorted(set(PRIMITIVE_AXES.values()) - set(out)):
             out[axis] = fallback
     return out
+
+
+def select_handover(models: Mapping[str, Policy]) -> dict[str, Policy]:
+    """axis -> the chain-aware variant that runs that axis's stages after an episode's
+    first (a task with the ``handover`` start, e.g. ``rotate-y-handover``)."""
+    return select_variants(models, HANDOVER_START)
 
 
 UNMEASURED_SUCCESS = 0.5
@@ -236,10 +250,13 @@ class Planner:
     """
 
     def __init__(self, primitives: Mapping[str, Policy], rule: SequenceRule | None = None,
-                 tilted: Mapping[str, Policy] | None = None) -> None:
+                 tilted: Mapping[str, Policy] | None = None,
+                 handover: Mapping[str, Policy] | None = None) -> None:
         self.primitives = dict(primitives)
         self.tilted = {a: p for a, p in (tilted or {}).items() if a in self.primitives}
         """axis -> chain-aware variant for stages that start tilted (only beside a plain one)."""
+        self.handover = {a: p for a, p in (handover or {}).items() if a in self.primitives}
+        """axis -> chain-aware variant for stages after an episode's first (beside a plain one)."""
         self.rule = rule
         self.likeliest_rule = LikeliestRule(self.primitives)
         """The rule ``converge`` re-plans with: the loaded primitives' measured success."""
@@ -310,8 +327,8 @@ class Planner:
                                       f"loaded: {self.loaded()}")
         return dec.sequence, stages
 
-    def moves(self, stage: Stage, current: np.ndarray, tilted: Policy | str = AUTO_TILTED
-              ) -> tuple[Stage, ...]:
+    def moves(self, stage: Stage, current: np.ndarray, tilted: Policy | str = AUTO_TILTED,
+              handover: bool = False) -> tuple[Stage, ...]:
         """``stage`` as ``converge`` runs it from ``current``: two half turns, the second to
         the stage's own goal, when the policy that would run it makes them likelier than one
         (``halves_pay``); else the stage itself.
@@ -320,22 +337,28 @@ class Planner:
         took another sequence's route from there (z-x-z's large x turn instead of the rest of
         z-y-z's z), and four of five three-rotation goals lost that way dropped the cube.
         """
-        policy = self.primitive(stage, current, tilted)
+        policy = self.primitive(stage, current, tilted, handover)
         if not halves_pay(policy, stage.angle):
             return (stage,)
         half = first_half(stage, current)
         return half, replace(half, angle=stage.angle - half.angle, goal=stage.goal)
 
     def primitive(self, stage: Stage, current: np.ndarray | None = None,
-                  tilted: Policy | str = AUTO_TILTED) -> Policy:
+                  tilted: Policy | str = AUTO_TILTED, handover: bool = False) -> Policy:
         """The policy that runs ``stage`` from the cube's ``current`` orientation.
 
-        A stage that ``starts_tilted`` goes to ``tilted`` when it is a
-        policy (a request's ``tilted_stages`` model), else, with "auto", to the axis's
-        ``select_tilted`` model, and with "aware" to it only when it is the axis's
-        chain-aware variant (not the end-to-end fallback); every other stage to the plain
-        primitive (``plan`` has refused plans without one).
+        ``handover`` says the stage is not the episode's first: it starts where the last
+        stage left the hand. With "auto" or "aware", such a stage goes to the axis's
+        hand-over variant when one is loaded, tilted or not (the y bank's starts are tipped
+        over ``TILTED_ABOVE`` a quarter of the time: it learned those too). Otherwise a stage
+        that ``starts_tilted`` goes to ``tilted`` when it is a policy (a request's
+        ``tilted_stages`` model), else, with "auto", to the axis's ``select_tilted`` model,
+        and with "aware" to it only when it is the axis's chain-aware variant (not the
+        end-to-end fallback). Every other stage, and every stage with "plain", goes to the
+        plain primitive (``plan`` has refused plans without one).
         """
+        if handover and tilted in (AUTO_TILTED, AWARE_TILTED) and stage.axis in self.handover:
+            return self.handover[stage.axis]
         if current is not None and tilted != PLAIN_TILTED and starts_tilted(current):
             if not isinstance(tilted, str):
                 return tilted

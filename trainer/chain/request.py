@@ -17,13 +17,14 @@ from trainer.rotation.quaternion import Quat
 from trainer.rotation.validation import RequestError, check_quaternion, davenport_axes
 
 AUTO_TILTED = "auto"
-"""``tilted_stages``: a tilted stage runs on ``planner.select_tilted``'s model, if any."""
+"""``tilted_stages``: a stage after the first runs on its axis's hand-over variant, a tilted
+stage on ``planner.select_tilted``'s model, where there is one."""
 PLAIN_TILTED = "plain"
 """``tilted_stages``: every stage runs on its axis's plain primitive (the paper's chain)."""
 AWARE_TILTED = "aware"
-"""``tilted_stages``: a tilted stage runs on its axis's chain-aware variant when one is
-loaded, else on the plain primitive; never on an end-to-end model, so a row of chain-aware
-primitives is charged their budget only (#12)."""
+"""``tilted_stages``: a stage after the first, or a tilted one, runs on its axis's
+chain-aware variant for it when one is loaded, else on the plain primitive; never on an
+end-to-end model, so a row of chain-aware primitives is charged their budget only (#12)."""
 MODES = ("open_loop", "closed_loop", "converge")
 RECORDS = ("summary", "trajectory", "full")
 CHAINED = "chained"
@@ -76,11 +77,14 @@ class EpisodeRequest:
     budget: int | None = None
     """Total steps for closed loop and end-to-end; None = CHAIN_LENGTH * steps_per_stage."""
     tilted_stages: str = AUTO_TILTED
-    """Who runs a chained stage that starts tilted (``planner.starts_tilted``): "auto" (the
-    axis's chain-aware variant when one is loaded, else the end-to-end ``rotate-xyz`` when
-    it is, else the primitive: ``planner.select_tilted``), "aware" (the chain-aware variant
-    when loaded, else the primitive), "plain" (always the primitive, the paper's chain) or
-    the name of a loaded end-to-end model, for every axis."""
+    """Who runs a chained stage that starts off its primitive's training start: tilted
+    (``planner.starts_tilted``), or after the episode's first stage, where the last one left
+    the hand (``planner.Planner.primitive`` has the order). "auto": the axis's chain-aware
+    variant when one is loaded (``select_handover``, ``select_tilted``), else, for a tilted
+    stage, the end-to-end ``rotate-xyz`` when it is, else the primitive; "aware": the
+    chain-aware variant when loaded, else the primitive; "plain": always the primitive, the
+    paper's chain; or the name of a loaded end-to-end model, which then runs every axis's
+    tilted stages (and the others stay on the primitives)."""
 
     def validate(self) -> None:
         """Refuse anything that would be unbounded work or an ambiguous episode."""

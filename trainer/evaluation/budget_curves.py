@@ -37,8 +37,9 @@ T: a primitive whose run is shorter than its share stays at its last checkpoint,
 point shows the smaller total it really spent.
 
 **Chain-aware** (``--variant open+aware`` or ``converge+aware``): every chained point also
-holds the shipped chain-aware variant of each axis it chains (``rotate-z-tilted``, on the
-stages that start tilted), the same at every point, and stands at its models' env steps with
+holds the shipped chain-aware variants of the axes it chains (``rotate-z-tilted`` on the
+stages that start tilted, ``rotate-y-handover`` on the y stages after an episode's first),
+the same at every point, and stands at its models' env steps with
 shared ancestry counted once (``lineage.spent_env_steps``): the variant was forked from the
 plain z run, so a point on that run's 1M snapshot is charged the run to the fork once.
 
@@ -105,7 +106,7 @@ from trainer.evaluation.paper_tables import (
 from trainer.evaluation.runners import Runner, make_runner
 from trainer.evaluation.testset import DEFAULT_PATH, PROPER, SUITES, Case, load_testset
 from trainer.files import sha256_file, versions
-from trainer.hand.constants import PRIMITIVE_AXES, TASKS
+from trainer.hand.constants import PRIMITIVE_AXES, TASKS, is_chain_aware
 from trainer.her.run_dir import CANDIDATE, LINEAGE, SNAPSHOTS
 from trainer.policy import MANIFEST, read_manifest
 
@@ -368,17 +369,17 @@ def plan_points(models_dir: str | Path, suites: Sequence[str], sequences: Sequen
 
 
 def aware_checkpoints(models_dir: str | Path, axes: set[str]) -> list[Checkpoint]:
-    """The shipped policy of every tilted-start chain-aware run of ``axes`` (at least one)."""
-    tasks = [t for t, spec in sorted(TASKS.items())
-             if spec.start == "tilted" and spec.axis in axes]
+    """The shipped policy of every chain-aware run of ``axes`` (at least one): the tilted
+    and the hand-over variants, which the chain routes its stages to."""
+    tasks = [t for t, spec in sorted(TASKS.items()) if is_chain_aware(t) and spec.axis in axes]
     found = []
     for cks in find_runs(models_dir, tasks).values():
         shipped = [c for c in cks if "shipped" in c.kind.split("+")]
         if shipped:
             found.append(shipped[-1])
     if not found:
-        raise ValueError(f"a chain-aware variant needs a shipped {' or '.join(tasks) or 'tilted'}"
-                         f" model in {models_dir}")
+        wanted = " or ".join(tasks) or "chain-aware"
+        raise ValueError(f"a chain-aware variant needs a shipped {wanted} model in {models_dir}")
     return found
 
 

@@ -103,8 +103,9 @@ class Variant:
     stages: int = 3
     """End-to-end budget in stage budgets (3 = the chain's total, 1 = one stage's)."""
     tilted: str = PLAIN_TILTED
-    """Who runs a chained stage that starts tilted (``EpisodeRequest.tilted_stages``):
-    "plain" (the paper's chain), "aware" (the loaded chain-aware variants, #12), "auto"
+    """Who runs a chained stage that starts tilted or after the first
+    (``EpisodeRequest.tilted_stages``): "plain" (the paper's chain), "aware" (the loaded
+    chain-aware variants, #12), "auto"
     (those, else ``rotate-xyz``: what ``/episode`` does by default) or ``BY_E2E`` (the
     suite's end-to-end model: a hybrid, charged its budget too)."""
 

@@ -70,25 +70,37 @@ TASKS: dict[str, TaskSpec] = {
 }
 
 
-CHAIN_STARTS = ("tilted", "handover")
-"""Starts that only a chain's later stages see: the cube tilted, or the hand where the last
+TILTED_START: StartMode = "tilted"
+"""A chain-aware variant's start for stages whose cube starts tilted (``planner.starts_tilted``)."""
+HANDOVER_START: StartMode = "handover"
+"""A chain-aware variant's start for stages after an episode's first: the hand where the last
 stage left it (``trainer.hand.handovers``)."""
+CHAIN_STARTS = (TILTED_START, HANDOVER_START)
+"""Starts that only a chain's later stages see."""
+
+
+def chain_start(task: str) -> StartMode | None:
+    """The chain start a one-axis chain-aware ``task`` (#12) trained from, which says the
+    stages the planner hands it (``planner.select_variants``); None for any other task: it
+    is meant for the stages that start so, never the first stage its plain primitive
+    learned."""
+    spec = TASKS.get(task)
+    if spec is None or spec.axis is None or spec.start not in CHAIN_STARTS:
+        return None
+    return spec.start
 
 
 def is_chain_aware(task: str) -> bool:
-    """Whether ``task`` is a one-axis variant trained from starts the chain hands over (#12):
-    it is meant for the stages that start so, never the first stage its plain primitive
-    learned. Only the tilted ones are routed yet (``planner.select_tilted``)."""
-    spec = TASKS.get(task)
-    return spec is not None and spec.axis is not None and spec.start in CHAIN_STARTS
+    """Whether ``task`` is a one-axis variant trained from starts the chain hands over."""
+    return chain_start(task) is not None
 
 
 PRIMITIVE_AXES: dict[str, str] = {name: spec.axis for name, spec in TASKS.items()
                                   if spec.axis is not None and not is_chain_aware(name)}
 """Task name -> axis of the one-axis primitives the chained executor runs. The chain-aware
-``rotate-z-tilted`` is one-axis too but not among them: it is meant for the stages that
-start tilted only, and the planner hands it those (``planner.select_tilted``,
-``TILTED_ABOVE``) when it is loaded beside the plain one."""
+variants are one-axis too but not among them: each is meant for the stages that start
+as it trained (``chain_start``), and the planner hands it those (``planner.select_variants``)
+when it is loaded beside the plain one."""
 
 CHAIN_ENV_TASK = "rotate-z"
 """The task whose env every chained episode and the test set use: RotateZ's seeded starts."""
