@@ -114,9 +114,12 @@ def select_variants(models: Mapping[str, Policy], start: str) -> dict[str, Polic
     Only a model named after its task counts (``rotate-z-tilted``), so a second copy under
     another name never changes what the chain runs.
     """
-    return {policy.axis or TASKS[policy.task].axis: policy
-            for name, policy in sorted(models.items())
-            if name == policy.task and chain_start(policy.task) == start}
+    out: dict[str, Policy] = {}
+    for name, policy in sorted(models.items()):
+        axis = TASKS[policy.task].axis if policy.task in TASKS else None
+        if axis is not None and name == policy.task and chain_start(policy.task) == start:
+            out[axis] = policy
+    return out
 
 
 def select_tilted(models: Mapping[str, Policy]) -> dict[str, Policy]:
