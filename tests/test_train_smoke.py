@@ -36,6 +36,30 @@ def test_two_cycles_then_resume(tmp_path):
     assert state["env_steps"] == 800 and state["buffer_n_stored"] == 8
 
 
+def test_a_finished_run_keeps_its_last_policy_as_a_snapshot(tmp_path):
+    """The candidate is picked on a few noisy test episodes and may be an early epoch's (a
+    fine-tune's was its parent before any update), so the end of a run shorter than
+    --snapshot-every must be kept for `ship --snapshots 1` to measure; once, not on resume."""
+    from safetensors.numpy import load_file
+
+    out = tmp_path / "rz"
+    args = ["train", "--out", str(out), "--steps", "800", "--snapshot-every", "100000", *FLAGS]
+    assert main(args) == 0
+    snap = out / "snapshots" / "000000800"
+    assert [p.name for p in (out / "snapshots").iterdir()] == [snap.name]
+    manifest = json.loads((snap / "manifest.json").read_text())
+    assert manifest["snapshot"] and manifest["env_steps"] == 800
+    weights = load_file(snap / "policy.safetensors")
+    learner = load_file(out / "resume" / "state.safetensors")
+    assert all(np.array_equal(weights[k], learner[k]) for k in weights if k.startswith("actor."))
+    before = (snap / "policy.safetensors").stat().st_mtime_ns
+    assert main([*args, "--resume"]) == 0  # already finished: nothing new, nothing rewritten
+    assert (snap / "policy.safetensors").stat().st_mtime_ns == before
+    assert main(["train", "--out", str(out), "--steps", "1200", "--resume",
+                 "--snapshot-every", "100000", *FLAGS]) == 0
+    assert sorted(p.name for p in (out / "snapshots").iterdir()) == [snap.name, "000001200"]
+
+
 def test_an_interrupted_run_resumed_is_the_uninterrupted_run(tmp_path):
     """Stopped after its first epoch and resumed: networks, optimisers, normaliser, buffer,
     counters and every RNG come back, so the second epoch is the one it would have been."""

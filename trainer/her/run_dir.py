@@ -126,7 +126,13 @@ class RunDir:
 
     def save_snapshot(self, env_steps: int, actor: dict[str, np.ndarray],
                       stats: dict[str, np.ndarray], manifest: dict[str, Any]) -> None:
-        save_policy(self.out / SNAPSHOTS / f"{env_steps:09d}", actor, stats, manifest)
+        save_policy(self.snapshot_dir(env_steps), actor, stats, manifest)
+
+    def snapshot_dir(self, env_steps: int) -> Path:
+        return self.out / SNAPSHOTS / f"{env_steps:09d}"
+
+    def has_snapshot(self, env_steps: int) -> bool:
+        return (self.snapshot_dir(env_steps) / MANIFEST).is_file()
 
     def inherit_snapshots(self, parent: RunDir) -> int:
         """Copy ``parent``'s snapshots (and its own lineage) into ``lineage/``; how many.

@@ -200,6 +200,8 @@ class Trainer:
                 if time.monotonic() - last_ckpt >= cfg.checkpoint_every_s:
                     self._save_state(pool)
                     last_ckpt = time.monotonic()
+            if self.env_steps >= cfg.total_steps:
+                self._maybe_snapshot(final=True)
             self._save_state(pool)
             if stop.requested:
                 log.info("stopped by signal at %d env steps; state saved, --resume continues",
@@ -310,11 +312,20 @@ class Trainer:
             # keep a previous measured evaluation out: it belonged to other weights
             self.run_dir.save_candidate(actor, stats, manifest)
 
-    def _maybe_snapshot(self) -> None:
+    def _maybe_snapshot(self, final: bool = False) -> None:
         """Keep the policy at every multiple of ``snapshot_every`` env steps (~0.6 MB each),
-        so success against training budget can be measured after the run."""
+        so success against training budget can be measured after the run.
+
+        ``final``: the run has finished, so keep its last policy too, whatever the multiple
+        (once). The candidate is chosen on 20-40 noisy test episodes and may be an early
+        epoch's; without this a run shorter than ``snapshot_every`` (a fine-tune) leaves its
+        end nowhere ``ship --snapshots 1`` can measure it.
+        """
         every, epoch = self.cfg.snapshot_every, self.cfg.steps_per_epoch
-        if not every or self.env_steps // every == (self.env_steps - epoch) // every:
+        if final:
+            if not every or self.run_dir.has_snapshot(self.env_steps):
+                return
+        elif not every or self.env_steps // every == (self.env_steps - epoch) // every:
             return
         actor, stats = self._actor_and_stats()
         self.run_dir.save_snapshot(self.env_steps, actor, stats,
