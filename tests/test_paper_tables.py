@@ -176,6 +176,35 @@ def test_a_stopped_evaluation_resumes_where_it_stopped_and_ends_as_an_unbroken_o
     assert sum(ran) == total
 
 
+def test_parts_run_one_sequence_each_assemble_into_the_whole_table(models_dir, tmp_path):
+    """--reuse: a table too long for one sitting runs a sequence at a time, each part's
+    per-case file committed; the run over all of them runs nothing and equals one run."""
+    models = available_models(models_dir)
+    kwargs = {"limit": 1, "variants": [OPEN], "steps_per_stage": SPS, "progress": False}
+    runner = InProcessRunner(models_dir)
+    ran: list[int] = []
+
+    def counting(requests):
+        ran.append(len(requests))
+        return runner(requests)
+
+    whole = run_paper_tables(models, runner, tmp_path / "whole", **kwargs)
+    parts = [tmp_path / "zyz", tmp_path / "others"]
+    zyz = run_paper_tables(models, counting, parts[0], sequences=["zyz"], **kwargs)
+    assert {r["sequence"] for r in zyz["cases"]} == {"zyz"}
+    run_paper_tables(models, counting, parts[1], sequences=["zxz", "xyx", "xzx", "yxy", "yzy"],
+                     **kwargs)
+    assert sum(ran) == len(whole["cases"])
+    ran.clear()
+    assembled = run_paper_tables(models, counting, tmp_path / "all", reuse=parts, **kwargs)
+    assert ran == [] and assembled["meta"]["reused"] == len(whole["cases"])
+    assert assembled["cases"] == whole["cases"] and assembled["tables"] == whole["tables"]
+    with pytest.raises(ValueError, match="not both"):
+        run_paper_tables(models, counting, tmp_path / "all", reuse=parts, resume=False, **kwargs)
+    with pytest.raises(ValueError, match="holding a"):
+        run_paper_tables(models, counting, tmp_path / "all", reuse=[tmp_path / "none"], **kwargs)
+
+
 def test_a_retrained_model_reruns_the_rows_that_use_it_only(models_dir):
     from trainer.evaluation.paper_tables import CONVERGE_HYBRID
 

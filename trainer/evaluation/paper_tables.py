@@ -422,7 +422,8 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
                      sequences: Sequence[str] = PROPER,
                      steps_per_stage: int = 100, chunk: int = DEFAULT_CHUNK,
                      progress: bool = True, extra_meta: dict[str, Any] | None = None,
-                     resume: bool = True) -> dict[str, Any]:
+                     resume: bool = True, reuse: Sequence[str | Path] = ()
+                     ) -> dict[str, Any]:
     """Plan, evaluate through ``runner``, write the three outputs; returns the JSON document.
 
     ``models`` is name -> {task, sha256} of what the runner can run (from the
@@ -430,7 +431,16 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     episodes go to ``JOURNAL`` in ``out_dir`` as they come; with ``resume`` the ones
     already there (or in the previous ``CASES`` file) with the same digest are
     not run again (``trainer.evaluation.journal``); without it the journal starts over.
+    ``reuse``: other output directories whose ``CASES`` files count as done too, so an
+    evaluation too long for one sitting runs as parts (a sequence each, say), each part's
+    file committed, and a last run over all of them assembles the whole table, running
+    nothing its parts ran.
     """
+    if reuse and not resume:
+        raise ValueError("--reuse reuses episodes, --fresh runs them all again: not both")
+    missing = [str(d) for d in reuse if not (Path(d) / CASES).is_file()]
+    if missing:
+        raise ValueError(f"--reuse takes directories holding a {CASES}: {', '.join(missing)}")
     variants = variants or choose_variants()
     path = Path(testset) if testset is not None else DEFAULT_PATH
     cases = [c for c in load_testset(path, limit) if c.sequence in sequences]
@@ -438,8 +448,8 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     for note in notes:
         log.warning(note)
     out = Path(out_dir)
-    store, done = journal.Journal.open(
-        out / JOURNAL, resume, journal.read_rows(out / CASES) if resume else ())
+    previous = [row for d in (out, *map(Path, reuse)) for row in journal.read_rows(d / CASES)]
+    store, done = journal.Journal.open(out / JOURNAL, resume, previous if resume else ())
     t0 = time.monotonic()
     rows = run_jobs(jobs, runner, parallel, chunk, progress, store=store, done=done)
     tables = summarize(rows, variants, steps_per_stage, models)
@@ -473,6 +483,11 @@ def parse_sequences(text: str) -> list[str]:
         raise ValueError(f"--sequences takes 'all' or some of {', '.join(PROPER)}, "
                          f"not {text!r}")
     return out
+
+
+def parse_dirs(text: str) -> list[Path]:
+    """``--reuse``: comma-separated directories."""
+    return [Path(d.strip()) for d in text.split(",") if d.strip()]
 
 
 def command_line(package: str, argv: Sequence[str]) -> str:
@@ -528,7 +543,7 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
         doc = run_paper_tables(
             models, runner, args.out, parallel=parallel, testset=args.testset, limit=args.limit,
             variants=variants, sequences=sequences, steps_per_stage=args.steps_per_stage,
-            chunk=args.chunk,
+            chunk=args.chunk, reuse=parse_dirs(args.reuse),
             progress=not args.no_progress, resume=not args.fresh,
             extra_meta={"backend": args.backend, "workers": args.workers, "versions": versions(),
                         "command": command_line("trainer", getattr(args, "argv", []))})
@@ -553,6 +568,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--fresh", action="store_true",
                    help="run every episode again instead of reusing the journal's")
+    p.add_argument("--reuse", default="",
+                   help="comma-separated output directories of earlier runs (e.g. one a "
+                        "sequence): their per-case files count as done episodes too")
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
