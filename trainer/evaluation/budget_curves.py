@@ -103,12 +103,13 @@ from trainer.evaluation.paper_tables import (
     parse_sequences,
     run_jobs,
 )
-from trainer.evaluation.runners import Runner, make_runner
+from trainer.evaluation.runners import Runner, Stopped, make_runner
 from trainer.evaluation.testset import DEFAULT_PATH, PROPER, SUITES, Case, load_testset
 from trainer.files import sha256_file, versions
 from trainer.hand.constants import PRIMITIVE_AXES, TASKS, is_chain_aware
 from trainer.her.run_dir import CANDIDATE, LINEAGE, SNAPSHOTS
 from trainer.policy import MANIFEST, read_manifest
+from trainer.stopping import EXIT_STOPPED, StopRequest
 
 log = logging.getLogger(__name__)
 
@@ -392,7 +393,8 @@ def _cases_for(point: Point, cases: list[Case]) -> list[Case]:
 def measure(point: Point, cases: list[Case], variant: Variant, runner_factory: Callable[..., Any],
             backend: str, workers: int, address: str | None, steps_per_stage: int,
             chunk: int, progress: bool, store: journal.Journal | None = None,
-            done: dict[str, dict[str, Any]] | None = None
+            done: dict[str, dict[str, Any]] | None = None,
+            stop: Callable[[], bool] | None = None
             ) -> tuple[list[dict[str, Any]], list[str]]:
     """Run ``point`` on its cases; (per-case rows, the model hashes its rows name).
 
@@ -422,7 +424,7 @@ def measure(point: Point, cases: list[Case], variant: Variant, runner_factory: C
 
             rows = run_jobs(jobs, checked, parallel, chunk, progress,
                             desc=f"{point.method} @ {point.env_steps / 1e6:g}M",
-                            store=store, done=done)
+                            store=store, done=done, stop=stop)
     return rows, sorted({h for r in rows for h in r["models"].values()})
 
 
@@ -470,12 +472,14 @@ def run_budget_curves(models_dir: str | Path, out_dir: str | Path, *,
                       progress: bool = True, dry_run: bool = False,
                       runner_factory: Callable[..., Any] | None = None,
                       extra_meta: dict[str, Any] | None = None,
-                      resume: bool = True) -> dict[str, Any]:
+                      resume: bool = True, stop: Callable[[], bool] | None = None
+                      ) -> dict[str, Any]:
     """Plan, measure every point, write ``budget_curves.{json,png}``; returns the JSON document.
 
     With ``dry_run`` nothing runs or is written: the document lists the points only.
     Episodes go to ``JOURNAL`` in ``out_dir`` as they finish; with ``resume`` those
-    already there are reused, so a new snapshot costs only its own points.
+    already there are reused, so a new snapshot costs only its own points. ``stop``
+    (SIGTERM) raises ``runners.Stopped`` once the episodes in flight are in the journal.
     """
     root = Path(models_dir)
     plan = plan_points(root, suites, sequences, choice, shares, budgets,
@@ -506,7 +510,7 @@ def run_budget_curves(models_dir: str | Path, out_dir: str | Path, *,
     with _shared_ray(backend, address, workers):
         for point, entry in zip(plan.points, doc["points"], strict=True):
             rows, ran = measure(point, cases, variant, factory, backend, workers, address,
-                                steps_per_stage, chunk, progress, store, done)
+                                steps_per_stage, chunk, progress, store, done, stop)
             hashes.update(ran)
             entry.update(results=results(rows), measured_sha256=ran,
                          episodes=len(rows), env_steps_run=sum(r["steps"] for r in rows),
@@ -607,15 +611,13 @@ def cmd_budget_curves(args: argparse.Namespace,
     """The CLI entry; ``runner_factory`` (same signature as ``make_runner``) swaps the backend."""
     check_run_args(args)
     budgets = [parse_steps(b) for b in args.budgets.split(",")] if args.budgets else None
-    doc = run_budget_curves(
-        args.models, args.out, suites=SUITES if args.suite == "both" else (args.suite,),
-        sequences=parse_sequences(args.sequences), limit=args.limit, choice=args.choice,
-        shares=args.shares, budgets=budgets, variant=CHAINED_VARIANTS[args.variant],
-        steps_per_stage=args.steps_per_stage, backend=args.backend, workers=args.workers,
-        address=args.address, chunk=args.chunk, testset=args.testset,
-        progress=not args.no_progress, dry_run=args.dry_run, runner_factory=runner_factory,
-        resume=not args.fresh,
-        extra_meta={"backend": args.backend, "workers": args.workers, "versions": versions()})
+    with StopRequest("keeping the episodes in flight in the journal") as stop:
+        try:
+            doc = _run_from_args(args, budgets, runner_factory, stop)
+        except Stopped as exc:
+            print(f"stopped: {exc}; the journal in {args.out} keeps them and the same "
+                  "command runs the rest")
+            return EXIT_STOPPED
     print(format_points(doc))
     meta = doc["meta"]
     if args.dry_run:
@@ -624,6 +626,20 @@ def cmd_budget_curves(args: argparse.Namespace,
         print(f"{meta['episodes']} episodes in {meta['wall_s']} s; "
               f"wrote {Path(args.out) / 'budget_curves.json'}, .png")
     return 0
+
+
+def _run_from_args(args: argparse.Namespace, budgets: list[int] | None,
+                   runner_factory: Callable[..., Any] | None, stop: StopRequest
+                   ) -> dict[str, Any]:
+    return run_budget_curves(
+        args.models, args.out, suites=SUITES if args.suite == "both" else (args.suite,),
+        sequences=parse_sequences(args.sequences), limit=args.limit, choice=args.choice,
+        shares=args.shares, budgets=budgets, variant=CHAINED_VARIANTS[args.variant],
+        steps_per_stage=args.steps_per_stage, backend=args.backend, workers=args.workers,
+        address=args.address, chunk=args.chunk, testset=args.testset,
+        progress=not args.no_progress, dry_run=args.dry_run, runner_factory=runner_factory,
+        resume=not args.fresh, stop=stop,
+        extra_meta={"backend": args.backend, "workers": args.workers, "versions": versions()})
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:

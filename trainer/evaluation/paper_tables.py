@@ -28,7 +28,11 @@ cases of each cell) for anything short of the real run. Such a run spans session
 every finished chunk goes to ``paper_tables.journal.jsonl`` in ``--out`` at once, and
 the next run (or one with a larger ``--limit``) reuses every episode whose digest
 still matches (``trainer.evaluation.journal``: request, model hashes, episode code,
-versions) and runs the rest; ``--fresh`` runs everything again. Through the service
+versions) and runs the rest; ``--fresh`` runs everything again. SIGTERM stops a run
+with nothing lost: the chunks in flight finish, and the outputs are written from what ran,
+marked partial, so the committed cases file carries the run to another machine. Episodes
+that another row's episode already is (``twins``: the one-stage end-to-end row, split-large
+plans with no large stage) are not run again. Through the service
 (``python -m service paper-tables``) the digest names the server's models but this
 checkout's code, so use ``--fresh`` against a server that runs other code.
 """
@@ -43,7 +47,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -56,12 +60,19 @@ from trainer.chain.request import (
     PLAIN_TILTED,
     EpisodeRequest,
 )
-from trainer.evaluation import journal, losses
+from trainer.evaluation import journal, losses, twins
 from trainer.evaluation.lineage import spent_env_steps
-from trainer.evaluation.runners import Runner, available_models, make_runner, run_requests
+from trainer.evaluation.runners import (
+    Runner,
+    Stopped,
+    available_models,
+    make_runner,
+    run_requests,
+)
 from trainer.evaluation.testset import DEFAULT_PATH, PROPER, Case, load_testset
 from trainer.files import sha256_file, versions
 from trainer.hand.constants import PRIMITIVE_AXES, is_chain_aware
+from trainer.stopping import EXIT_STOPPED, StopRequest
 
 log = logging.getLogger(__name__)
 
@@ -270,11 +281,16 @@ def _row(job: Job, record: dict[str, Any]) -> dict[str, Any]:
 def run_jobs(jobs: list[Job], runner: Runner, parallel: int = 1, chunk: int = DEFAULT_CHUNK,
              progress: bool = True, desc: str = "paper-tables",
              store: journal.Journal | None = None,
-             done: dict[str, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+             done: dict[str, dict[str, Any]] | None = None,
+             stop: Callable[[], bool] | None = None) -> list[dict[str, Any]]:
     """Run every job through ``runner``, ``parallel`` chunks at a time; rows sorted by key.
 
     A job whose digest is in ``done`` (digest -> row: ``Journal.load``) is not run
-    again; each finished chunk's new rows are appended to ``store`` at once.
+    again; each finished chunk's new rows are appended to ``store`` at once. A job whose
+    row follows from another's record (``twins``) is not run either: a one-budget
+    end-to-end job is cut from its three-budget twin, and a split-large job waits for
+    its open-loop twin and runs only where that one had a stage beyond pi/2. ``stop``:
+    see ``run_requests`` (``Stopped`` is raised once the chunks in flight are kept).
     """
     done = done or {}
     kept = {j.key: done[j.digest] for j in jobs if j.digest and j.digest in done}
@@ -282,16 +298,86 @@ def run_jobs(jobs: list[Job], runner: Runner, parallel: int = 1, chunk: int = DE
     if kept:
         log.info("%s: %d of %d episodes already done, %d to run", desc, len(kept), len(jobs),
                  len(todo))
+    first, prefixes, waiting = _pair_twins(jobs, todo)
+    got: dict[tuple[str, str], dict[str, Any]] = {}
 
-    def keep(start: int, records: list[dict[str, Any]]) -> None:
-        if store is not None:
-            store.append([_row(j, r) for j, r in zip(todo[start:], records, strict=False)])
+    def keep(batch: list[Job]) -> Callable[[int, list[dict[str, Any]]], None]:
+        def on_chunk(start: int, records: list[dict[str, Any]]) -> None:
+            new = []
+            for job, record in zip(batch[start:], records, strict=False):
+                new.append(_row(job, record))
+                new += [_row(short, twins.cut(record, short.request.total_budget))
+                        for short in prefixes.get(job.key, ())]
+            got.update((_row_key(r), r) for r in new)
+            if store is not None:
+                store.append(new)
+        return on_chunk
 
-    records = run_requests([j.request for j in todo], runner, parallel, chunk, progress, desc,
-                           on_chunk=keep)
-    rows = [_row(j, r) for j, r in zip(todo, records, strict=True)]
+    def run(batch: list[Job], what: str) -> None:
+        requests = [replace(j.request, record=twins.TRAJECTORY) if j.key in prefixes
+                    else j.request for j in batch]
+        if prefixes or waiting:
+            log.info("%s: %d episodes to run, %s", desc, len(batch), what)
+        run_requests(requests, runner, parallel, chunk, progress, desc, on_chunk=keep(batch),
+                     stop=stop)
+
+    run(first, f"{sum(map(len, prefixes.values()))} more cut from their longer end-to-end "
+               f"twins, {sum(map(len, waiting.values()))} split-large ones wait for their "
+               f"open-loop twins")
+    followed, second = [], []
+    for twin_key, splits in waiting.items():
+        twin = kept.get(twin_key) or got[twin_key]
+        for job in splits:
+            if twins.split_follows(twin):
+                followed.append({**twin, "variant": job.variant.name, "digest": job.digest})
+            else:
+                second.append(job)
+    got.update((_row_key(r), r) for r in followed)
+    if store is not None:
+        store.append(followed)
+    run(second, f"the split-large ones whose open-loop twin had a stage beyond pi/2 "
+                f"({len(followed)} others are their twins' episodes)")
+    rows = list(got.values())
     rows += [{**kept[j.key], "variant": j.variant.name} for j in jobs if j.key in kept]
     return sorted(rows, key=lambda r: (r["variant"], r["case_id"]))
+
+
+def _row_key(row: dict[str, Any]) -> tuple[str, str]:
+    return row["variant"], row["case_id"]
+
+
+def _pair_twins(jobs: list[Job], todo: list[Job]
+                ) -> tuple[list[Job], dict[tuple[str, str], list[Job]],
+                           dict[tuple[str, str], list[Job]]]:
+    """(to run first, long job key -> short jobs cut from it, open-loop job key -> the
+    split-large jobs that wait for it): ``twins``' pairs among the jobs still to run.
+
+    A short end-to-end job is cut only from a twin that runs now (a journal's row keeps no
+    trajectory); a split job waits for an open twin whether that one runs now or is done.
+    """
+    by_request = {(j.case.case_id, repr(j.request)): j for j in jobs}
+    waiting: dict[tuple[str, str], list[Job]] = {}
+    first = []
+    for job in todo:
+        open_request = twins.split_twin(job.request)
+        twin = (by_request.get((job.case.case_id, repr(open_request)))
+                if open_request is not None else None)
+        if twin is not None:
+            waiting.setdefault(twin.key, []).append(job)
+        else:
+            first.append(job)
+    groups: dict[tuple[str, str], list[Job]] = {}
+    for job in first:
+        group = twins.prefix_group(job.request)
+        if group is not None:
+            groups.setdefault((job.case.case_id, group), []).append(job)
+    prefixes: dict[tuple[str, str], list[Job]] = {}
+    for same in groups.values():
+        longest, *shorter = sorted(same, key=lambda j: -j.request.total_budget)
+        if shorter:
+            prefixes[longest.key] = shorter
+    cut = {j.key for short in prefixes.values() for j in short}
+    return [j for j in first if j.key not in cut], prefixes, waiting
 
 
 def cell(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -350,6 +436,11 @@ def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any],
                  "Cells: ours / paper.")
     if meta.get("command"):
         lines += ["", f"Reproduce: `{meta['command']}`"]
+    if meta.get("partial"):
+        lines += ["", f"**Partial: {meta['episodes']} of {meta['partial']['jobs']} episodes**; "
+                      "the run was stopped, and the same command runs the rest (its episodes "
+                      "are reused from this directory's cases file)."]
+
     def trained(m: dict[str, Any]) -> str:
         steps = m.get("env_steps")
         return f" ({steps / 1e6:.2f}M env steps)" if isinstance(steps, int) else ""
@@ -422,8 +513,8 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
                      sequences: Sequence[str] = PROPER,
                      steps_per_stage: int = 100, chunk: int = DEFAULT_CHUNK,
                      progress: bool = True, extra_meta: dict[str, Any] | None = None,
-                     resume: bool = True, reuse: Sequence[str | Path] = ()
-                     ) -> dict[str, Any]:
+                     resume: bool = True, reuse: Sequence[str | Path] = (),
+                     stop: Callable[[], bool] | None = None) -> dict[str, Any]:
     """Plan, evaluate through ``runner``, write the three outputs; returns the JSON document.
 
     ``models`` is name -> {task, sha256} of what the runner can run (from the
@@ -434,7 +525,9 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     ``reuse``: other output directories whose ``CASES`` files count as done too, so an
     evaluation too long for one sitting runs as parts (a sequence each, say), each part's
     file committed, and a last run over all of them assembles the whole table, running
-    nothing its parts ran.
+    nothing its parts ran. ``stop`` (``trainer.stopping.StopRequest``: SIGTERM) ends the run
+    once the episodes in flight are kept; the outputs then hold what ran, marked
+    ``partial`` (``meta``), and the cases file carries it to the next run on any machine.
     """
     if reuse and not resume:
         raise ValueError("--reuse reuses episodes, --fresh runs them all again: not both")
@@ -451,7 +544,15 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     previous = [row for d in (out, *map(Path, reuse)) for row in journal.read_rows(d / CASES)]
     store, done = journal.Journal.open(out / JOURNAL, resume, previous if resume else ())
     t0 = time.monotonic()
-    rows = run_jobs(jobs, runner, parallel, chunk, progress, store=store, done=done)
+    partial = None
+    try:
+        rows = run_jobs(jobs, runner, parallel, chunk, progress, store=store, done=done,
+                        stop=stop)
+    except Stopped:  # keep what ran, as a table of it and a cases file the next run reuses
+        have = store.load(previous)
+        rows = sorted(({**have[j.digest], "variant": j.variant.name} for j in jobs
+                       if j.digest in have), key=lambda r: (r["variant"], r["case_id"]))
+        partial = {"jobs": len(jobs)}
     tables = summarize(rows, variants, steps_per_stage, models)
     loss_entries = losses.breakdown(rows, [v.name for v in variants if v.policy == CHAINED])
     meta = {"testset": path.name, "testset_sha256": sha256_file(path), "cases": len(cases),
@@ -461,7 +562,7 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
             "reused": sum(j.digest in done for j in jobs),
             "episode_code": journal.episode_code_digest(),
             "platform": journal.cpu_platform(),
-            "wall_s": round(time.monotonic() - t0, 1), **(extra_meta or {})}
+            "wall_s": round(time.monotonic() - t0, 1), "partial": partial, **(extra_meta or {})}
     doc = {"meta": meta, "tables": tables, "losses": loss_entries, "cases": rows}
     out.mkdir(parents=True, exist_ok=True)
     summary = {k: v for k, v in doc.items() if k != "cases"}
@@ -538,19 +639,24 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
     variants = variants_from_args(args)
     factory = runner_factory or make_runner
     with only_models(args.models, args.only) as models_dir, \
-            factory(args.backend, models_dir, args.workers, args.address) as (runner, parallel):
+            factory(args.backend, models_dir, args.workers, args.address) as (runner, parallel), \
+            StopRequest("keeping the episodes in flight, then writing what ran") as stop:
         models = available_models(models_dir)
         doc = run_paper_tables(
             models, runner, args.out, parallel=parallel, testset=args.testset, limit=args.limit,
             variants=variants, sequences=sequences, steps_per_stage=args.steps_per_stage,
             chunk=args.chunk, reuse=parse_dirs(args.reuse),
-            progress=not args.no_progress, resume=not args.fresh,
+            progress=not args.no_progress, resume=not args.fresh, stop=stop,
             extra_meta={"backend": args.backend, "workers": args.workers, "versions": versions(),
                         "command": command_line("trainer", getattr(args, "argv", []))})
     meta = doc["meta"]
     print(f"{meta['episodes']} episodes ({meta['reused']} from the journal), "
           f"{meta['env_steps']} env steps in {meta['wall_s']} s; "
           f"wrote {Path(args.out) / 'paper_tables.md'}, .json, .png, {CASES}")
+    if meta["partial"]:
+        print(f"stopped: {meta['episodes']} of {meta['partial']['jobs']} episodes are done "
+              "and kept; the same command runs the rest")
+        return EXIT_STOPPED
     return 0
 
 

@@ -24,8 +24,11 @@ sha256 and shapes against its manifest on the worker, as it does here.
 
 from __future__ import annotations
 
+import logging
 import queue
+import signal
 import tempfile
+import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
@@ -36,30 +39,55 @@ from trainer.backends import check_backend, connect_ray
 from trainer.evaluation.lineage import manifest_lineage
 from trainer.policy import MANIFEST, read_manifest
 
+log = logging.getLogger(__name__)
+
 Runner = Callable[[list[Any]], list[dict[str, Any]]]
+
+
+class Stopped(Exception):
+    """``run_requests`` was asked to stop: the chunks in flight finished and reached
+    ``on_chunk``; the rest never ran."""
+
+    def __init__(self, finished: int, total: int) -> None:
+        super().__init__(f"stopped after {finished} of {total} episodes")
+        self.finished, self.total = finished, total
+
+
+PROGRESS_LOG_S = 300.0
+"""Without a progress bar (``--no-progress``, a log file), a progress line this often."""
 
 
 def run_requests(requests: Sequence[Any], runner: Runner, parallel: int = 1, chunk: int = 16,
                  progress: bool = True, desc: str = "episodes",
-                 on_chunk: Callable[[int, list[dict[str, Any]]], None] | None = None
-                 ) -> list[dict[str, Any]]:
+                 on_chunk: Callable[[int, list[dict[str, Any]]], None] | None = None,
+                 stop: Callable[[], bool] | None = None) -> list[dict[str, Any]]:
     """Every request through ``runner``, ``parallel`` chunks at a time; records in order.
 
     A runner answers one call at a time per worker, so ``parallel`` (the runner's
     worker count) calls in flight keep every worker busy. ``on_chunk(start, records)``
     hears of each chunk as it finishes (``start``: its first request's index), from
     this thread, so an evaluation can keep what is done before the rest is.
+
+    Once ``stop()`` is true (``trainer.stopping.StopRequest``: a SIGTERM), no chunk
+    starts; those running finish and reach ``on_chunk``, then ``Stopped`` is raised, so
+    a stopped evaluation loses no episode it ran.
     """
     from tqdm import tqdm
 
+    if requests and stop is not None and stop():
+        raise Stopped(0, len(requests))
     starts = range(0, len(requests), chunk)
     out: list[list[dict[str, Any]]] = [[] for _ in starts]
     bar = tqdm(total=len(requests), unit="ep", disable=not progress, desc=desc)
+    finished, stopping = 0, False
+    t0 = last_log = time.monotonic()
     with ThreadPoolExecutor(max(1, parallel)) as pool:
         futures = {pool.submit(runner, list(requests[i:i + chunk])): k
                    for k, i in enumerate(starts)}
         try:
             for future in as_completed(futures):
+                if future.cancelled():
+                    continue
                 k = futures[future]
                 records = future.result()
                 expected = len(requests[k * chunk:(k + 1) * chunk])
@@ -70,10 +98,25 @@ def run_requests(requests: Sequence[Any], runner: Runner, parallel: int = 1, chu
                 if on_chunk is not None:
                     on_chunk(k * chunk, records)
                 bar.update(expected)
+                finished += expected
+                now = time.monotonic()
+                if not progress and now - last_log >= PROGRESS_LOG_S:
+                    last_log = now
+                    rate = finished / (now - t0)
+                    log.info("%s: %d of %d episodes (%.1f%%), %.2f episodes/s, about %.0f min "
+                             "left", desc, finished, len(requests),
+                             100.0 * finished / len(requests), rate,
+                             (len(requests) - finished) / rate / 60.0)
+                if not stopping and stop is not None and stop():
+                    stopping = True
+                    for f in futures:
+                        f.cancel()  # the running ones still finish and are kept
         finally:
             for f in futures:
                 f.cancel()
             bar.close()
+    if stopping and finished < len(requests):
+        raise Stopped(finished, len(requests))
     return [r for part in out for r in part]
 
 
@@ -134,6 +177,10 @@ def _init_worker(models_dir: str) -> None:
     global _WORKER_EXECUTOR
     from trainer.chain.executor import Executor
 
+    # a stop signal to the whole process group is the parent's to handle: it lets the
+    # chunks in flight finish (``run_requests``), so the workers must not die of it
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
     _single_thread_torch()
     _WORKER_EXECUTOR = Executor(load_models(models_dir))
 

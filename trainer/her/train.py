@@ -25,8 +25,6 @@ replaces the shipped policy in ``<out>`` only when it is better.
 from __future__ import annotations
 
 import logging
-import signal
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -46,6 +44,7 @@ from trainer.her.presets import preset_name
 from trainer.her.replay import EpisodeBuffer, sample_her
 from trainer.her.rollout import Pool, RolloutSpec, make_pool
 from trainer.her.run_dir import SMOOTH, STATE_JSON, STATE_TENSORS, RunDir
+from trainer.stopping import StopRequest
 
 log = logging.getLogger("trainer")
 
@@ -75,32 +74,6 @@ class _Progress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
-
-
-class _StopRequest:
-    """SIGTERM/SIGINT end the run after the current epoch, with its state saved.
-
-    A long run is stopped by a session ending or by hand; finishing the epoch
-    (under a minute) and saving beats losing up to ``checkpoint_every_s``.
-    A second signal stops at once.
-    """
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._old: dict[int, Any] = {}
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                self._old[sig] = signal.signal(sig, self._handle)
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-        log.warning("signal %d: finishing this epoch, then saving the training state", signum)
-
-    def restore(self) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
 
 
 def _portable(path: Path) -> str:
@@ -178,7 +151,7 @@ class Trainer:
         pool = make_pool(spec, cfg.n_workers, self.backend, self.address)
         bar = _Progress(cfg.total_steps, self.env_steps, self.progress_enabled)
         last_ckpt = time.monotonic()
-        stop = _StopRequest()
+        stop = StopRequest("finishing this epoch, then saving the training state")
         try:
             if self.worker_rng is not None:
                 pool.send("set_rng", self.worker_rng)
