@@ -93,10 +93,12 @@ def paper_tables_main(argv: Sequence[str]) -> int:
     from trainer.evaluation.paper_tables import (
         add_parser,
         command_line,
+        exit_status,
         parse_sequences,
         run_paper_tables,
         variants_from_args,
     )
+    from trainer.stopping import StopRequest
 
     holder = argparse.ArgumentParser(prog="python -m service")
     parser = add_parser(holder.add_subparsers())
@@ -127,16 +129,17 @@ def paper_tables_main(argv: Sequence[str]) -> int:
                                timeout=args.timeout, retry_deadline=args.timeout)
     try:
         models = remote_models(runner.client)
-        doc = run_paper_tables(
-            models, runner, args.out, parallel=args.workers, testset=args.testset,
-            limit=args.limit, variants=variants, sequences=sequences,
-            steps_per_stage=args.steps_per_stage, chunk=args.chunk,
-            progress=not args.no_progress, resume=not args.fresh,
-            extra_meta={"backend": "http", "url": args.url, "workers": args.workers,
-                        "command": command_line("service", ["paper-tables", *argv])})
+        with StopRequest("keeping the episodes in flight, then writing what ran") as stop:
+            doc = run_paper_tables(
+                models, runner, args.out, parallel=args.workers, testset=args.testset,
+                limit=args.limit, variants=variants, sequences=sequences,
+                steps_per_stage=args.steps_per_stage, chunk=args.chunk,
+                progress=not args.no_progress, resume=not args.fresh, stop=stop,
+                extra_meta={"backend": "http", "url": args.url, "workers": args.workers,
+                            "command": command_line("service", ["paper-tables", *argv])})
     finally:
         runner.close()
     meta = doc["meta"]
     print(f"{meta['episodes']} episodes, {meta['env_steps']} env steps in {meta['wall_s']} s "
           f"on {args.url}; wrote {args.out}/paper_tables.md, .json, .png")
-    return 0
+    return exit_status(meta)

@@ -653,11 +653,17 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
     print(f"{meta['episodes']} episodes ({meta['reused']} from the journal), "
           f"{meta['env_steps']} env steps in {meta['wall_s']} s; "
           f"wrote {Path(args.out) / 'paper_tables.md'}, .json, .png, {CASES}")
-    if meta["partial"]:
-        print(f"stopped: {meta['episodes']} of {meta['partial']['jobs']} episodes are done "
-              "and kept; the same command runs the rest")
-        return EXIT_STOPPED
-    return 0
+    return exit_status(meta)
+
+
+def exit_status(meta: dict[str, Any]) -> int:
+    """0, or for a run a signal stopped (``meta["partial"]``) EXIT_STOPPED, with a line
+    that says so: a script chaining runs must not take a part for the whole."""
+    if not meta["partial"]:
+        return 0
+    print(f"stopped: {meta['episodes']} of {meta['partial']['jobs']} episodes are done and "
+          "kept; the same command runs the rest")
+    return EXIT_STOPPED
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
