@@ -199,6 +199,12 @@ def test_parts_run_one_sequence_each_assemble_into_the_whole_table(models_dir, t
     assembled = run_paper_tables(models, counting, tmp_path / "all", reuse=parts, **kwargs)
     assert ran == [] and assembled["meta"]["reused"] == len(whole["cases"])
     assert assembled["cases"] == whole["cases"] and assembled["tables"] == whole["tables"]
+    # the rows stay in the parts' files, once: the assembly names them instead
+    assert not (tmp_path / "all" / CASES).exists()
+    assert assembled["meta"]["cases_in"] == [str(p) for p in parts]
+    assert f"(`{parts[0]}`, `{parts[1]}`) hold the rows" in (
+        tmp_path / "all" / "paper_tables.md").read_text()
+    assert zyz["meta"]["cases_in"] is None and (parts[0] / CASES).exists()
     with pytest.raises(ValueError, match="not both"):
         run_paper_tables(models, counting, tmp_path / "all", reuse=parts, resume=False, **kwargs)
     with pytest.raises(ValueError, match="holding a"):

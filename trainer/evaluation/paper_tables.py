@@ -436,6 +436,10 @@ def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any],
                  "Cells: ours / paper.")
     if meta.get("command"):
         lines += ["", f"Reproduce: `{meta['command']}`"]
+    if meta.get("cases_in"):
+        lines += ["", "Every episode here is one of its parts': their per-case files "
+                      f"({', '.join(f'`{d}`' for d in meta['cases_in'])}) hold the rows, "
+                      "not copied here."]
     if meta.get("partial"):
         lines += ["", f"**Partial: {meta['episodes']} of {meta['partial']['jobs']} episodes**; "
                       "the run was stopped, and the same command runs the rest (its episodes "
@@ -525,9 +529,11 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     ``reuse``: other output directories whose ``CASES`` files count as done too, so an
     evaluation too long for one sitting runs as parts (a sequence each, say), each part's
     file committed, and a last run over all of them assembles the whole table, running
-    nothing its parts ran. ``stop`` (``trainer.stopping.StopRequest``: SIGTERM) ends the run
-    once the episodes in flight are kept; the outputs then hold what ran, marked
-    ``partial`` (``meta``), and the cases file carries it to the next run on any machine.
+    nothing its parts ran; when every row is a part's, it writes no cases file of its own
+    (``meta["cases_in"]`` names the parts'), so the repository holds each row once.
+    ``stop`` (``trainer.stopping.StopRequest``: SIGTERM) ends the run once the episodes in
+    flight are kept; the outputs then hold what ran, marked ``partial`` (``meta``), and the
+    cases file carries it to the next run on any machine.
     """
     if reuse and not resume:
         raise ValueError("--reuse reuses episodes, --fresh runs them all again: not both")
@@ -541,7 +547,8 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     for note in notes:
         log.warning(note)
     out = Path(out_dir)
-    previous = [row for d in (out, *map(Path, reuse)) for row in journal.read_rows(d / CASES)]
+    parts = [row for d in map(Path, reuse) for row in journal.read_rows(d / CASES)]
+    previous = journal.read_rows(out / CASES) + parts
     store, done = journal.Journal.open(out / JOURNAL, resume, previous if resume else ())
     t0 = time.monotonic()
     partial = None
@@ -553,6 +560,9 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
         rows = sorted(({**have[j.digest], "variant": j.variant.name} for j in jobs
                        if j.digest in have), key=lambda r: (r["variant"], r["case_id"]))
         partial = {"jobs": len(jobs)}
+    # a run that only assembles its parts points at their files instead of copying them
+    in_parts = {r["digest"] for r in parts if "digest" in r}
+    assembled = bool(reuse) and partial is None and all(j.digest in in_parts for j in jobs)
     tables = summarize(rows, variants, steps_per_stage, models)
     loss_entries = losses.breakdown(rows, [v.name for v in variants if v.policy == CHAINED])
     meta = {"testset": path.name, "testset_sha256": sha256_file(path), "cases": len(cases),
@@ -562,12 +572,16 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
             "reused": sum(j.digest in done for j in jobs),
             "episode_code": journal.episode_code_digest(),
             "platform": journal.cpu_platform(),
-            "wall_s": round(time.monotonic() - t0, 1), "partial": partial, **(extra_meta or {})}
+            "wall_s": round(time.monotonic() - t0, 1), "partial": partial,
+            "cases_in": [str(d) for d in reuse] if assembled else None, **(extra_meta or {})}
     doc = {"meta": meta, "tables": tables, "losses": loss_entries, "cases": rows}
     out.mkdir(parents=True, exist_ok=True)
     summary = {k: v for k, v in doc.items() if k != "cases"}
     (out / "paper_tables.json").write_text(json.dumps(summary, indent=1) + "\n")
-    journal.write_rows(out / CASES, rows)
+    if assembled:
+        (out / CASES).unlink(missing_ok=True)
+    else:
+        journal.write_rows(out / CASES, rows)
     (out / "paper_tables.md").write_text(markdown(tables, meta, loss_entries))
     if tables:
         plot(tables, out / "paper_tables.png")
