@@ -16,7 +16,7 @@ TORCH_WHEELS ?= /opt/wheels
 LOCK_FLAGS := --generate-hashes --python-version 3.11 --python-platform x86_64-manylinux_2_28 \
 	--find-links $(TORCH_WHEELS) --custom-compile-command "make lock" --quiet
 
-.PHONY: setup serve test lint lock train-z bench clean
+.PHONY: setup serve test lint lock train-z bench full-tables clean
 
 $(STAMP): pyproject.toml $(DEV_LOCK) $(PIP_LOCK)
 	@command -v $(PY) >/dev/null || { echo "need $(PY) on PATH"; exit 1; }
@@ -55,6 +55,28 @@ lint: setup
 
 train-z: setup
 	$(BIN)/python -m trainer train --task rotate-z --steps 2000000 --out models/rotate-z
+
+# #11's tables on the whole test set: a part a sequence (results/full/<seq>, 58,800 episodes,
+# hours each), then the run that assembles them and runs nothing. Resumable at every point:
+# SIGTERM to the running paper-tables keeps what ran and exits 75, which stops make; commit
+# the part's paper_tables.{md,json,png,cases.jsonl.gz} and `make full-tables` goes on from
+# there on any machine (a finished part costs a minute to re-read). z-y-z also has the
+# converge row (#12); the other parts have #11's rows only.
+WORKERS ?= 2
+FULL_ROWS := open,split,closed,e2e-3,e2e-1
+FULL_PARTS := zxz xyx xzx yxy yzy
+full-tables: setup
+	$(BIN)/python -m trainer paper-tables --sequences zyz --split-large --closed-loop --converge \
+	  --reuse results,results/zyz-e2e --workers $(WORKERS) --no-progress --out results/full/zyz
+	for s in $(FULL_PARTS); do \
+	  $(BIN)/python -m trainer paper-tables --sequences $$s --rows $(FULL_ROWS) --reuse results \
+	    --workers $(WORKERS) --no-progress --out results/full/$$s || exit $$?; done
+	$(BIN)/python -m trainer paper-tables --rows $(FULL_ROWS) --workers $(WORKERS) --no-progress \
+	  --reuse $(subst $(space),$(comma),$(foreach s,zyz $(FULL_PARTS),results/full/$(s))) \
+	  --out results/full
+
+comma := ,
+space := $(subst ,, )
 
 bench: setup
 	$(BIN)/python benchmarks/bench_env.py
