@@ -22,6 +22,18 @@ def tiny_models(tmp_path_factory):
     return root
 
 
+@pytest.fixture(scope="session")
+def tiny_models_e2e(tmp_path_factory):
+    """``tiny_models`` plus an untrained rotate-xyz: the chained and the end-to-end rows of
+    an evaluation (paper-tables, twins)."""
+    from trainer.policy import save_untrained
+
+    root = tmp_path_factory.mktemp("models-e2e")
+    for i, task in enumerate(("rotate-x", "rotate-y", "rotate-z", "rotate-xyz")):
+        save_untrained(root / task, task, hidden=32, seed=i)
+    return root
+
+
 @pytest.fixture(autouse=True)
 def _replay_cache(tmp_path_factory, monkeypatch):
     """Training runs in tests keep their replay buffers in a temp cache, never in ~/.cache."""

@@ -18,17 +18,13 @@ from trainer.evaluation.paper_tables import (
 )
 from trainer.evaluation.runners import InProcessRunner, ProcessRunner, available_models
 from trainer.evaluation.testset import load_testset
-from trainer.policy import save_untrained
 
 SPS = 4
 
 
 @pytest.fixture(scope="module")
-def models_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("models")
-    for i, task in enumerate(("rotate-x", "rotate-y", "rotate-z", "rotate-xyz")):
-        save_untrained(root / task, task, hidden=32, seed=i)
-    return root
+def models_dir(tiny_models_e2e):
+    return tiny_models_e2e
 
 
 def test_cli_writes_markdown_json_and_png(models_dir, tmp_path):

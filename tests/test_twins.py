@@ -29,18 +29,14 @@ from trainer.evaluation.paper_tables import (
 from trainer.evaluation.runners import InProcessRunner, Stopped, available_models, run_requests
 from trainer.evaluation.testset import load_testset
 from trainer.evaluation.twins import cut, split_follows
-from trainer.policy import save_untrained
 from trainer.stopping import EXIT_STOPPED
 
 SPS = 4
 
 
 @pytest.fixture(scope="module")
-def models_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("models")
-    for i, task in enumerate(("rotate-x", "rotate-y", "rotate-z", "rotate-xyz")):
-        save_untrained(root / task, task, hidden=32, seed=i)
-    return root
+def models_dir(tiny_models_e2e):
+    return tiny_models_e2e
 
 
 def test_rows_that_follow_from_their_twins_equal_the_episodes_run(models_dir):
