@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -113,8 +114,9 @@ def test_a_stop_keeps_the_chunks_in_flight_and_writes_a_partial_table(models_dir
     assert 0 < part < len(unbroken["cases"])
     assert read_rows(out / CASES) == doc["cases"]
     assert len((out / JOURNAL).read_text().splitlines()) == part
-    assert f"**Partial: {part} of {len(unbroken['cases'])} episodes**" in (
-        out / "paper_tables.md").read_text()
+    md = (out / "paper_tables.md").read_text()
+    assert f"**Partial: {part} of {len(unbroken['cases'])} episodes**" in md
+    assert re.search(r"\| [12] of 3 \|", md)  # the row cut short says how far it got
     # the cases file alone (another machine) carries the part: the rest runs, and no more
     (out / JOURNAL).unlink()
     sent: list[int] = []

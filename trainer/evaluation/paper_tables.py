@@ -469,7 +469,9 @@ def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any],
                      for n in (1, 2, 3)]
             eps = sum(c["episodes"] for c in row["cells"].values())
             drops = sum(c["dropped"] for c in row["cells"].values())
-            lines.append(f"| {row['label']} | {' | '.join(cells)} | {eps} | {drops} "
+            jobs = row.get("jobs", eps)  # a stopped run's row says how far it got
+            shown = f"{eps}" if eps == jobs else f"{eps} of {jobs}"
+            lines.append(f"| {row['label']} | {' | '.join(cells)} | {shown} | {drops} "
                          f"| {_millions(row.get('budget_env_steps'))} |")
     lines += ["", "Trained: the env steps the models a row's episodes ran were trained, a shared "
               "ancestor once (a fine-tuned variant holds its parent's steps; "
@@ -564,6 +566,12 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     in_parts = {r["digest"] for r in parts if "digest" in r}
     assembled = bool(reuse) and partial is None and all(j.digest in in_parts for j in jobs)
     tables = summarize(rows, variants, steps_per_stage, models)
+    if partial:
+        for suite, table in tables.items():
+            for row in table:
+                row["jobs"] = sum(j.case.suite == suite and j.variant.name == row["variant"]
+                                  and row["sequence"] in ("end-to-end", j.case.sequence)
+                                  for j in jobs)
     loss_entries = losses.breakdown(rows, [v.name for v in variants if v.policy == CHAINED])
     meta = {"testset": path.name, "testset_sha256": sha256_file(path), "cases": len(cases),
             "limit": limit, "sequences": list(sequences), "steps_per_stage": steps_per_stage,
