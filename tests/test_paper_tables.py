@@ -12,12 +12,13 @@ from trainer.evaluation.paper_tables import (
     CASES,
     CLOSED,
     E2E_FULL,
+    JOURNAL,
     OPEN,
     build_jobs,
     run_paper_tables,
 )
 from trainer.evaluation.runners import InProcessRunner, ProcessRunner, available_models
-from trainer.evaluation.testset import load_testset
+from trainer.evaluation.testset import PROPER, load_testset
 
 SPS = 4
 
@@ -125,8 +126,6 @@ def test_a_stopped_evaluation_resumes_where_it_stopped_and_ends_as_an_unbroken_o
         models_dir, tmp_path):
     import shutil
 
-    from trainer.evaluation.paper_tables import JOURNAL
-
     models = available_models(models_dir)
     kwargs = {"limit": 1, "variants": [OPEN, E2E_FULL], "steps_per_stage": SPS,
               "progress": False, "chunk": 8}
@@ -201,6 +200,21 @@ def test_parts_run_one_sequence_each_assemble_into_the_whole_table(models_dir, t
     assert f"(`{parts[0]}`, `{parts[1]}`) hold the rows" in (
         tmp_path / "all" / "paper_tables.md").read_text()
     assert zyz["meta"]["cases_in"] is None and (parts[0] / CASES).exists()
+    # re-reading a finished part or assembly leaves its files as they are, whatever the
+    # command line; files that no longer say what the rows say are written again
+    for out, reuse in ((parts[0], []), (tmp_path / "all", parts)):
+        files = {p.name: p.read_bytes() for p in out.iterdir() if p.name != JOURNAL}
+        again = run_paper_tables(models, counting, out, reuse=reuse, **kwargs,
+                                 sequences=["zyz"] if not reuse else PROPER,
+                                 extra_meta={"command": "another command line"})
+        assert again["meta"]["unchanged"] and ran == []
+        assert {p.name: p.read_bytes() for p in out.iterdir() if p.name in files} == files
+        (out / "paper_tables.md").unlink()
+        rewritten = run_paper_tables(models, counting, out, reuse=reuse, **kwargs,
+                                     sequences=["zyz"] if not reuse else PROPER,
+                                     extra_meta={"command": "another command line"})
+        assert "unchanged" not in rewritten["meta"] and ran == []
+        assert "another command line" in (out / "paper_tables.json").read_text()
     with pytest.raises(ValueError, match="not both"):
         run_paper_tables(models, counting, tmp_path / "all", reuse=parts, resume=False, **kwargs)
     with pytest.raises(ValueError, match="holding a"):

@@ -583,6 +583,10 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
             "wall_s": round(time.monotonic() - t0, 1), "partial": partial,
             "cases_in": [str(d) for d in reuse] if assembled else None, **(extra_meta or {})}
     doc = {"meta": meta, "tables": tables, "losses": loss_entries, "cases": rows}
+    if meta["reused"] == len(jobs) and _outputs_hold(out, doc, assembled):
+        log.info("%s already holds these %d episodes' tables: left as they are", out, len(rows))
+        meta["unchanged"] = True
+        return doc
     out.mkdir(parents=True, exist_ok=True)
     summary = {k: v for k, v in doc.items() if k != "cases"}
     (out / "paper_tables.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -594,6 +598,31 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     if tables:
         plot(tables, out / "paper_tables.png")
     return doc
+
+
+def _outputs_hold(out: Path, doc: dict[str, Any], assembled: bool) -> bool:
+    """Whether ``out``'s written outputs are already what ``doc`` would write, but for the
+    run's own details (its command line, wall time, reuse count).
+
+    Re-reading a finished part (``make full-tables`` passes every part again) then leaves
+    its committed files alone instead of dirtying them with a new command line.
+    """
+    try:
+        old = json.loads((out / "paper_tables.json").read_text())
+    except (OSError, ValueError):
+        return False
+    new = json.loads(json.dumps({k: v for k, v in doc.items() if k != "cases"}))
+    same = ("testset_sha256", "cases", "limit", "sequences", "steps_per_stage", "variants",
+            "models", "episode_code", "partial", "cases_in")
+    if (old.get("tables") != new["tables"] or old.get("losses") != new["losses"]
+            or any(old["meta"].get(k) != new["meta"][k] for k in same)
+            or not (out / "paper_tables.md").is_file()):
+        return False
+    if assembled:
+        return not (out / CASES).exists()
+    own = journal.read_rows(out / CASES) if (out / CASES).is_file() else []
+    return sorted(r.get("digest", "") for r in own) == sorted(r.get("digest", "")
+                                                              for r in doc["cases"])
 
 
 def parse_sequences(text: str) -> list[str]:
@@ -672,9 +701,10 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
             extra_meta={"backend": args.backend, "workers": args.workers, "versions": versions(),
                         "command": command_line("trainer", getattr(args, "argv", []))})
     meta = doc["meta"]
+    wrote = (f"{args.out} already held them: left as they are" if meta.get("unchanged")
+             else f"wrote {Path(args.out) / 'paper_tables.md'}, .json, .png, {CASES}")
     print(f"{meta['episodes']} episodes ({meta['reused']} from the journal), "
-          f"{meta['env_steps']} env steps in {meta['wall_s']} s; "
-          f"wrote {Path(args.out) / 'paper_tables.md'}, .json, .png, {CASES}")
+          f"{meta['env_steps']} env steps in {meta['wall_s']} s; {wrote}")
     return exit_status(meta)
 
 
