@@ -26,7 +26,7 @@ def readme(tmp_path):
     (tmp_path / "r").mkdir()
     shutil.copy(SOURCE, tmp_path / "r" / "paper_tables.json")
     path = tmp_path / "README.md"
-    path.write_text("# x\n\nprose\n\n<!-- readme-tables: r/paper_tables.json variants=open -->\n"
+    path.write_text("# x\n\nprose\n\n<!-- readme-tables: r/paper_tables.json:open -->\n"
                     "| typed by hand |\n<!-- /readme-tables -->\n\nmore prose\n")
     return path
 
@@ -64,11 +64,11 @@ def test_a_block_is_written_from_its_file_and_a_changed_result_is_caught(readme,
     ("<!-- readme-tables: r/paper_tables.json -->\nno end", "has no <!-- /readme-tables -->"),
     ("<!-- readme-tables: r/paper_tables.json -->\n<!-- readme-tables: r/paper_tables.json -->"
      "\n<!-- /readme-tables -->", "before the next block opens"),
-    ("<!-- readme-tables: r/paper_tables.json variants=nothing -->\n<!-- /readme-tables -->",
-     "no row of"),
+    ("<!-- readme-tables: r/paper_tables.json:open,nothing -->\n<!-- /readme-tables -->",
+     "has no nothing row"),
     ("<!-- readme-tables: r/paper_tables.json --all -->\n<!-- /readme-tables -->",
-     "neither a .json path"),
-    ("<!-- readme-tables: variants=open -->\n<!-- /readme-tables -->", "names no"),
+     "is not a .json path"),
+    ("<!-- readme-tables:   -->\n<!-- /readme-tables -->", "names no"),
 ])
 def test_a_bad_block_is_refused_with_what_is_wrong(readme, capsys, block, error):
     readme.write_text(f"# x\n\n{block}\n")

@@ -11,10 +11,10 @@ A block::
     ...written here...
     <!-- /readme-tables -->
 
-The opening marker takes JSON paths (relative to the README's directory) and optionally
-``variants=open,split,e2e-3`` to show only those rows. Every row of each file is shown,
-suite by suite (Table II's, then Table III's), then the paper's own rows for the
-sequences shown, so ours and the paper's stand in one table.
+The opening marker takes JSON paths (relative to the README's directory), each with an
+optional ``:open,split,e2e-3`` to show only those rows of it. The rows are shown suite by
+suite (Table II's, then Table III's), each file's in the marker's order, then the paper's
+own rows for the sequences shown, so ours and the paper's stand in one table.
 """
 
 from __future__ import annotations
@@ -53,30 +53,37 @@ def _source(path: Path, root: Path) -> dict[str, Any]:
     return doc
 
 
-def parse_marker(args: str) -> tuple[list[Path], set[str] | None]:
-    """The opening marker's JSON paths and its ``variants=`` filter (None: every row)."""
-    paths, variants = [], None
+Source = tuple[Path, "set[str] | None"]
+"""A block's file and the variants of it to show (None: every row)."""
+
+
+def parse_marker(args: str) -> list[Source]:
+    """The opening marker's files, each with its ``:variants`` filter."""
+    sources: list[Source] = []
     for token in args.split():
-        if token.startswith("variants="):
-            variants = {v for v in token.removeprefix("variants=").split(",") if v}
-        elif token.endswith(".json"):
-            paths.append(Path(token))
-        else:
-            raise BlockError(f"readme-tables marker: {token!r} is neither a .json path nor "
-                             "variants=a,b")
-    if not paths:
+        path, _, only = token.partition(":")
+        if not path.endswith(".json"):
+            raise BlockError(f"readme-tables marker: {token!r} is not a .json path "
+                             "(optionally with :variant,variant)")
+        sources.append((Path(path), {v for v in only.split(",") if v} if only else None))
+    if not sources:
         raise BlockError("readme-tables marker names no paper_tables.json")
-    return paths, variants
+    return sources
 
 
-def render(paths: list[Path], variants: set[str] | None, root: Path) -> list[str]:
+def render(sources: list[Source], root: Path) -> list[str]:
     """The table's lines: ours per suite and source, then the paper's rows it compares to."""
-    docs = [(path, _source(path, root)) for path in paths]
+    docs = [(path, variants, _source(path, root)) for path, variants in sources]
+    for path, variants, doc in docs:
+        have = {row["variant"] for table in doc["tables"].values() for row in table}
+        if variants is not None and not variants <= have:
+            raise BlockError(f"{path} has no {', '.join(sorted(variants - have))} row "
+                             f"(it has {', '.join(sorted(have)) or 'none'})")
     lines = ["| ours, success on | 1 rotation | 2 rotations | 3 rotations | episodes | drops "
              "| trained | from |", "|---|---|---|---|---|---|---|---|"]
     shown: dict[str, list[str]] = {suite: [] for suite in SUITE_NAME}
     for suite, name in SUITE_NAME.items():
-        for path, doc in docs:
+        for path, variants, doc in docs:
             partial = bool(doc["meta"].get("partial"))
             for row in doc["tables"].get(suite, []):
                 if variants is not None and row["variant"] not in variants:
@@ -93,9 +100,6 @@ def render(paths: list[Path], variants: set[str] | None, root: Path) -> list[str
                     f"| `{path.parent}`{' (partial)' if partial else ''} |")
                 if row["sequence"] not in shown[suite]:
                     shown[suite].append(row["sequence"])
-    if variants is not None and len(lines) == 2:
-        raise BlockError(f"no row of {', '.join(map(str, paths))} is one of "
-                         f"{', '.join(sorted(variants))}")
     for suite, name in SUITE_NAME.items():
         for seq in shown[suite]:
             e2e = seq == "end-to-end"  # the paper states the chain's budget, not end to end's
@@ -119,8 +123,8 @@ def rewrite(text: str, root: Path) -> str:
         if nested:
             raise BlockError(f"the block at {match.group(0)!r} has no {CLOSE_MARK} before "
                              "the next block opens")
-        paths, variants = parse_marker(match.group("args"))
-        out += [text[pos:match.end()], "\n", "\n".join(render(paths, variants, root)), "\n"]
+        sources = parse_marker(match.group("args"))
+        out += [text[pos:match.end()], "\n", "\n".join(render(sources, root)), "\n"]
         pos = end
     return "".join(out) + text[pos:]
 
