@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -72,7 +73,7 @@ def test_a_block_is_written_from_its_file_and_a_changed_result_is_caught(readme,
 ])
 def test_a_bad_block_is_refused_with_what_is_wrong(readme, capsys, block, error):
     readme.write_text(f"# x\n\n{block}\n")
-    with pytest.raises(BlockError, match=error):
+    with pytest.raises(BlockError, match=re.escape(error)):
         rewrite(readme.read_text(), readme.parent)
     assert main(["readme-tables", str(readme)]) == 2
     assert error in capsys.readouterr().err
@@ -83,3 +84,48 @@ def test_a_file_that_is_not_a_results_file_is_refused(readme):
     (readme.parent / "r" / "paper_tables.json").write_text("[1, 2]")
     with pytest.raises(BlockError, match="no tables and meta"):
         rewrite(readme.read_text(), readme.parent)
+
+
+@pytest.fixture()
+def models_readme(tmp_path):
+    for name in ("rotate-y", "rotate-z"):
+        (tmp_path / "models" / name).mkdir(parents=True)
+        for f in ("manifest.json", "policy.safetensors"):
+            shutil.copy(ROOT / "models" / name / f, tmp_path / "models" / name / f)
+    path = tmp_path / "README.md"
+    path.write_text("<!-- readme-models: models -->\n<!-- /readme-models -->\n")
+    return path
+
+
+def test_the_models_table_reads_each_manifests_own_measurement(models_readme):
+    assert main(["readme-tables", str(models_readme)]) == 0
+    rows = [line for line in models_readme.read_text().splitlines() if line.startswith("| `")]
+    assert [r.split(" | ")[0] for r in rows] == ["| `rotate-y`", "| `rotate-z`"]
+    m = json.loads((ROOT / "models" / "rotate-y" / "manifest.json").read_text())
+    ev = m["evaluations"]["rotate-y"]
+    assert f"**{100 * ev['success_rate']:.1f}%** of {ev['episodes']}" in rows[0]
+    assert f"`{m['sha256'][:12]}`" in rows[0]
+    assert main(["readme-tables", "--check", str(models_readme)]) == 0
+
+
+def test_a_measurement_of_other_weights_is_refused(models_readme):
+    manifest = models_readme.parent / "models" / "rotate-z" / "manifest.json"
+    m = json.loads(manifest.read_text())
+    m["evaluations"]["rotate-z"]["sha256"] = "0" * 64  # measured before the weights changed
+    manifest.write_text(json.dumps(m))
+    with pytest.raises(BlockError, match="rotate-z: its evaluation measured weights 000000000000"):
+        rewrite(models_readme.read_text(), models_readme.parent)
+    del m["evaluations"]["rotate-z"]
+    manifest.write_text(json.dumps(m))
+    with pytest.raises(BlockError, match="no evaluation on its task rotate-z"):
+        rewrite(models_readme.read_text(), models_readme.parent)
+
+
+def test_weights_that_are_not_the_manifests_are_refused(models_readme):
+    weights = models_readme.parent / "models" / "rotate-y" / "policy.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-1] + b"\0")
+    with pytest.raises(BlockError, match=r"rotate-y: policy\.safetensors is not the file"):
+        rewrite(models_readme.read_text(), models_readme.parent)
+    models_readme.write_text("<!-- readme-models: nothing -->\n<!-- /readme-models -->\n")
+    with pytest.raises(BlockError, match=r"no \*/manifest\.json under nothing"):
+        rewrite(models_readme.read_text(), models_readme.parent)

@@ -1,4 +1,4 @@
-"""The README's result tables, rendered from the committed ``paper_tables.json`` files.
+"""The README's result tables, rendered from the committed results and model manifests.
 
 A table typed in by hand goes stale the day a row is re-run, and nothing notices. Here a
 README block names the results it shows; ``trainer readme-tables`` writes the table
@@ -15,6 +15,9 @@ The opening marker takes JSON paths (relative to the README's directory), each w
 optional ``:open,split,e2e-3`` to show only those rows of it. The rows are shown suite by
 suite (Table II's, then Table III's), each file's in the marker's order, then the paper's
 own rows for the sequences shown, so ours and the paper's stand in one table.
+
+``<!-- readme-models: models -->`` ... ``<!-- /readme-models -->`` is the shipped models'
+table: each manifest's own held-out measurement, refused where it measured other weights.
 """
 
 from __future__ import annotations
@@ -28,9 +31,10 @@ from pathlib import Path
 from typing import Any
 
 from trainer.evaluation.paper_tables import PAPER
+from trainer.files import sha256_file
 
-OPEN_MARK = re.compile(r"^<!-- readme-tables: (?P<args>.+?) -->$", re.MULTILINE)
-CLOSE_MARK = "<!-- /readme-tables -->"
+OPEN_MARK = re.compile(r"^<!-- readme-(?P<kind>tables|models): (?P<args>.+?) -->$", re.MULTILINE)
+CLOSE_MARK = "<!-- /readme-{kind} -->"
 SUITE_NAME = {"xyz": "XYZ-comparable", "parallel": "Parallel-comparable"}
 
 
@@ -110,21 +114,57 @@ def render(sources: list[Source], root: Path) -> list[str]:
     return lines
 
 
+def render_models(args: str, root: Path) -> list[str]:
+    """The shipped models' own measurements, from their manifests (``trainer ship``'s).
+
+    A manifest whose evaluation measured other weights than its own is refused: the
+    README would show a figure no shipped file earned.
+    """
+    models_dir = root / args.strip()
+    names = sorted(p.parent.name for p in models_dir.glob("*/manifest.json"))
+    if not names:
+        raise BlockError(f"readme-models: no */manifest.json under {args.strip()}")
+    lines = ["| model | task | env steps: own (with its parents') | success | by goal angle: "
+             "< pi/4, < pi/2, < 3pi/4, <= pi | mean final error | drops | sha256 |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name in names:
+        m = json.loads((models_dir / name / "manifest.json").read_text())
+        if sha256_file(models_dir / name / Path(m["weights"]).name) != m["sha256"]:
+            raise BlockError(f"{name}: {m['weights']} is not the file its manifest hashed")
+        ev = (m.get("evaluations") or {}).get(m["task"])
+        if ev is None:
+            raise BlockError(f"{name}: its manifest has no evaluation on its task {m['task']} "
+                             "(measure it: trainer ship / trainer evaluate --record)")
+        if ev.get("sha256") != m["sha256"]:
+            raise BlockError(f"{name}: its evaluation measured weights {ev.get('sha256')!s:.12}, "
+                             f"not its own {m['sha256']:.12}: measure it again")
+        bins = " / ".join(f"{100 * b['success_rate']:.1f}" for b in ev["bins"])
+        lines.append(
+            f"| `{name}` | {m['task']} | {m['env_steps'] / 1e6:.2f}M "
+            f"({m['budget_env_steps'] / 1e6:.2f}M) | **{100 * ev['success_rate']:.1f}%** of "
+            f"{ev['episodes']} | {bins}% | {ev['mean_angle_error']:.3f} rad "
+            f"| {100 * ev['drop_rate']:.1f}% | `{m['sha256'][:12]}` |")
+    return lines
+
+
+RENDER = {"tables": lambda args, root: render(parse_marker(args), root),
+          "models": render_models}
+"""Block kind (``<!-- readme-KIND: ... -->``) -> its table's lines from the marker's args."""
+
+
 def rewrite(text: str, root: Path) -> str:
     """``text`` with every block's table written again from its files."""
     out, pos = [], 0
     for match in OPEN_MARK.finditer(text):
-        if match.start() < pos:
-            raise BlockError("a readme-tables block opens inside another")
-        end = text.find(CLOSE_MARK, match.end())
+        close = CLOSE_MARK.format(kind=match.group("kind"))
+        end = text.find(close, match.end())
         if end < 0:
-            raise BlockError(f"the block at {match.group(0)!r} has no {CLOSE_MARK}")
-        nested = OPEN_MARK.search(text, match.end(), end)
-        if nested:
-            raise BlockError(f"the block at {match.group(0)!r} has no {CLOSE_MARK} before "
-                             "the next block opens")
-        sources = parse_marker(match.group("args"))
-        out += [text[pos:match.end()], "\n", "\n".join(render(sources, root)), "\n"]
+            raise BlockError(f"the block at {match.group(0)!r} has no {close}")
+        if OPEN_MARK.search(text, match.end(), end):
+            raise BlockError(f"the block at {match.group(0)!r} has no {close} before the next "
+                             "block opens")
+        lines = RENDER[match.group("kind")](match.group("args"), root)
+        out += [text[pos:match.end()], "\n", "\n".join(lines), "\n"]
         pos = end
     return "".join(out) + text[pos:]
 
