@@ -60,8 +60,8 @@ train-z: setup
 # hours each), then the run that assembles them and runs nothing. Resumable at every point:
 # SIGTERM to the running paper-tables keeps what ran and exits 75, which stops make; commit
 # the part's paper_tables.{md,json,png,cases.jsonl.gz} and `make full-tables` goes on from
-# there on any machine (a finished part costs a minute to re-read). z-y-z also has the
-# converge row (#12); the other parts have #11's rows only.
+# there on any machine (a finished part costs a minute to re-read, and its files are left
+# as they are). z-y-z also has the converge row (#12); the other parts have #11's rows only.
 WORKERS ?= 2
 FULL_ROWS := open,split,closed,e2e-3,e2e-1
 FULL_PARTS := zxz xyx xzx yxy yzy
