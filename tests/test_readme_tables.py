@@ -84,6 +84,10 @@ def test_a_file_that_is_not_a_results_file_is_refused(readme):
     (readme.parent / "r" / "paper_tables.json").write_text("[1, 2]")
     with pytest.raises(BlockError, match="no tables and meta"):
         rewrite(readme.read_text(), readme.parent)
+    (readme.parent / "r" / "paper_tables.json").write_text(
+        json.dumps({"meta": {}, "tables": {"xyz": [{"variant": "open"}]}}))
+    with pytest.raises(BlockError, match="a file it reads lacks 'cells'"):
+        rewrite(readme.read_text(), readme.parent)
 
 
 @pytest.fixture()

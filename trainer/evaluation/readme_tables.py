@@ -163,7 +163,11 @@ def rewrite(text: str, root: Path) -> str:
         if OPEN_MARK.search(text, match.end(), end):
             raise BlockError(f"the block at {match.group(0)!r} has no {close} before the next "
                              "block opens")
-        lines = RENDER[match.group("kind")](match.group("args"), root)
+        try:
+            lines = RENDER[match.group("kind")](match.group("args"), root)
+        except (KeyError, TypeError, AttributeError) as err:  # a file of another shape
+            raise BlockError(f"the block at {match.group(0)!r}: a file it reads lacks "
+                             f"{err!s} where a table or manifest has it") from err
         out += [text[pos:match.end()], "\n", "\n".join(lines), "\n"]
         pos = end
     return "".join(out) + text[pos:]
