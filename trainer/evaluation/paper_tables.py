@@ -615,7 +615,7 @@ def _outputs_hold(out: Path, doc: dict[str, Any], assembled: bool) -> bool:
     same = ("testset_sha256", "cases", "limit", "sequences", "steps_per_stage", "variants",
             "models", "episode_code", "partial", "cases_in")
     if (old.get("tables") != new["tables"] or old.get("losses") != new["losses"]
-            or any(old["meta"].get(k) != new["meta"][k] for k in same)
+            or any(old.get("meta", {}).get(k) != new["meta"][k] for k in same)
             or not (out / "paper_tables.md").is_file()):
         return False
     if assembled:
