@@ -56,7 +56,9 @@ def test_a_block_is_written_from_its_file_and_a_changed_result_is_caught(readme,
     capsys.readouterr()
     assert main(["readme-tables", "--check", str(readme)]) == 1
     out = capsys.readouterr().out
-    assert "+| XYZ-comparable, z-y-z | 89.3% | 93.5% | 50.0% |" in out and "differs" in out
+    moved = (f"+| XYZ-comparable, z-y-z | {100 * open_row['cells']['1']['success']:.1f}% "
+             f"| {100 * open_row['cells']['2']['success']:.1f}% | 50.0% |")
+    assert moved in out and "differs" in out
 
 
 @pytest.mark.parametrize(("block", "error"), [
