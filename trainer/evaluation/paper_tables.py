@@ -417,11 +417,13 @@ def summarize(rows: list[dict[str, Any]], variants: list[Variant], steps_per_sta
     return tables
 
 
-def _pct(x: float | None) -> str:
+def pct(x: float | None) -> str:
+    """A success rate as the tables print it (here and in the README's, ``readme_tables``)."""
     return "-" if x is None else f"{100 * x:.1f}%"
 
 
-def _millions(steps: int | None) -> str:
+def millions(steps: int | None) -> str:
+    """Env steps as the tables' "trained" column prints them."""
     return "-" if steps is None else f"{steps / 1e6:.2f}M"
 
 
@@ -465,14 +467,14 @@ def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any],
                   "| Method | 1 rotation | 2 rotations | 3 rotations | episodes | drops "
                   "| trained |", "|---|---|---|---|---|---|---|"]
         for row in rows:
-            cells = [f"{_pct(row['cells'][str(n)]['success'])} / {row['paper'][n - 1]:.2f}%"
+            cells = [f"{pct(row['cells'][str(n)]['success'])} / {row['paper'][n - 1]:.2f}%"
                      for n in (1, 2, 3)]
             eps = sum(c["episodes"] for c in row["cells"].values())
             drops = sum(c["dropped"] for c in row["cells"].values())
             jobs = row.get("jobs", eps)  # a stopped run's row says how far it got
             shown = f"{eps}" if eps == jobs else f"{eps} of {jobs}"
             lines.append(f"| {row['label']} | {' | '.join(cells)} | {shown} | {drops} "
-                         f"| {_millions(row.get('budget_env_steps'))} |")
+                         f"| {millions(row.get('budget_env_steps'))} |")
     lines += ["", "Trained: the env steps the models a row's episodes ran were trained, a shared "
               "ancestor once (a fine-tuned variant holds its parent's steps; "
               "``lineage.spent_env_steps``). The paper's chain: 10M (4M + 4M + 2M)."]

@@ -30,7 +30,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from trainer.evaluation.paper_tables import PAPER
+from trainer.evaluation.paper_tables import PAPER, millions, pct
 from trainer.files import sha256_file
 
 OPEN_MARK = re.compile(r"^<!-- readme-(?P<kind>tables|models): (?P<args>.+?) -->$", re.MULTILINE)
@@ -40,10 +40,6 @@ SUITE_NAME = {"xyz": "XYZ-comparable", "parallel": "Parallel-comparable"}
 
 class BlockError(ValueError):
     """A block that cannot be rendered: its marker, a file it names, or a row filter."""
-
-
-def _pct(cell: dict[str, Any]) -> str:
-    return "-" if cell["success"] is None else f"{100 * cell['success']:.1f}%"
 
 
 def _source(path: Path, root: Path) -> dict[str, Any]:
@@ -92,15 +88,14 @@ def render(sources: list[Source], root: Path) -> list[str]:
             for row in doc["tables"].get(suite, []):
                 if variants is not None and row["variant"] not in variants:
                     continue
-                cells = [_pct(row["cells"][str(n)]) for n in (1, 2, 3)]
+                cells = [pct(row["cells"][str(n)]["success"]) for n in (1, 2, 3)]
                 eps = sum(c["episodes"] for c in row["cells"].values())
                 drops = sum(c["dropped"] for c in row["cells"].values())
                 jobs = row.get("jobs", eps)
-                budget = row.get("budget_env_steps")
                 lines.append(
                     f"| {name}, {row['label']} | {' | '.join(cells)} "
                     f"| {eps if eps == jobs else f'{eps} of {jobs}'} | {drops} "
-                    f"| {'-' if budget is None else f'{budget / 1e6:.2f}M'} "
+                    f"| {millions(row.get('budget_env_steps'))} "
                     f"| `{path.parent}`{' (partial)' if partial else ''} |")
                 if row["sequence"] not in shown[suite]:
                     shown[suite].append(row["sequence"])
