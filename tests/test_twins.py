@@ -160,3 +160,39 @@ def test_sigterm_stops_the_cli_with_its_episodes_kept(models_dir, tmp_path):
     doc = json.loads((out / "paper_tables.json").read_text())
     assert doc["meta"]["partial"]["jobs"] > len(rows)
     assert Path(out / "paper_tables.md").read_text().count("**Partial:") == 1
+
+
+STORM = """
+import os, signal, sys, threading, time
+from trainer.evaluation.runners import ProcessRunner
+
+got = []
+signal.signal(signal.SIGTERM, lambda *_: got.append(1))  # a handler: exec resets it
+done = threading.Event()
+
+def storm():
+    while not done.is_set():
+        os.killpg(0, signal.SIGTERM)
+        time.sleep(0.002)
+
+threading.Thread(target=storm, daemon=True).start()
+runner = ProcessRunner(sys.argv[1], 2)
+pids = {runner.pool.submit(os.getpid).result() for _ in range(8)}  # broken if one died
+done.set()
+pids |= {runner.pool.submit(os.getpid).result() for _ in range(8)}
+assert pids <= set(runner.pids), (pids, runner.pids)
+for pid in runner.pids:
+    os.kill(pid, 0)  # alive, both
+runner.close()
+print("signals", len(got), "workers", len(runner.pids))
+"""
+
+
+def test_workers_outlive_a_sigterm_that_comes_while_they_start(models_dir):
+    # a SIGTERM to the whole group every 2 ms, from before the pool exists until its
+    # workers are up: none may die of one (the flaky CI run of the test above)
+    proc = subprocess.run([sys.executable, "-c", STORM, str(models_dir)], capture_output=True,
+                          text=True, timeout=120, start_new_session=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    signals, workers = re.fullmatch(r"signals (\d+) workers (\d+)\n", proc.stdout).groups()
+    assert int(signals) > 10 and int(workers) == 2

@@ -172,15 +172,20 @@ class InProcessRunner:
 
 _WORKER_EXECUTOR: Any = None
 
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
 
 def _init_worker(models_dir: str) -> None:
     global _WORKER_EXECUTOR
     from trainer.chain.executor import Executor
 
     # a stop signal to the whole process group is the parent's to handle: it lets the
-    # chunks in flight finish (``run_requests``), so the workers must not die of it
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    # chunks in flight finish (``run_requests``), so the workers must not die of it. They
+    # were born with these signals blocked (``ProcessRunner``): one that came before this
+    # line waits, pending, and is dropped as ignored when they are unblocked
+    for sig in STOP_SIGNALS:
         signal.signal(sig, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     _single_thread_torch()
     _WORKER_EXECUTOR = Executor(load_models(models_dir))
 
@@ -189,14 +194,33 @@ def _run_in_worker(requests: list[Any]) -> list[dict[str, Any]]:
     return [r.to_dict() for r in _WORKER_EXECUTOR.run_batch(requests)]
 
 
+def _ready() -> None:
+    """A no-op task: submitting one starts a worker while none is idle."""
+
+
 class ProcessRunner:
-    """``workers`` spawned processes, each loading the models once (its initializer)."""
+    """``workers`` spawned processes, each loading the models once (its initializer).
+
+    They are all started here, with SIGINT and SIGTERM blocked in this thread, which a
+    child inherits through fork and exec; ``_init_worker`` ignores them, then unblocks
+    them. Started lazily (the pool's default), a worker born while a session's SIGTERM
+    went to the whole group died of it before its initializer ran, the pool broke, and
+    a stop that should have kept the chunks in flight exited 1 (a flaky CI run).
+    """
 
     def __init__(self, models_dir: str | Path, workers: int) -> None:
         import multiprocessing as mp
 
         self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
                                         initializer=_init_worker, initargs=(str(models_dir),))
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+        try:
+            started = [self.pool.submit(_ready) for _ in range(workers)]
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        self.pids = sorted(self.pool._processes)  # the pool has no public list of them
+        for future in started:
+            future.result()
 
     def __call__(self, requests: list[Any]) -> list[dict[str, Any]]:
         return self.pool.submit(_run_in_worker, requests).result()
