@@ -16,10 +16,27 @@ ROOT = Path(__file__).resolve().parent.parent
 SOURCE = ROOT / "results" / "full" / "zyz" / "paper_tables.json"
 
 
-def test_the_readme_tables_say_what_their_results_files_say():
-    text = (ROOT / "README.md").read_text()
+@pytest.mark.parametrize("page", ["README.md", "docs/results.md"])
+def test_the_readme_tables_say_what_their_results_files_say(page):
+    text = (ROOT / page).read_text()
     assert "<!-- readme-tables: " in text
     assert rewrite(text, ROOT) == text, "run `python -m trainer readme-tables`"
+
+
+def test_a_docs_page_names_its_results_from_the_project_root(tmp_path, monkeypatch, capsys):
+    (tmp_path / "pyproject.toml").write_text("[project]\nname = 'x'\n")
+    (tmp_path / "r").mkdir()
+    shutil.copy(SOURCE, tmp_path / "r" / "paper_tables.json")
+    (tmp_path / "docs").mkdir()
+    page = tmp_path / "docs" / "record.md"
+    page.write_text("<!-- readme-tables: r/paper_tables.json:open -->\n<!-- /readme-tables -->\n")
+    (tmp_path / "README.md").write_text("# x\n")
+    monkeypatch.chdir(tmp_path)
+    assert main(["readme-tables", "--check"]) == 1  # the default pages include docs/*.md
+    assert "docs/record.md: a results table differs" in capsys.readouterr().out
+    assert main(["readme-tables"]) == 0
+    assert "| XYZ-comparable, z-y-z |" in page.read_text() and "`r` |" in page.read_text()
+    assert main(["readme-tables", "--check"]) == 0
 
 
 @pytest.fixture()

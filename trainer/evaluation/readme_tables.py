@@ -4,6 +4,8 @@ A table typed in by hand goes stale the day a row is re-run, and nothing notices
 README block names the results it shows; ``trainer readme-tables`` writes the table
 between its markers from those files, and ``--check`` (run by the test suite) fails while
 any block differs from what its files say. The prose around a block stays the author's.
+The same holds for ``docs/*.md`` (the measured record): by default the command rewrites the
+README and every docs page.
 
 A block::
 
@@ -11,7 +13,9 @@ A block::
     ...written here...
     <!-- /readme-tables -->
 
-The opening marker takes JSON paths (relative to the README's directory), each with an
+The opening marker takes JSON paths (relative to the project's root, the nearest directory
+above the page holding ``pyproject.toml``, so a docs page names ``results/...`` as the
+README does and both print the same "from" column), each with an
 optional ``:open,split,e2e-3`` to show only those rows of it. The rows are shown suite by
 suite (Table II's, then Table III's), each file's in the marker's order, then the paper's
 own rows for the sequences shown, so ours and the paper's stand in one table.
@@ -168,30 +172,44 @@ def rewrite(text: str, root: Path) -> str:
     return "".join(out) + text[pos:]
 
 
+def project_root(page: Path) -> Path:
+    """The nearest directory at or above ``page``'s holding ``pyproject.toml`` (else its own):
+    what a marker's paths are relative to."""
+    here = page.resolve().parent
+    return next((d for d in (here, *here.parents) if (d / "pyproject.toml").is_file()), here)
+
+
+def default_pages() -> list[Path]:
+    """The README and every docs page, from the working directory."""
+    return [Path("README.md"), *sorted(Path("docs").glob("*.md"))]
+
+
 def cmd_readme_tables(args: argparse.Namespace) -> int:
-    path = Path(args.readme)
-    text = path.read_text()
-    new = rewrite(text, path.resolve().parent)
-    if not args.check:
-        if new != text:
-            path.write_text(new)
-        print(f"{path}: {'rewritten' if new != text else 'already current'} "
-              f"({len(OPEN_MARK.findall(text))} blocks)")
-        return 0
-    if new == text:
-        return 0
-    sys.stdout.writelines(difflib.unified_diff(text.splitlines(True), new.splitlines(True),
-                                               str(path), f"{path} from its results"))
-    print(f"{path}: a results table differs from its files: run `python -m trainer "
-          f"readme-tables {path}`")
-    return 1
+    stale = 0
+    for path in map(Path, args.pages) if args.pages else default_pages():
+        text = path.read_text()
+        new = rewrite(text, project_root(path))
+        if not args.check:
+            if new != text:
+                path.write_text(new)
+            print(f"{path}: {'rewritten' if new != text else 'already current'} "
+                  f"({len(OPEN_MARK.findall(text))} blocks)")
+        elif new != text:
+            stale += 1
+            sys.stdout.writelines(difflib.unified_diff(text.splitlines(True),
+                                                       new.splitlines(True), str(path),
+                                                       f"{path} from its results"))
+            print(f"{path}: a results table differs from its files: run `python -m trainer "
+                  f"readme-tables {path}`")
+    return 1 if stale else 0
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``readme-tables`` on ``trainer.cli``'s parser."""
     p = subparsers.add_parser("readme-tables", help="write the README's result tables from "
                               "their paper_tables.json", description=__doc__.split("\n\n")[0])
-    p.add_argument("readme", nargs="?", default="README.md")
+    p.add_argument("pages", nargs="*", metavar="page",
+                   help="markdown pages to write (default: README.md and docs/*.md)")
     p.add_argument("--check", action="store_true",
                    help="change nothing; exit 1 with a diff where a table is stale")
     p.set_defaults(func=cmd_readme_tables)
