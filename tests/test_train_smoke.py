@@ -6,6 +6,7 @@ import csv
 import json
 
 import numpy as np
+import pytest
 from run_records import assert_same_run, run_record
 
 from trainer.cli import main
@@ -77,7 +78,10 @@ def test_same_seed_same_run(tmp_path):
     assert a == b
 
 
-def test_sigterm_saves_the_state_and_exits_cleanly(tmp_path):
+@pytest.mark.parametrize("to_group", [False, True], ids=["to-the-trainer", "to-the-group"])
+def test_sigterm_saves_the_state_and_exits_cleanly(tmp_path, to_group):
+    """A session's end signals the whole process group, env workers too: they must leave
+    the stop to the trainer, which finishes its epoch with them and saves."""
     import os
     import signal
     import subprocess
@@ -86,16 +90,20 @@ def test_sigterm_saves_the_state_and_exits_cleanly(tmp_path):
 
     out = tmp_path / "rz"
     cmd = [sys.executable, "-m", "trainer", "train", "--out", str(out), "--steps", "1000000",
-           *FLAGS]
+           "--n-workers", "2", *FLAGS]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            env={**os.environ, "PYTHONWARNINGS": "ignore"})
+                            env={**os.environ, "PYTHONWARNINGS": "ignore"},
+                            start_new_session=True)
     try:
         deadline = time.monotonic() + 120
         while not (out / "progress.csv").exists():
             assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
             time.sleep(0.2)
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=120) == 0
+        if to_group:
+            os.killpg(proc.pid, signal.SIGTERM)
+        else:
+            proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=120) == 0, proc.stdout.read()
     finally:
         proc.kill()
     rows = list(csv.DictReader((out / "progress.csv").open()))

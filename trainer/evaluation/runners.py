@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import logging
 import queue
-import signal
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -38,6 +37,7 @@ from typing import Any
 from trainer.backends import check_backend, connect_ray
 from trainer.evaluation.lineage import manifest_lineage
 from trainer.policy import MANIFEST, read_manifest
+from trainer.stopping import leave_stop_to_parent, stop_signals_blocked
 
 log = logging.getLogger(__name__)
 
@@ -172,20 +172,14 @@ class InProcessRunner:
 
 _WORKER_EXECUTOR: Any = None
 
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
 
 def _init_worker(models_dir: str) -> None:
     global _WORKER_EXECUTOR
     from trainer.chain.executor import Executor
 
     # a stop signal to the whole process group is the parent's to handle: it lets the
-    # chunks in flight finish (``run_requests``), so the workers must not die of it. They
-    # were born with these signals blocked (``ProcessRunner``): one that came before this
-    # line waits, pending, and is dropped as ignored when they are unblocked
-    for sig in STOP_SIGNALS:
-        signal.signal(sig, signal.SIG_IGN)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+    # chunks in flight finish (``run_requests``), so the workers must not die of it
+    leave_stop_to_parent()
     _single_thread_torch()
     _WORKER_EXECUTOR = Executor(load_models(models_dir))
 
@@ -201,11 +195,10 @@ def _ready() -> None:
 class ProcessRunner:
     """``workers`` spawned processes, each loading the models once (its initializer).
 
-    They are all started here, with SIGINT and SIGTERM blocked in this thread, which a
-    child inherits through fork and exec; ``_init_worker`` ignores them, then unblocks
-    them. Started lazily (the pool's default), a worker born while a session's SIGTERM
-    went to the whole group died of it before its initializer ran, the pool broke, and
-    a stop that should have kept the chunks in flight exited 1 (a flaky CI run).
+    They are all started here, inside ``stopping.stop_signals_blocked``. Started lazily (the
+    pool's default), a worker born while a session's SIGTERM went to the whole group died
+    of it before its initializer could ignore it, the pool broke, and a stop that should
+    have kept the chunks in flight exited 1 (a flaky CI run).
     """
 
     def __init__(self, models_dir: str | Path, workers: int) -> None:
@@ -213,11 +206,8 @@ class ProcessRunner:
 
         self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
                                         initializer=_init_worker, initargs=(str(models_dir),))
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
-        try:
+        with stop_signals_blocked():
             started = [self.pool.submit(_ready) for _ in range(workers)]
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, old)
         self.pids = sorted(self.pool._processes)  # the pool has no public list of them
         for future in started:
             future.result()

@@ -25,6 +25,7 @@ import numpy as np
 
 from trainer.hand.constants import ACTION_DIM, GOAL_DIM, GOAL_QUAT
 from trainer.rotation.quaternion import angle_between
+from trainer.stopping import leave_stop_to_parent, stop_signals_blocked
 
 
 @dataclass
@@ -185,9 +186,13 @@ class EnvWorker:
 
 
 def _worker_main(conn: Connection, spec: RolloutSpec, index: int) -> None:
+    leave_stop_to_parent()  # the trainer stops on SIGTERM after an epoch it needs us for
     worker = EnvWorker(spec, index)
     while True:
-        cmd, payload = conn.recv()
+        try:
+            cmd, payload = conn.recv()
+        except EOFError:  # the trainer is gone without a "close"
+            return
         if cmd == "close":
             conn.send(True)
             return
@@ -226,20 +231,30 @@ class Pool:
 
 
 class WorkerPool(Pool):
-    """Env worker processes (spawned, one pipe each): the default, local backend."""
+    """Env worker processes (spawned, one pipe each): the default, local backend.
+
+    They ignore SIGINT and SIGTERM (``trainer.stopping``): a session's end signals the
+    whole group, and a worker that died of it took the trainer's last epoch and its save
+    with it. ``close`` ends them, with SIGKILL for one that does not answer.
+    """
 
     def __init__(self, spec: RolloutSpec, n_workers: int) -> None:
         ctx = mp.get_context("spawn")
-        self.conns = []
-        self.procs = []
-        per = worker_spec(spec, n_workers)
-        for i in range(n_workers):
-            parent, child = ctx.Pipe()
-            p = ctx.Process(target=_worker_main, args=(child, per, i), daemon=True)
-            p.start()
-            self.conns.append(parent)
-            self.procs.append(p)
+        self.conns: list[Connection] = []
+        self.procs: list[Any] = []
         self.n_workers = n_workers
+        per = worker_spec(spec, n_workers)
+        try:
+            with stop_signals_blocked():
+                for i in range(n_workers):
+                    parent, child = ctx.Pipe()
+                    p = ctx.Process(target=_worker_main, args=(child, per, i), daemon=True)
+                    p.start()
+                    self.conns.append(parent)
+                    self.procs.append(p)
+        except BaseException:
+            self.close()  # a daemon that ignores SIGTERM would hang the interpreter's exit
+            raise
 
     def send(self, cmd: str, payloads: list[Any]) -> None:
         for conn, payload in zip(self.conns, payloads, strict=True):
@@ -264,7 +279,8 @@ class WorkerPool(Pool):
         for p in self.procs:
             p.join(timeout=5)
             if p.is_alive():
-                p.terminate()
+                p.kill()  # it ignores SIGTERM
+                p.join()
 
 
 def make_pool(spec: RolloutSpec, n_workers: int, backend: str = "local",
