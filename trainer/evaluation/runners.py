@@ -209,8 +209,12 @@ class ProcessRunner:
         with stop_signals_blocked():
             started = [self.pool.submit(_ready) for _ in range(workers)]
         self.pids = sorted(self.pool._processes)  # the pool has no public list of them
-        for future in started:
-            future.result()
+        try:
+            for future in started:
+                future.result()  # a worker that cannot load the models says so here
+        except BaseException:
+            self.close()
+            raise
 
     def __call__(self, requests: list[Any]) -> list[dict[str, Any]]:
         return self.pool.submit(_run_in_worker, requests).result()
