@@ -8,6 +8,9 @@ same config on the default local process pool.
 
 from __future__ import annotations
 
+import contextlib
+import csv
+import json
 import os
 import signal
 from pathlib import Path
@@ -124,3 +127,43 @@ def test_an_actor_that_keeps_dying_stops_the_run(ray_instance, monkeypatch):
         assert "no-such-task" in str(info.value.__cause__)
     finally:
         pool.close()
+
+
+def test_a_group_sigterm_mid_epoch_saves_the_state_and_leaves_no_ray_process(tmp_path):
+    """A session's end signals the job's whole process group, which holds the local Ray
+    instance the job started. The trainer must finish its epoch on it and save; before
+    ``backends.init_ray`` started Ray with the stop signals blocked, the raylet died of the
+    signal, and the trainer with it (exit 1, nothing saved)."""
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "trainer", "train", "--out", str(out), "--steps", "1000000",
+           *FLAGS, "--n-cycles", "6", "--backend", "ray"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env={**os.environ, "PYTHONWARNINGS": "ignore"},
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / "progress.csv").exists():
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
+            time.sleep(0.2)
+        time.sleep(1.0)  # into the second epoch: its rollouts are in flight on the actors
+        os.killpg(proc.pid, signal.SIGTERM)
+        assert proc.wait(timeout=180) == 0, proc.stdout.read()
+        state = json.loads((out / "resume" / "state.json").read_text())
+        rows = list(csv.DictReader((out / "progress.csv").open()))
+        assert state["env_steps"] == int(rows[-1]["env_steps"]) == 2 * 1200  # epoch 2's end
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:  # the group empties: Ray's processes are gone
+            try:
+                os.killpg(proc.pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.5)
+        else:
+            pytest.fail("processes of the job's Ray instance outlived it")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)

@@ -15,6 +15,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from trainer.stopping import stop_signals_blocked
+
 BACKENDS = ("local", "ray")
 RAY_LOCAL_CPUS = 2
 
@@ -24,6 +26,12 @@ def init_ray(address: str | None = None, num_cpus: int = RAY_LOCAL_CPUS) -> bool
 
     The ``trainer`` package travels to the workers as a py_module, so neither a
     remote cluster nor a local worker needs it installed or on its path.
+
+    A local instance's processes (GCS, raylet, and the workers the raylet starts) are
+    this job's process group, so a session's end signals them too. They start with the
+    stop signals blocked and never see one: the job stops them (``ray.shutdown``) once it
+    has finished its work in flight and saved. Unblocked, the raylet died of the signal
+    and took the job with it, exit 1 and nothing saved (``tests/test_train_ray.py``).
     """
     import ray
 
@@ -32,10 +40,12 @@ def init_ray(address: str | None = None, num_cpus: int = RAY_LOCAL_CPUS) -> bool
         "include_dashboard": False, "log_to_driver": False,
         "runtime_env": {"py_modules": [package], "env_vars": {"OMP_NUM_THREADS": "1"}},
     }
-    if address is None:
-        kwargs["num_cpus"] = num_cpus
-    ray.init(address=address, **kwargs)
-    return address is None
+    if address is not None:
+        ray.init(address=address, **kwargs)
+        return False
+    with stop_signals_blocked():
+        ray.init(num_cpus=num_cpus, **kwargs)
+    return True
 
 
 def check_backend(backend: str, address: str | None = None) -> None:

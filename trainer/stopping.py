@@ -9,7 +9,8 @@ stop is the parent's to run (it needs its workers to finish the work in flight),
 worker is started inside ``stop_signals_blocked`` and calls ``leave_stop_to_parent`` first
 thing: a worker that died of the signal broke the job instead (an evaluation's process pool,
 a training run's env workers: both measured, ``tests/test_twins.py``,
-``tests/test_train_smoke.py``).
+``tests/test_train_smoke.py``). A local Ray instance's processes start blocked and stay so
+(``trainer.backends.init_ray``): Ray stops them at ``ray.shutdown``.
 """
 
 from __future__ import annotations
