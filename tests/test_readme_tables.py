@@ -152,3 +152,33 @@ def test_weights_that_are_not_the_manifests_are_refused(models_readme):
     models_readme.write_text("<!-- readme-models: nothing -->\n<!-- /readme-models -->\n")
     with pytest.raises(BlockError, match=r"no \*/manifest\.json under nothing"):
         rewrite(models_readme.read_text(), models_readme.parent)
+
+
+def test_the_matrix_puts_both_suites_on_one_line_beside_the_papers(readme):
+    readme.write_text("<!-- readme-matrix: r/paper_tables.json:open,e2e-3 -->\n"
+                      "<!-- /readme-matrix -->\n")
+    assert main(["readme-tables", str(readme)]) == 0
+    lines = readme.read_text().splitlines()
+    doc = json.loads(SOURCE.read_text())["tables"]
+
+    def cells(variant: str) -> list[str]:
+        want = []
+        for suite in ("xyz", "parallel"):
+            row = next(r for r in doc[suite] if r["variant"] == variant)
+            for n in range(3):
+                ours = 100 * row["cells"][str(n + 1)]["success"]
+                mine = f"{ours:.1f}%"
+                want.append(f"{f'**{mine}**' if ours > row['paper'][n] else mine} "
+                            f"/ {row['paper'][n]:.2f}%")
+        return want
+
+    assert f"| z-y-z | {' | '.join(cells('open'))} | 7.04M | `r` |" in lines
+    # end to end is two models, one a suite: both budgets are shown
+    e2e = next(line for line in lines if line.startswith("| End-to-end HER (300 steps) |"))
+    assert e2e == (f"| End-to-end HER (300 steps) | {' | '.join(cells('e2e-3'))} "
+                   "| 10.00M / 9.28M | `r` |")
+    assert len(lines) == 6 and "**" in e2e  # header, rule, two rows, the markers
+    readme.write_text("<!-- readme-matrix: r/paper_tables.json:nothing -->\n"
+                      "<!-- /readme-matrix -->\n")
+    with pytest.raises(BlockError, match="has no nothing row"):
+        rewrite(readme.read_text(), readme.parent)

@@ -20,6 +20,9 @@ optional ``:open,split,e2e-3`` to show only those rows of it. The rows are shown
 suite (Table II's, then Table III's), each file's in the marker's order, then the paper's
 own rows for the sequences shown, so ours and the paper's stand in one table.
 
+``<!-- readme-matrix: ... -->`` takes the same files and filters and shows the same rows
+at a glance: a line a method, both suites side by side, each cell ours / the paper's.
+
 ``<!-- readme-models: models -->`` ... ``<!-- /readme-models -->`` is the shipped models'
 table: each manifest's own held-out measurement, refused where it measured other weights.
 """
@@ -37,7 +40,8 @@ from typing import Any
 from trainer.evaluation.paper_tables import PAPER, millions, pct
 from trainer.files import sha256_file
 
-OPEN_MARK = re.compile(r"^<!-- readme-(?P<kind>tables|models): (?P<args>.+?) -->$", re.MULTILINE)
+OPEN_MARK = re.compile(r"^<!-- readme-(?P<kind>tables|matrix|models): (?P<args>.+?) -->$",
+                       re.MULTILINE)
 CLOSE_MARK = "<!-- /readme-{kind} -->"
 SUITE_NAME = {"xyz": "XYZ-comparable", "parallel": "Parallel-comparable"}
 
@@ -75,14 +79,20 @@ def parse_marker(args: str) -> list[Source]:
     return sources
 
 
-def render(sources: list[Source], root: Path) -> list[str]:
-    """The table's lines: ours per suite and source, then the paper's rows it compares to."""
+def _load(sources: list[Source], root: Path) -> list[tuple[Path, set[str] | None, Any]]:
+    """Each source's file read, refused where its filter names a row it does not have."""
     docs = [(path, variants, _source(path, root)) for path, variants in sources]
     for path, variants, doc in docs:
         have = {row["variant"] for table in doc["tables"].values() for row in table}
         if variants is not None and not variants <= have:
             raise BlockError(f"{path} has no {', '.join(sorted(variants - have))} row "
                              f"(it has {', '.join(sorted(have)) or 'none'})")
+    return docs
+
+
+def render(sources: list[Source], root: Path) -> list[str]:
+    """The table's lines: ours per suite and source, then the paper's rows it compares to."""
+    docs = _load(sources, root)
     lines = ["| ours, success on | 1 rotation | 2 rotations | 3 rotations | episodes | drops "
              "| trained | from |", "|---|---|---|---|---|---|---|---|"]
     shown: dict[str, list[str]] = {suite: [] for suite in SUITE_NAME}
@@ -146,7 +156,43 @@ def render_models(args: str, root: Path) -> list[str]:
     return lines
 
 
+def render_matrix(sources: list[Source], root: Path) -> list[str]:
+    """At a glance: one line a method, both suites' cells side by side, each ``ours /
+    paper`` and ours in bold where it beats the paper's. The same rows as ``render``'s,
+    a third as many lines."""
+    lines = ["| ours / paper | " + " | ".join(f"{SUITE_NAME[s].split('-')[0]}, {n} rot."
+                                             for s in SUITE_NAME for n in (1, 2, 3))
+             + " | trained | from |", "|---" * 9 + "|"]
+    for path, variants, doc in _load(sources, root):
+        rows: dict[str, dict[str, dict[str, Any]]] = {}
+        for suite in SUITE_NAME:
+            for row in doc["tables"].get(suite, []):
+                if variants is None or row["variant"] in variants:
+                    rows.setdefault(row["label"], {})[suite] = row
+        partial = " (partial)" if doc["meta"].get("partial") else ""
+        for label, by_suite in rows.items():
+            cells = []
+            for suite in SUITE_NAME:
+                row = by_suite.get(suite)
+                for n in range(3):
+                    if row is None:
+                        cells.append("-")
+                        continue
+                    ours = row["cells"][str(n + 1)]["success"]
+                    paper = row["paper"][n]
+                    mine = pct(ours)
+                    if ours is not None and 100 * ours > paper:
+                        mine = f"**{mine}**"
+                    cells.append(f"{mine} / {paper:.2f}%")
+            budgets = dict.fromkeys(millions(r.get("budget_env_steps"))
+                                    for r in by_suite.values())  # end to end: two models
+            lines.append(f"| {label} | {' | '.join(cells)} | {' / '.join(budgets)} "
+                         f"| `{path.parent}`{partial} |")
+    return lines
+
+
 RENDER = {"tables": lambda args, root: render(parse_marker(args), root),
+          "matrix": lambda args, root: render_matrix(parse_marker(args), root),
           "models": render_models}
 """Block kind (``<!-- readme-KIND: ... -->``) -> its table's lines from the marker's args."""
 
