@@ -6,7 +6,7 @@ import numpy as np
 
 from trainer.hand.env import make_env
 from trainer.her.normalizer import Normalizer
-from trainer.her.replay import EpisodeBuffer
+from trainer.her.replay import EpisodeBuffer, dropped_fail
 
 
 def _episodes(n=6, T=100, seed=0):
@@ -61,3 +61,30 @@ def test_normaliser_matches_numpy():
     const = Normalizer(2, eps=0.01)
     const.update(np.ones((10, 2)))
     assert np.allclose(const.std, 0.01)  # eps floors the std of a constant input
+
+
+def test_a_dropped_cube_achieves_no_goal_under_dropped_fail():
+    """A cube put on the floor in a real MuJoCo step: the task's reward scores its resting
+    orientation as a goal reached; ``dropped_fail`` does not, and it agrees with the env's
+    own drop test; a cube on the palm keeps the task's reward."""
+    import mujoco
+    from gymnasium_robotics.utils import mujoco_utils
+
+    env = make_env("rotate-y")
+    env.reset(seed=3)
+    sim = env.unwrapped
+    on_palm, *_ = env.step(np.zeros(20))
+    qpos = mujoco_utils.get_joint_qpos(sim.model, sim.data, "object:joint").copy()
+    qpos[2] = 0.03  # the floor: well under the palm
+    mujoco_utils.set_joint_qpos(sim.model, sim.data, "object:joint", qpos)
+    mujoco.mj_forward(sim.model, sim.data)
+    dropped, *_ = env.step(np.zeros(20))
+    assert sim.cube_dropped()
+
+    reward = dropped_fail(env.compute_reward)
+    ag = np.stack([on_palm["achieved_goal"], dropped["achieved_goal"]])
+    goal = ag.copy()  # HER's relabelling: each goal is the achieved goal itself
+    assert np.array_equal(env.compute_reward(ag, goal, {}), [0.0, 0.0])
+    assert np.array_equal(reward(ag, goal, {}), [0.0, -1.0])
+    # batched over episodes and steps, as the replay calls it
+    assert reward(np.stack([ag, ag]), np.stack([goal, goal]), {}).shape == (2, 2)

@@ -218,3 +218,28 @@ def test_init_from_refuses_what_cannot_be_a_start(tmp_path, capsys):
                  "--init-from", str(parent), *FLAGS]) == 2
     assert "resumed run continues from its own state" in capsys.readouterr().err
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_dropped_fails_is_a_setting_of_the_run(tmp_path):
+    """``--dropped-fails`` reaches the learner's rewards and the run's records, and a
+    resumed run keeps it without the flag."""
+    from trainer.her.config import TrainConfig
+    from trainer.her.train import Trainer
+
+    out = tmp_path / "rz"
+    assert main(["train", "--out", str(out), "--steps", "400", "--dropped-fails", *FLAGS]) == 0
+    state = json.loads((out / "resume" / "state.json").read_text())
+    assert state["config"]["dropped_fails"] is True
+    assert main(["train", "--out", str(out), "--steps", "800", "--resume", *FLAGS]) == 0
+    assert json.loads((out / "resume" / "state.json").read_text())["config"]["dropped_fails"]
+
+    floor = np.array([[1.0, 0.87, 0.03, 1.0, 0.0, 0.0, 0.0]], np.float32)  # on the floor
+    palm = floor.copy()
+    palm[0, 2] = 0.16
+    ag = np.concatenate([palm, floor])
+    small = dict(n_cycles=2, n_batches=2, batch_size=32, hidden=32, n_test_episodes=2,
+                 buffer_size=2000, total_steps=400)
+    plain = Trainer(TrainConfig(**small), tmp_path / "plain", progress=False)
+    averse = Trainer(TrainConfig(**small, dropped_fails=True), tmp_path / "df", progress=False)
+    assert np.array_equal(plain.reward_fn(ag, ag, {}), [0.0, 0.0])
+    assert np.array_equal(averse.reward_fn(ag, ag, {}), [0.0, -1.0])

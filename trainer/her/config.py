@@ -61,6 +61,11 @@ class TrainConfig:
         metadata={"help": "feed the networks the cube's pose in the symmetry frame nearest "
                           "the world's, one input per physical pose (trainer.her.symmetry)"},
     )
+    dropped_fails: bool = field(
+        default=False,
+        metadata={"help": "score a dropped cube -1 whatever its relabelled goal "
+                          "(trainer.her.replay.dropped_fail)"},
+    )
     checkpoint_every_s: float = 300.0
     snapshot_every: int = field(
         default=1_000_000, metadata={"help": "keep the policy every this many env steps (0: off)"},

@@ -5,7 +5,7 @@ for a transition at t, with probability future_p = 1 - 1/(1+k) the goal is
 replaced by the achieved goal at t + 1 + floor(U * (T - t)), i.e. one of the
 states *after* the action at t, from t+1 to T inclusive. The reward is then
 recomputed from ag[t+1] (the achieved goal the action produced) and the new
-goal, with the task's own ``compute_reward``.
+goal, with the task's own ``compute_reward`` (or ``dropped_fail``'s wrapping of it).
 """
 
 from __future__ import annotations
@@ -14,7 +14,28 @@ from collections.abc import Callable
 
 import numpy as np
 
+from trainer.hand.constants import DROP_HEIGHT
+
 RewardFn = Callable[[np.ndarray, np.ndarray, dict], np.ndarray]
+
+
+def dropped_fail(reward_fn: RewardFn) -> RewardFn:
+    """``reward_fn``, with -1 for every achieved goal whose cube lies under ``DROP_HEIGHT``.
+
+    Every task ignores the goal's position, so HER's 'future' relabelling, given a cube
+    that fell, sets goals to the orientation it came to rest in on the floor and scores
+    reaching them 0: the critic learns that letting go of the cube achieves goals, the
+    harder the turn the more so (a fine-tune of rotate-y on hand-over starts ended
+    dropping 16% of its half turns). Scored -1, a dropped cube achieves nothing, which is
+    how the evaluation counts it.
+    """
+
+    def reward(achieved_goal: np.ndarray, goal: np.ndarray, info: dict) -> np.ndarray:
+        r = np.asarray(reward_fn(achieved_goal, goal, info), np.float32)
+        dropped = achieved_goal[..., 2] < DROP_HEIGHT  # a goal's position comes first: x y z
+        return np.where(dropped, np.float32(-1.0), r)
+
+    return reward
 
 
 class EpisodeBuffer:

@@ -41,7 +41,7 @@ from trainer.her.config import TrainConfig
 from trainer.her.ddpg import BF16_FLAGS, DDPGLearner, native_bf16
 from trainer.her.networks import network_inputs
 from trainer.her.presets import preset_name
-from trainer.her.replay import EpisodeBuffer, sample_her
+from trainer.her.replay import EpisodeBuffer, RewardFn, dropped_fail, sample_her
 from trainer.her.rollout import Pool, RolloutSpec, make_pool
 from trainer.her.run_dir import SMOOTH, STATE_JSON, STATE_TENSORS, RunDir
 from trainer.stopping import StopRequest
@@ -113,7 +113,10 @@ class Trainer:
         self.learner = DDPGLearner(cfg)
         self.buffer = EpisodeBuffer(cfg.buffer_size, cfg.episode_steps,
                                     {"o": OBS_DIM, "g": GOAL_DIM, "u": ACTION_DIM})
-        self.reward_env = make_env(cfg.task)  # compute_reward only: the task's own metric
+        reward_env = make_env(cfg.task)  # compute_reward only: the task's own metric
+        self.reward_fn: RewardFn = reward_env.compute_reward
+        if cfg.dropped_fails:
+            self.reward_fn = dropped_fail(self.reward_fn)
         self.future_p = 1.0 - 1.0 / (1.0 + cfg.replay_k)
         self.rng = np.random.default_rng([cfg.seed, 11])
         self.epoch = 0
@@ -212,7 +215,7 @@ class Trainer:
                 log.info("replay buffer refilled (%d episodes): updates resume", self.buffer.size)
                 self.refill_to = 0
             for _ in range(cfg.n_batches):
-                batch = self.buffer.sample(cfg.batch_size, self.rng, self.reward_env.compute_reward,
+                batch = self.buffer.sample(cfg.batch_size, self.rng, self.reward_fn,
                                            self.future_p)
                 c, a = self.learner.update(batch)
                 closs.append(c)
@@ -239,7 +242,7 @@ class Trainer:
         self.env_steps += episodes["u"].shape[0] * self.cfg.episode_steps
         n = episodes["u"].shape[0]
         sample = sample_her(episodes, n, n * self.cfg.episode_steps, self.rng,
-                            self.reward_env.compute_reward, self.future_p)
+                            self.reward_fn, self.future_p)
         o, g = network_inputs(sample["o"], sample["g"], self.cfg.clip_obs, self.cfg.symmetric)
         self.learner.o_norm.update(o)
         self.learner.g_norm.update(g)
