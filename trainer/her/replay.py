@@ -24,10 +24,10 @@ def dropped_fail(reward_fn: RewardFn) -> RewardFn:
 
     Every task ignores the goal's position, so HER's 'future' relabelling, given a cube
     that fell, sets goals to the orientation it came to rest in on the floor and scores
-    reaching them 0: the critic learns that letting go of the cube achieves goals, the
-    harder the turn the more so (a fine-tune of rotate-y on hand-over starts ended
-    dropping 16% of its half turns). Scored -1, a dropped cube achieves nothing, which is
-    how the evaluation counts it.
+    reaching them 0: the critic can learn that letting go of the cube achieves goals (a
+    fine-tune of rotate-y on hand-over starts ended dropping 16% of its half turns; with
+    this, 4%). Scored -1, a dropped cube achieves nothing, which is how the evaluation
+    counts it.
     """
 
     def reward(achieved_goal: np.ndarray, goal: np.ndarray, info: dict) -> np.ndarray:
