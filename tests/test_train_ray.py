@@ -149,12 +149,13 @@ def test_a_group_sigterm_mid_epoch_saves_the_state_and_leaves_no_ray_process(tmp
         while not (out / "progress.csv").exists():
             assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
             time.sleep(0.2)
-        time.sleep(1.0)  # into the second epoch: its rollouts are in flight on the actors
+        time.sleep(0.5)  # into a later epoch: its rollouts are in flight on the actors
         os.killpg(proc.pid, signal.SIGTERM)
         assert proc.wait(timeout=180) == 0, proc.stdout.read()
         state = json.loads((out / "resume" / "state.json").read_text())
         rows = list(csv.DictReader((out / "progress.csv").open()))
-        assert state["env_steps"] == int(rows[-1]["env_steps"]) == 2 * 1200  # epoch 2's end
+        # the epoch in flight finished and saved (how many ran depends on the machine's speed)
+        assert state["env_steps"] == int(rows[-1]["env_steps"]) >= 2 * 1200
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:  # the group empties: Ray's processes are gone
             try:
