@@ -1,13 +1,18 @@
 """What a training run produced that an equal run must reproduce bit for bit.
 
 Shared by the tests that compare runs: the same seeds on another backend
-(``test_train_ray.py``) or interrupted and resumed (``test_train_smoke.py``).
+(``test_train_ray.py``) or interrupted and resumed (``test_train_smoke.py``), and by
+the tests that stop a training process as a session's end does.
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import os
+import subprocess
+import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -43,3 +48,20 @@ def assert_same_run(got: dict[str, Any], want: dict[str, Any], n_stored: int = 8
     assert got["rows"] == want["rows"]
     assert got["worker_rng"] == want["worker_rng"] and got["rng"] == want["rng"]
     assert got["policy"] == want["policy"]
+
+
+def start_training(out: Path, *args: str, first_epoch_within: float) -> subprocess.Popen:
+    """Start ``trainer train`` in a process group of its own and return once its first
+    epoch is on disk: a session's end signals the whole group, so the tests that mimic
+    it must not share a group with pytest."""
+    cmd = [sys.executable, "-m", "trainer", "train", "--out", str(out), *args]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env={**os.environ, "PYTHONWARNINGS": "ignore"},
+                            start_new_session=True)
+    deadline = time.monotonic() + first_epoch_within
+    while not (out / "progress.csv").exists():
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise AssertionError(proc.stdout.read().decode(errors="replace"))
+        time.sleep(0.2)
+    return proc

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from run_records import assert_same_run, run_record
+from run_records import assert_same_run, run_record, start_training
 
 from trainer.cli import main
 
@@ -134,21 +134,12 @@ def test_a_group_sigterm_mid_epoch_saves_the_state_and_leaves_no_ray_process(tmp
     instance the job started. The trainer must finish its epoch on it and save; before
     ``backends.init_ray`` started Ray with the stop signals blocked, the raylet died of the
     signal, and the trainer with it (exit 1, nothing saved)."""
-    import subprocess
-    import sys
     import time
 
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "trainer", "train", "--out", str(out), "--steps", "1000000",
-           *FLAGS, "--n-cycles", "6", "--backend", "ray"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            env={**os.environ, "PYTHONWARNINGS": "ignore"},
-                            start_new_session=True)
+    proc = start_training(out, "--steps", "1000000", *FLAGS, "--n-cycles", "6",
+                          "--backend", "ray", first_epoch_within=300)
     try:
-        deadline = time.monotonic() + 300
-        while not (out / "progress.csv").exists():
-            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
-            time.sleep(0.2)
         time.sleep(0.5)  # into a later epoch: its rollouts are in flight on the actors
         os.killpg(proc.pid, signal.SIGTERM)
         assert proc.wait(timeout=180) == 0, proc.stdout.read()

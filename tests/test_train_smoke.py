@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from run_records import assert_same_run, run_record
+from run_records import assert_same_run, run_record, start_training
 
 from trainer.cli import main
 from trainer.files import sha256_file
@@ -84,21 +84,11 @@ def test_sigterm_saves_the_state_and_exits_cleanly(tmp_path, to_group):
     the stop to the trainer, which finishes its epoch with them and saves."""
     import os
     import signal
-    import subprocess
-    import sys
-    import time
 
     out = tmp_path / "rz"
-    cmd = [sys.executable, "-m", "trainer", "train", "--out", str(out), "--steps", "1000000",
-           "--n-workers", "2", *FLAGS]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            env={**os.environ, "PYTHONWARNINGS": "ignore"},
-                            start_new_session=True)
+    proc = start_training(out, "--steps", "1000000", "--n-workers", "2", *FLAGS,
+                          first_epoch_within=120)
     try:
-        deadline = time.monotonic() + 120
-        while not (out / "progress.csv").exists():
-            assert proc.poll() is None and time.monotonic() < deadline, proc.stdout.read()
-            time.sleep(0.2)
         if to_group:
             os.killpg(proc.pid, signal.SIGTERM)
         else:
