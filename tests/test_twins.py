@@ -3,6 +3,7 @@ keeps what ran (``trainer.evaluation.twins``, ``paper_tables.run_jobs``, SIGTERM
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -137,22 +138,40 @@ def test_a_stop_keeps_the_chunks_in_flight_and_writes_a_partial_table(models_dir
                      stop=lambda: True)
 
 
-def test_sigterm_stops_the_cli_with_its_episodes_kept(models_dir, tmp_path):
+@pytest.mark.parametrize("backend", ["local", "ray"])
+def test_sigterm_stops_the_cli_with_its_episodes_kept(models_dir, tmp_path, backend):
+    """The group a session's end signals holds the workers too (and, on Ray, the local
+    instance's GCS and raylet): the run must stop with every finished chunk kept."""
+    if backend == "ray":
+        pytest.importorskip("ray", reason="ray is not installed (optional extra)")
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "trainer", "paper-tables", "--models", str(models_dir),
            "--limit", "2", "--sequences", "zyz", "--steps-per-stage", "30", "--workers", "2",
-           "--chunk", "2",
+           "--chunk", "2", "--backend", backend,
            "--no-progress", "--out", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True)
     journal = out / JOURNAL
-    deadline = time.monotonic() + 120
-    while not (journal.exists() and journal.read_text().count("\n") >= 2):
-        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[0]
-        time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGTERM)  # the whole group, as a session's end sends it
-    output = proc.communicate(timeout=120)[0]
-    assert proc.returncode == EXIT_STOPPED, output
+    try:
+        deadline = time.monotonic() + 300
+        while not (journal.exists() and journal.read_text().count("\n") >= 2):
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()[0]
+            time.sleep(0.2)
+        os.killpg(proc.pid, signal.SIGTERM)  # the whole group, as a session's end sends it
+        output = proc.communicate(timeout=120)[0]
+        assert proc.returncode == EXIT_STOPPED, output
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:  # the group empties: no worker or Ray process left
+            try:
+                os.killpg(proc.pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.5)
+        else:
+            pytest.fail("processes of the run outlived it")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
     assert "stopped:" in output and "the same command runs the rest" in output
     rows = read_rows(out / CASES)
     kept = [json.loads(line) for line in journal.read_text().splitlines()]
