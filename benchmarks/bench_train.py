@@ -39,6 +39,10 @@ CONFIGS: dict[str, dict] = {
     "fast fp32": {"preset": "fast", "bf16": False},
     "fast": {"preset": "fast"},
     "fast40": {"preset": "fast40"},
+    # the shipped runs' regime on a CPU without native bf16 (--no-bf16), where the learner
+    # sets the pace: does a second torch thread for it pay beside the two env workers?
+    "fast40-sym fp32": {"preset": "fast40-sym", "bf16": False},
+    "fast40-sym fp32 2 threads": {"preset": "fast40-sym", "bf16": False, "torch_threads": 2},
 }
 
 
