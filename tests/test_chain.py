@@ -13,6 +13,8 @@ import pytest
 from trainer.chain.driver import drive
 from trainer.chain.planner import (
     MIN_STAGE_ANGLE,
+    OUT_AND_BACK,
+    OUT_AND_BACK_BELOW,
     UNMEASURED_SUCCESS,
     LikeliestRule,
     Planner,
@@ -264,6 +266,23 @@ def test_a_halved_stage_is_two_moves_the_second_to_the_stage_s_own_goal():
     assert p.moves(first, start) == (first,)  # 1.4 rad: one turn is sure already
     x_turn = decompose(quat_mul(quat_from_axis_angle("x", 2.8), start), start, "xzx").stages
     assert p.moves(x_turn[0], start) == (x_turn[0],)  # a flat table never halves
+
+
+def test_a_small_correction_after_a_miss_runs_out_and_back_to_the_stage_s_own_goal():
+    p = Planner({"z": _measured("z", (1.0, 1.0, 0.91, 0.91))})
+    start = quat_mul(quat_from_axis_angle("z", 1.3), quat_from_axis_angle("x", 0.05))
+    stage = decompose(quat_mul(quat_from_axis_angle("z", -0.12), start), start, "zxz").stages[0]
+    assert stage.axis == "z" and stage.angle == pytest.approx(-0.12)
+    assert p.moves(stage, start) == (stage,)  # no miss before it: the turn itself
+    out, back = p.moves(stage, start, missed=True)
+    assert out.axis == back.axis == "z"
+    assert out.angle == pytest.approx(-0.12 - OUT_AND_BACK) and back.angle == OUT_AND_BACK
+    assert np.allclose(out.goal, quat_mul(quat_from_axis_angle("z", -0.12 - OUT_AND_BACK), start))
+    assert back.goal == stage.goal  # back to where the correction aimed, wherever out ended
+    # only small corrections: a larger turn is one the primitive makes
+    for angle in (0.05, OUT_AND_BACK_BELOW + 0.01, 1.0):
+        turn = decompose(quat_mul(quat_from_axis_angle("z", angle), start), start, "zxz").stages
+        assert p.moves(turn[0], start, missed=True) == (turn[0],)
 
 
 def test_a_stage_that_starts_tilted_goes_to_the_chain_aware_variant():

@@ -225,6 +225,9 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
     - a stage whose policy is measured likelier to make it as two half turns runs as
       those two (``planner.moves``: the plain rotate-z beyond a quarter turn), each with
       its own ``steps_per_stage``, and the re-plan comes after both;
+    - a small correction about the axis whose last stage missed its goal runs out and back
+      (``planner.out_and_back``): past the goal and back, two moves the primitive makes
+      surer than the small turn it just stopped short of;
     - after every stage the rest is re-planned with the sequence the loaded primitives
       most likely complete (``planner.likeliest_rule``: their measured success by
       angle), not the request's, though the route it is on stays unless another is
@@ -242,8 +245,10 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
     budget = req.total_budget
     attempt = 0
     while plan and budget > 0:
+        last = run.records[-1] if run.records else None
+        missed = last is not None and not last.success and last.axis == plan[0].axis
         for move in planner.moves(plan[0], run.env.cube_pose()[3:], run.tilted,
-                                  handover=bool(run.records)):
+                                  handover=bool(run.records), missed=missed):
             if budget <= 0:
                 break
             steps, dropped, obs = yield from run.planned_stage(

@@ -370,8 +370,14 @@ def first_half(stage: Stage, initial: Any) -> Stage:
 
     A closed loop that halves a stage runs this and re-plans the rest from wherever
     the cube ends, so no second half is planned here."""
+    return turn_about(stage, initial, stage.angle / 2)
+
+
+def turn_about(stage: Stage, initial: Any, angle: float) -> Stage:
+    """A turn of ``angle`` about ``stage``'s axis from ``initial``: a part of the stage, or
+    a turn past its goal that a second move brings back."""
     return _stages(np.asarray(initial, np.float64),
-                   [(np.asarray(stage.axis_vector, np.float64), stage.angle / 2)])[0]
+                   [(np.asarray(stage.axis_vector, np.float64), angle)])[0]
 
 
 def fewest_stages_rule(target: Any, initial: Any, candidates: Sequence[str]) -> str:
