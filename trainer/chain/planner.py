@@ -208,7 +208,7 @@ def out_and_back(stage: Stage, current: np.ndarray) -> tuple[Stage, Stage]:
     half-radian turns, so the correction runs as two of those. On the test set's z-y-z
     episodes where the shipped code re-planned such a correction (144 of 9,800, y and z
     only), out and back by 0.5 rad won 46 and lost 7; by 0.2, 0.3 and 0.8 rad it netted 34,
-    33 and 27.
+    33 and 27. On the second test set, not used to choose, 0.5 rad won 33 and lost 15.
     """
     sign = float(np.sign(stage.angle))
     out = turn_about(stage, current, stage.angle + sign * OUT_AND_BACK)
