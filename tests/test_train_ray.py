@@ -8,7 +8,6 @@ same config on the default local process pool.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import json
 import os
@@ -17,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from process_groups import group_empties, kill_group
 from run_records import assert_same_run, run_record, start_training
 
 from trainer.cli import main
@@ -147,15 +147,6 @@ def test_a_group_sigterm_mid_epoch_saves_the_state_and_leaves_no_ray_process(tmp
         rows = list(csv.DictReader((out / "progress.csv").open()))
         # the epoch in flight finished and saved (how many ran depends on the machine's speed)
         assert state["env_steps"] == int(rows[-1]["env_steps"]) >= 2 * 1200
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:  # the group empties: Ray's processes are gone
-            try:
-                os.killpg(proc.pid, 0)
-            except ProcessLookupError:
-                break
-            time.sleep(0.5)
-        else:
-            pytest.fail("processes of the job's Ray instance outlived it")
+        assert group_empties(proc.pid), "processes of the job's Ray instance outlived it"
     finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
+        kill_group(proc.pid)

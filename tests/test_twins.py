@@ -3,7 +3,6 @@ keeps what ran (``trainer.evaluation.twins``, ``paper_tables.run_jobs``, SIGTERM
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import re
@@ -14,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from process_groups import group_empties, kill_group
 
 from trainer.evaluation.journal import read_rows
 from trainer.evaluation.paper_tables import (
@@ -160,18 +160,9 @@ def test_sigterm_stops_the_cli_with_its_episodes_kept(models_dir, tmp_path, back
         os.killpg(proc.pid, signal.SIGTERM)  # the whole group, as a session's end sends it
         output = proc.communicate(timeout=120)[0]
         assert proc.returncode == EXIT_STOPPED, output
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:  # the group empties: no worker or Ray process left
-            try:
-                os.killpg(proc.pid, 0)
-            except ProcessLookupError:
-                break
-            time.sleep(0.5)
-        else:
-            pytest.fail("processes of the run outlived it")
+        assert group_empties(proc.pid), "a worker or Ray process of the run outlived it"
     finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
+        kill_group(proc.pid)
     assert "stopped:" in output and "the same command runs the rest" in output
     rows = read_rows(out / CASES)
     kept = [json.loads(line) for line in journal.read_text().splitlines()]
