@@ -8,10 +8,19 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from trainer.chain.episodes import HOLD_STEPS, MAX_ATTEMPTS, Run, Trace
+from trainer.chain.episodes import (
+    HOLD_STEPS,
+    MAX_ATTEMPTS,
+    STALL_GAIN,
+    STALL_MIN_STEPS,
+    STALL_WINDOW,
+    Run,
+    Trace,
+)
 from trainer.chain.executor import Executor
 from trainer.chain.planner import MIN_STAGE_ANGLE
 from trainer.chain.request import EpisodeRecord, EpisodeRequest
+from trainer.hand.constants import ACTION_DIM
 from trainer.hand.env import make_env
 from trainer.policy import Policy, read_manifest, save_policy, save_untrained
 from trainer.rotation.decompose import decompose
@@ -269,6 +278,34 @@ def test_a_stage_with_hold_ends_once_its_goal_has_held(models):
     obs = env.observation()["observation"]
     # an untrained policy never holds a goal 2.5 rad away: every step is spent
     assert drive(run.stage(policy, far, 20, obs, hold=HOLD_STEPS)) == (20, False)
+    env.close()
+
+
+def test_a_converging_stage_that_stalls_ends_and_leaves_its_steps(models):
+    """A hand that holds still brings the cube no closer: the stage ends STALL_WINDOW steps
+    after its last best (at least STALL_MIN_STEPS in), where a stage without ``hold`` runs on."""
+    env = make_env("rotate-z")
+    policy = models["rotate-z"]
+
+    def still(hold):
+        obs = env.reset(seed=1)[0]["observation"]
+        goal = quat_mul(quat_from_axis_angle("z", 0.8), env.cube_pose()[3:])
+        stage, errors = Run(env, Trace("summary")).stage(policy, goal, 100, obs, hold), []
+        next(stage)
+        while True:
+            try:
+                stage.send(np.zeros(ACTION_DIM))
+            except StopIteration as done:
+                return done.value[:2], errors
+            finally:  # the step just taken, the last one too
+                errors.append(float(angle_between(env.cube_pose()[3:], goal)))
+
+    (used, dropped), errors = still(HOLD_STEPS)
+    assert not dropped and STALL_MIN_STEPS <= used < 100 and len(errors) == used
+    best_before = min(errors[:used - STALL_WINDOW])
+    assert min(errors[used - STALL_WINDOW:]) > best_before - STALL_GAIN  # no progress at the end
+    assert min(errors) > SUCCESS_THRESHOLD  # it never held the goal either
+    assert still(None)[0] == (100, False)  # open and closed loop spend the stage's steps
     env.close()
 
 

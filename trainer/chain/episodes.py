@@ -64,6 +64,11 @@ HOLD_STEPS = 3
 """A converging stage ends once its goal has held within the success bar this many steps:
 long enough that a cube swinging through the goal does not count, short enough to leave
 most of a quick stage's budget to the next."""
+STALL_MIN_STEPS, STALL_WINDOW, STALL_GAIN = 30, 20, 0.01
+"""A converging stage that has run 30 steps ends once 20 have passed without bringing the
+cube 0.01 rad closer to its goal than before. A primitive that stops short stays stopped:
+rotate-z halves that ended 0.12 rad off sat within 0.01 of it from about step 15 to 100,
+and the budget they held was the one the out-and-back correction and the y turn needed."""
 
 Outcome = tuple[str, bool, "str | None"]
 """How an episode kind ended: (sequence, dropped, reason)."""
@@ -120,12 +125,14 @@ class Run:
               ) -> Generator[StepRequest, np.ndarray, tuple[int, bool, np.ndarray]]:
         """Up to ``steps`` env steps towards ``goal``; returns (steps used, dropped, obs).
 
-        With ``hold``, the stage also ends once the cube has been within the success bar
-        of ``goal`` for ``hold`` consecutive steps (the rest of its steps are not spent).
+        With ``hold`` (``converge``), the stage also ends once the cube has been within the
+        success bar of ``goal`` for ``hold`` consecutive steps, or once it has stalled: run
+        ``STALL_MIN_STEPS`` steps and not come ``STALL_GAIN`` closer than its best in the
+        last ``STALL_WINDOW``. The rest of its steps go to later stages.
         """
         env = self.env
         env.set_goal(goal)
-        held = 0
+        held, best, best_at = 0, np.inf, 0
         for t in range(steps):
             action = yield policy, obs, env.goal.copy()
             self.trace.action(action)
@@ -134,9 +141,13 @@ class Run:
             if env.cube_dropped():
                 return t + 1, True, obs
             if hold is not None:
-                held = held + 1 if angle_between(env.cube_pose()[3:], goal) < SUCCESS_THRESHOLD \
-                    else 0
+                err = float(angle_between(env.cube_pose()[3:], goal))
+                held = held + 1 if err < SUCCESS_THRESHOLD else 0
                 if held >= hold:
+                    return t + 1, False, obs
+                if err < best - STALL_GAIN:
+                    best, best_at = err, t
+                if t + 1 >= STALL_MIN_STEPS and t - best_at >= STALL_WINDOW:
                     return t + 1, False, obs
         return steps, False, obs
 
@@ -220,8 +231,9 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
     The first plan is the request's (its sequence, so table rows stay per sequence);
     then, unlike ``closed_loop``:
 
-    - a stage ends as soon as its goal has held for ``HOLD_STEPS`` steps, so what a
-      quick stage leaves of its ``steps_per_stage`` goes to later stages;
+    - a stage ends as soon as its goal has held for ``HOLD_STEPS`` steps, or once it has
+      stalled (``STALL_WINDOW``), so what a quick or a stuck stage leaves of its
+      ``steps_per_stage`` goes to later stages;
     - a stage whose policy is measured likelier to make it as two half turns runs as
       those two (``planner.moves``: the plain rotate-z beyond a quarter turn), each with
       its own ``steps_per_stage``, and the re-plan comes after both;
