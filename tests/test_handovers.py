@@ -146,7 +146,9 @@ def test_the_cli_refuses_the_test_sets_seeds_and_an_empty_bank(tiny_models, tmp_
             "--limit", "1", "--out", str(tmp_path / "y.npz"), "--no-progress"]
     assert main([*args, "--seed", "1"]) == 2
     assert "test set" in capsys.readouterr().err
-    assert main(args) == 2  # untrained primitives drop the cube before any y stage
+    # with only y and z loaded no plan or re-plan has an x stage: nothing to keep
+    x_args = [*args[:4], "x", *args[5:], "--only", "rotate-y,rotate-z"]
+    assert main(x_args) == 2
     assert "nothing to keep" in capsys.readouterr().err
     assert not (tmp_path / "y.npz").exists()
 
