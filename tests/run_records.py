@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from process_groups import kill_group
 
 from trainer.cli import main
 from trainer.her.buffer_store import BufferMismatch, BufferStore
@@ -61,7 +62,7 @@ def start_training(out: Path, *args: str, first_epoch_within: float) -> subproce
     deadline = time.monotonic() + first_epoch_within
     while not (out / "progress.csv").exists():
         if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
+            kill_group(proc.pid)  # its env workers too
             raise AssertionError(proc.stdout.read().decode(errors="replace"))
         time.sleep(0.2)
     return proc

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from process_groups import kill_group
 from run_records import assert_same_run, run_record, start_training
 
 from trainer.cli import main
@@ -95,7 +96,7 @@ def test_sigterm_saves_the_state_and_exits_cleanly(tmp_path, to_group):
             proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=120) == 0, proc.stdout.read()
     finally:
-        proc.kill()
+        kill_group(proc.pid)
     rows = list(csv.DictReader((out / "progress.csv").open()))
     state = json.loads((out / "resume" / "state.json").read_text())
     assert state["env_steps"] == int(rows[-1]["env_steps"]) < 1_000_000
