@@ -95,6 +95,7 @@ def paper_tables_main(argv: Sequence[str]) -> int:
         command_line,
         exit_status,
         parse_sequences,
+        parse_suite,
         run_paper_tables,
         variants_from_args,
     )
@@ -133,7 +134,8 @@ def paper_tables_main(argv: Sequence[str]) -> int:
             doc = run_paper_tables(
                 models, runner, args.out, parallel=args.workers, testset=args.testset,
                 limit=args.limit, variants=variants, sequences=sequences,
-                steps_per_stage=args.steps_per_stage, chunk=args.chunk,
+                suites=parse_suite(args.suite), steps_per_stage=args.steps_per_stage,
+                chunk=args.chunk,
                 progress=not args.no_progress, resume=not args.fresh, stop=stop,
                 extra_meta={"backend": "http", "url": args.url, "workers": args.workers,
                             "command": command_line("service", ["paper-tables", *argv])})

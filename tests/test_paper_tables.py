@@ -300,6 +300,31 @@ def test_sequences_narrow_every_row_and_a_bad_one_is_refused(models_dir, tmp_pat
     assert "--sequences takes 'all' or some of" in capsys.readouterr().err
 
 
+def test_suite_runs_one_table_and_a_run_of_both_reuses_it(models_dir, tmp_path, capsys):
+    """--suite parallel runs Table III's cases only; a later run of both tables that
+    reuses it runs just Table II's, and a suite that is not one is refused."""
+    args = ["paper-tables", "--models", str(models_dir), "--limit", "1", "--workers", "1",
+            "--steps-per-stage", str(SPS), "--no-progress", "--sequences", "zyz",
+            "--rows", "open"]
+    one = tmp_path / "parallel"
+    assert main([*args, "--out", str(one), "--suite", "parallel"]) == 0
+    doc = json.loads((one / "paper_tables.json").read_text())
+    assert doc["meta"]["suites"] == ["parallel"] and list(doc["tables"]) == ["parallel"]
+    cases = [c for c in load_testset(limit=1) if c.sequence == "zyz"]
+    n_parallel = sum(c.suite == "parallel" for c in cases)
+    assert {r["suite"] for r in read_rows(one / CASES)} == {"parallel"}
+    assert len(read_rows(one / CASES)) == n_parallel
+    capsys.readouterr()
+    assert main([*args, "--out", str(tmp_path / "both"), "--reuse", str(one)]) == 0
+    assert f"({n_parallel} from the journal)" in capsys.readouterr().out
+    both = json.loads((tmp_path / "both" / "paper_tables.json").read_text())
+    assert both["meta"]["episodes"] == len(cases) and list(both["tables"]) == ["xyz", "parallel"]
+    with pytest.raises(SystemExit) as refused:
+        main([*args, "--out", str(tmp_path / "bad"), "--suite", "tilted"])
+    assert refused.value.code == 2
+    assert "invalid choice: 'tilted'" in capsys.readouterr().err
+
+
 def test_rows_run_exactly_the_named_families_and_a_bad_name_is_refused(models_dir, tmp_path,
                                                                       capsys):
     out = tmp_path / "rows"

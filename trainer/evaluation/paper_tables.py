@@ -69,7 +69,7 @@ from trainer.evaluation.runners import (
     make_runner,
     run_requests,
 )
-from trainer.evaluation.testset import DEFAULT_PATH, PROPER, Case, load_testset
+from trainer.evaluation.testset import DEFAULT_PATH, PROPER, SUITES, Case, load_testset
 from trainer.files import sha256_file, versions
 from trainer.hand.constants import PRIMITIVE_AXES, is_chain_aware
 from trainer.stopping import EXIT_STOPPED, StopRequest
@@ -518,7 +518,7 @@ def plot(tables: dict[str, list[dict[str, Any]]], path: Path) -> None:
 def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir: str | Path, *,
                      parallel: int = 1, testset: str | Path | None = None,
                      limit: int | None = None, variants: list[Variant] | None = None,
-                     sequences: Sequence[str] = PROPER,
+                     sequences: Sequence[str] = PROPER, suites: Sequence[str] = SUITES,
                      steps_per_stage: int = 100, chunk: int = DEFAULT_CHUNK,
                      progress: bool = True, extra_meta: dict[str, Any] | None = None,
                      resume: bool = True, reuse: Sequence[str | Path] = (),
@@ -546,7 +546,8 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
         raise ValueError(f"--reuse takes directories holding a {CASES}: {', '.join(missing)}")
     variants = variants or choose_variants()
     path = Path(testset) if testset is not None else DEFAULT_PATH
-    cases = [c for c in load_testset(path, limit) if c.sequence in sequences]
+    cases = [c for c in load_testset(path, limit)
+             if c.sequence in sequences and c.suite in suites]
     jobs, notes = build_jobs(cases, variants, models, steps_per_stage)
     for note in notes:
         log.warning(note)
@@ -576,7 +577,8 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
                                   for j in jobs)
     loss_entries = losses.breakdown(rows, [v.name for v in variants if v.policy == CHAINED])
     meta = {"testset": path.name, "testset_sha256": sha256_file(path), "cases": len(cases),
-            "limit": limit, "sequences": list(sequences), "steps_per_stage": steps_per_stage,
+            "limit": limit, "sequences": list(sequences), "suites": list(suites),
+            "steps_per_stage": steps_per_stage,
             "variants": [v.name for v in variants], "models": models, "notes": notes,
             "episodes": len(rows), "env_steps": sum(r["steps"] for r in rows),
             "reused": sum(j.digest in done for j in jobs),
@@ -614,10 +616,12 @@ def _outputs_hold(out: Path, doc: dict[str, Any], assembled: bool) -> bool:
     except (OSError, ValueError):
         return False
     new = json.loads(json.dumps({k: v for k, v in doc.items() if k != "cases"}))
-    same = ("testset_sha256", "cases", "limit", "sequences", "steps_per_stage", "variants",
-            "models", "episode_code", "partial", "cases_in")
+    same = ("testset_sha256", "cases", "limit", "sequences", "suites", "steps_per_stage",
+            "variants", "models", "episode_code", "partial", "cases_in")
+    # files written before --suite existed ran both tables
+    was = {"suites": list(SUITES), **old.get("meta", {})}
     if (old.get("tables") != new["tables"] or old.get("losses") != new["losses"]
-            or any(old.get("meta", {}).get(k) != new["meta"][k] for k in same)
+            or any(was.get(k) != new["meta"][k] for k in same)
             or not (out / "paper_tables.md").is_file()):
         return False
     if assembled:
@@ -637,6 +641,11 @@ def parse_sequences(text: str) -> list[str]:
         raise ValueError(f"--sequences takes 'all' or some of {', '.join(PROPER)}, "
                          f"not {text!r}")
     return out
+
+
+def parse_suite(choice: str) -> tuple[str, ...]:
+    """``--suite``: "both" or one suite's name (argparse checks the choice)."""
+    return SUITES if choice == "both" else (choice,)
 
 
 def parse_dirs(text: str) -> list[Path]:
@@ -697,7 +706,9 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
         models = available_models(models_dir)
         doc = run_paper_tables(
             models, runner, args.out, parallel=parallel, testset=args.testset, limit=args.limit,
-            variants=variants, sequences=sequences, steps_per_stage=args.steps_per_stage,
+            variants=variants, sequences=sequences,
+            suites=parse_suite(args.suite),
+            steps_per_stage=args.steps_per_stage,
             chunk=args.chunk, reuse=parse_dirs(args.reuse),
             progress=not args.no_progress, resume=not args.fresh, stop=stop,
             extra_meta={"backend": args.backend, "workers": args.workers, "versions": versions(),
@@ -769,6 +780,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--only", default=None,
                    help="comma-separated model names under --models: load just these (e.g. "
                         "rotate-y,rotate-z,rotate-z-tilted: the chain without an x primitive)")
+    p.add_argument("--suite", choices=("both", *SUITES), default="both",
+                   help="one table's cases only (xyz: Table II, parallel: Table III); a later "
+                        "run with both reuses them (--reuse)")
     add_run_arguments(p)
     p.set_defaults(func=cmd_paper_tables)
     return p
