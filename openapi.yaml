@@ -663,9 +663,10 @@ components:
           - converge
           title: Mode
           description: 'converge (default): re-plan from the cube''s pose after every stage until the
-            target holds, in two halves where a primitive is measured surer of them and a small correction
-            after a miss out and back, a stalled stage cut short, the best measured (results/zyz-full);
-            open_loop: the paper''s method; closed_loop: re-plan and retry every stage at once.'
+            target holds, in two halves where a primitive is measured surer of them, a small correction
+            after a miss out and back, a large negative y turn the other way round, a stalled stage cut
+            short: the best measured (results/zyz-yz); open_loop: the paper''s method; closed_loop: re-plan
+            and retry every stage at once.'
           default: converge
         split_large:
           type: boolean

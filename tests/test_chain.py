@@ -15,6 +15,7 @@ from trainer.chain.planner import (
     MIN_STAGE_ANGLE,
     OUT_AND_BACK,
     OUT_AND_BACK_BELOW,
+    THE_OTHER_WAY,
     UNMEASURED_SUCCESS,
     LikeliestRule,
     Planner,
@@ -283,6 +284,32 @@ def test_a_small_correction_after_a_miss_runs_out_and_back_to_the_stage_s_own_go
     for angle in (0.05, OUT_AND_BACK_BELOW + 0.01, 1.0):
         turn = decompose(quat_mul(quat_from_axis_angle("z", angle), start), start, "zxz").stages
         assert p.moves(turn[0], start, missed=True) == (turn[0],)
+
+
+def test_a_large_negative_y_turn_runs_the_other_way_round_in_two_positive_turns():
+    p = Planner({"y": _measured("y", (0.98, 0.98, 0.95, 0.94)),
+                 "z": _measured("z", (1.0, 1.0, 0.91, 0.91))})
+    start = quat_mul(quat_from_axis_angle("z", 0.9), quat_from_axis_angle("x", 0.05))
+    beyond = THE_OTHER_WAY["y"]
+
+    def y_turn(angle):
+        stages = decompose(quat_mul(quat_from_axis_angle("y", angle), start), start,
+                           "yzy").stages
+        assert [s.axis for s in stages] == ["y"] and stages[0].angle == pytest.approx(angle)
+        return stages[0]
+
+    turn = y_turn(-3.0)
+    first, second = p.moves(turn, start)
+    assert first.axis == second.axis == "y"
+    assert first.angle == pytest.approx(np.pi - 1.5) and second.angle == first.angle
+    assert np.allclose(first.goal, quat_mul(quat_from_axis_angle("y", np.pi - 1.5), start))
+    assert second.goal == turn.goal  # the same goal, reached the other way round
+    # only negative turns beyond the bound, and only about the axes it names
+    for angle in (3.0, -(beyond - 0.05), -1.5):
+        assert p.moves(y_turn(angle), start) == (y_turn(angle),)
+    z_turn = decompose(quat_mul(quat_from_axis_angle("z", -2.4), start), start,
+                       "zxz").stages[0]
+    assert "z" not in THE_OTHER_WAY and p.moves(z_turn, start)[0].angle == pytest.approx(-1.2)
 
 
 def test_a_stage_that_starts_tilted_goes_to_the_chain_aware_variant():
