@@ -14,6 +14,7 @@ episodes whatever the backend (``tests/test_train_ray.py``).
 
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
 import os
 from collections.abc import Callable, Sequence
@@ -201,6 +202,20 @@ def _worker_main(conn: Connection, spec: RolloutSpec, index: int) -> None:
 
 REPLY_TIMEOUT_S = 600
 """How long a pool waits for one worker's reply before calling the run stuck."""
+POLL_SLICE_S = 5.0
+"""The slices ``await_reply`` waits in (s)."""
+
+
+def await_reply(conn: Connection, timeout_s: float = REPLY_TIMEOUT_S,
+                slice_s: float = POLL_SLICE_S) -> bool:
+    """Whether ``conn`` has a reply within ``timeout_s`` of this process's own waiting.
+
+    The wait runs in slices, and a slice whose deadline passed while the whole run was
+    stopped (SIGSTOP to its group, to lend the cores to an evaluation for a while) costs
+    one slice, not the stop's length. One ``poll(600)`` woke after a 35-minute pause with
+    its deadline gone, before the continued worker could answer, and ended the run.
+    """
+    return any(conn.poll(slice_s) for _ in range(max(1, math.ceil(timeout_s / slice_s))))
 
 
 class Pool:
@@ -263,7 +278,7 @@ class WorkerPool(Pool):
     def gather(self) -> list[Any]:
         out = []
         for conn, proc in zip(self.conns, self.procs, strict=True):
-            if not conn.poll(REPLY_TIMEOUT_S):
+            if not await_reply(conn):
                 raise RuntimeError(
                     f"env worker {proc.pid} did not answer within {REPLY_TIMEOUT_S} s")
             out.append(conn.recv())
