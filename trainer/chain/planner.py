@@ -225,13 +225,13 @@ def the_other_way(stage: Stage, current: np.ndarray) -> tuple[Stage, Stage]:
     2 pi less its |angle|, the second to the stage's own goal.
 
     The shipped rotate-y turns the cube one way far surer than the other. Over the test
-    set's z-y-z episodes (``results/zyz-yz``), its chained y stages of 2.9 rad or more
-    succeeded 85% of the time labelled negative against 96% positive, and of 2.0-2.5 rad
-    95% against 98%. A negative half turn is the worst of it: the policy sets off, stalls
-    about half a radian in, and drops the cube (Parallel's two rotations: 15 of its 32
-    failures fail a y stage of -2.2 rad or more). One stage cannot steer the direction,
-    since a goal about a half turn away is the same goal either way round, so the turn
-    runs as two that each take the policy's sure way. Paired on the Parallel two-rotation
+    set's z-y-z episodes (``results/zyz-yz`` as of commit 60e8f31), its chained y stages of
+    2.9 rad or more succeeded 85% of the time labelled negative against 96% positive, and of
+    2.0-2.5 rad 95% against 98%. A negative half turn is the worst of it: the policy sets
+    off, stalls half a radian or so in, and often drops the cube (Parallel's two rotations:
+    15 of its 32 failures fail a y stage of -2.2 rad or more). One stage cannot steer the
+    direction, since a goal about a half turn away is the same goal either way round, so
+    the turn runs as two that each take the policy's sure way. Paired on the Parallel two-rotation
     episodes with such a turn, by the code before the change: beyond 2.9 rad it won 8 of
     46 and lost none (as two negative halves instead: won 7, lost 2); at 2.2-2.9 rad it
     won 13 of 92 and lost 2. Positive turns beyond 2.9 rad halved lost more than they won.

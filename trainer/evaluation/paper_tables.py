@@ -706,10 +706,8 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
         models = available_models(models_dir)
         doc = run_paper_tables(
             models, runner, args.out, parallel=parallel, testset=args.testset, limit=args.limit,
-            variants=variants, sequences=sequences,
-            suites=parse_suite(args.suite),
-            steps_per_stage=args.steps_per_stage,
-            chunk=args.chunk, reuse=parse_dirs(args.reuse),
+            variants=variants, sequences=sequences, suites=parse_suite(args.suite),
+            steps_per_stage=args.steps_per_stage, chunk=args.chunk, reuse=parse_dirs(args.reuse),
             progress=not args.no_progress, resume=not args.fresh, stop=stop,
             extra_meta={"backend": args.backend, "workers": args.workers, "versions": versions(),
                         "command": command_line("trainer", getattr(args, "argv", []))})
