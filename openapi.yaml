@@ -627,7 +627,10 @@ components:
           - auto
           - davenport
           title: Sequence
-          default: auto
+          description: 'Extrinsic axis sequence of the first plan (converge re-plans keep to its axes),
+            ''auto'' (fewest stages over the loaded primitives), or ''davenport'' with axes (the default
+            when axes are given). Default z-y-z: the best measured chain (results/zyz-yz).'
+          default: zyz
         axes:
           items:
             anyOf:
@@ -704,15 +707,16 @@ components:
           title: Tilted Stages
           description: 'Who runs a chained stage that starts off its primitive''s training start: after
             the episode''s first stage (where the last one left the hand), or tilted, its cube''s own
-            z axis over 0.3 rad from upright (every primitive trained upright). ''auto'' (the axis''s
-            chain-aware variant when loaded, /models ''handover'' and ''tilted''; else rotate-xyz for
-            a tilted stage when loaded), ''aware'' (the chain-aware variant when loaded, never an end-to-end
-            model), ''plain'' (the primitive, as in the paper) or an end-to-end model''s name (it then
-            runs every axis''s tilted stages; the others stay on the primitives).'
-          default: auto
+            z axis over 0.3 rad from upright (every primitive trained upright). ''aware'' (default: the
+            axis''s chain-aware variant when loaded, /models ''handover'' and ''tilted'', never an end-to-end
+            model; measured surer than ''auto'', results/zyz-all-aware), ''auto'' (as ''aware'', else
+            rotate-xyz for a tilted stage when loaded), ''plain'' (the primitive, as in the paper) or
+            an end-to-end model''s name (it then runs every axis''s tilted stages; the others stay on
+            the primitives).'
+          default: aware
           examples:
-          - auto
           - aware
+          - auto
           - plain
           - rotate-xyz
       additionalProperties: false
@@ -1014,7 +1018,8 @@ components:
           title: Tilted
           description: Axis -> the chain-aware variant (e.g. rotate-z-tilted) that runs the axis's stages
             whose cube's z axis starts over 0.3 rad from upright, in place of the primitive; the other
-            stages stay on the primitive. Each stage's record in /episode names the model that ran it.
+            stages stay on the primitive. An end-to-end model here runs them only under tilted_stages
+            'auto'. Each stage's record in /episode names the model that ran it.
         handover:
           additionalProperties:
             type: string

@@ -250,14 +250,14 @@ class Client:
         return self._json("POST", "/act", body, timeout)
 
     def episode(self, target: RotationLike | None = None, *, rotation: RotationLike | None = None,
-                initial: RotationLike | None = None, sequence: str = "auto",
+                initial: RotationLike | None = None, sequence: str | None = None,
                 axes: Sequence[Any] | None = None, policy: str = "chained",
                 mode: Literal["open_loop", "closed_loop", "converge"] | None = None,
                 split_large: bool = False, steps_per_stage: int = 100, budget: int | None = None,
                 seed: int = 0, record: Literal["summary", "trajectory", "full"] = "trajectory",
                 tilted_stages: str | None = None, timeout: float | None = None
                 ) -> EpisodeResult:
-        """``POST /episode``; a field left ``None`` (``mode``, ``budget``,
+        """``POST /episode``; a field left ``None`` (``sequence``, ``mode``, ``budget``,
         ``tilted_stages``) takes the server's default, so the client never disagrees with
         the server it talks to."""
         body = episode_body(target=target, rotation=rotation, initial=initial,
@@ -283,10 +283,11 @@ class Client:
 
 
 def episode_body(*, target: RotationLike | None = None, rotation: RotationLike | None = None,
-                 initial: RotationLike | None = None, sequence: str = "auto",
+                 initial: RotationLike | None = None, sequence: str | None = None,
                  axes: Sequence[Any] | None = None, **fields: Any) -> Json:
-    """The JSON body of ``/episode``; rotations may be objects or bare quaternions."""
-    body: Json = {"sequence": sequence}
+    """The JSON body of ``/episode``; rotations may be objects or bare quaternions, and a
+    field left ``None`` is left out (the server's default)."""
+    body: Json = {} if sequence is None else {"sequence": sequence}
     for name, value in (("target", target), ("rotation", rotation), ("initial", initial)):
         if value is not None:
             body[name] = _rotation(value)

@@ -26,6 +26,7 @@ from pydantic_core import PydanticCustomError
 
 from service.rotation import PASS_THROUGH, Bounded, Rotation, Vec3, Vec4
 from trainer.chain.planner import TILTED_ABOVE
+from trainer.chain.request import AWARE_TILTED
 from trainer.hand.constants import ACTION_DIM, GOAL_DIM, OBS_DIM
 from trainer.rotation.validation import RequestError, davenport_axes
 
@@ -33,6 +34,11 @@ SequenceName = Literal["zxz", "zyz", "xyx", "xzx", "yxy", "yzy",
                        "xyz", "xzy", "yxz", "yzx", "zxy", "zyx", "auto", "davenport"]
 """``decompose.SEQUENCES``, "auto" and "davenport", written out (``tests/test_openapi.py``
 checks they stay the trainer's list)."""
+DEFAULT_EPISODE_SEQUENCE: SequenceName = "zyz"
+"""``/episode``'s first plan when a request names none: z-y-z, whose chain (y and z
+primitives, ``converge``, ``aware``) is the best measured on the whole test set
+(``results/zyz-yz``, #12). A goal that needs ``rotate-x`` names its sequence (z-x-z, x-y-x)
+or "auto"."""
 AxisName = Literal["x", "y", "z"]
 Axis = AxisName | Vec3
 AxesTriple = Annotated[list[Axis], Field(min_length=3, max_length=3)]
@@ -231,7 +237,12 @@ class EpisodeBody(Strict):
         None, description="Or a rotation relative to the settled start: target = rotation * start.")
     initial: Rotation | SkipJsonSchema[None] = Field(
         None, description="Start orientation; default the RotateZ task's seeded random start.")
-    sequence: SequenceName = "auto"
+    sequence: SequenceName = Field(
+        DEFAULT_EPISODE_SEQUENCE, description=(
+            "Extrinsic axis sequence of the first plan (converge re-plans keep to its axes), "
+            "'auto' (fewest stages over the loaded primitives), or 'davenport' with axes "
+            "(the default when axes are given). Default z-y-z: the best measured chain "
+            "(results/zyz-yz)."))
     axes: AxesTriple | SkipJsonSchema[None] = None
     policy: str = Field("chained", min_length=1, max_length=200,
                         description="'chained' or the name of an end-to-end model.",
@@ -251,14 +262,16 @@ class EpisodeBody(Strict):
     seed: int = Field(0, ge=0, le=2**63 - 1)
     record: Literal["summary", "trajectory", "full"] = "trajectory"
     tilted_stages: str = Field(
-        "auto", min_length=1, max_length=200, examples=["auto", "aware", "plain", "rotate-xyz"],
+        AWARE_TILTED, min_length=1, max_length=200,
+        examples=["aware", "auto", "plain", "rotate-xyz"],
         description=("Who runs a chained stage that starts off its primitive's training "
                      "start: after the episode's first stage (where the last one left the "
                      "hand), or tilted, its cube's own z axis over 0.3 rad from upright "
-                     "(every primitive trained upright). 'auto' (the axis's chain-aware "
-                     "variant when loaded, /models 'handover' and 'tilted'; else rotate-xyz "
-                     "for a tilted stage when loaded), 'aware' (the chain-aware variant when "
-                     "loaded, never an end-to-end model), 'plain' (the primitive, as in the "
+                     "(every primitive trained upright). 'aware' (default: the axis's "
+                     "chain-aware variant when loaded, /models 'handover' and 'tilted', "
+                     "never an end-to-end model; measured surer than 'auto', "
+                     "results/zyz-all-aware), 'auto' (as 'aware', else rotate-xyz for a "
+                     "tilted stage when loaded), 'plain' (the primitive, as in the "
                      "paper) or an end-to-end model's name (it then runs every axis's tilted "
                      "stages; the others stay on the primitives)."))
 
@@ -272,6 +285,14 @@ class EpisodeBody(Strict):
         if (self.target is None) == (self.rotation is None):
             raise ValueError("give exactly one of target (absolute) and rotation (relative)")
         return self
+
+    @property
+    def resolved_sequence(self) -> str:
+        """The sequence asked for: with axes and no sequence given, 'davenport' (the default
+        z-y-z names axes of its own)."""
+        if self.axes is not None and "sequence" not in self.model_fields_set:
+            return "davenport"
+        return self.sequence
 
 
 class EpisodeStage(BaseModel):
@@ -341,8 +362,9 @@ class ModelsResponse(BaseModel):
         description=f"Axis -> the chain-aware variant (e.g. rotate-z-tilted) that runs the "
                     f"axis's stages whose cube's z axis starts over {TILTED_ABOVE} rad from "
                     f"upright, in place "
-                    f"of the primitive; the other stages stay on the primitive. Each stage's "
-                    f"record in /episode names the model that ran it.")
+                    f"of the primitive; the other stages stay on the primitive. An "
+                    f"end-to-end model here runs them only under tilted_stages 'auto'. Each "
+                    f"stage's record in /episode names the model that ran it.")
     handover: dict[str, str] = Field(
         default_factory=dict,
         description="Axis -> the chain-aware variant (e.g. rotate-y-handover) that runs the "

@@ -108,6 +108,23 @@ def test_a_plan_that_needs_a_missing_primitive_is_refused_naming_the_field(seque
     assert info.value.field == field and "z (rotate-z)" in str(info.value)
 
 
+def test_on_axes_keeps_auto_to_the_sequences_about_those_axes():
+    x_turn = quat_from_axis_angle("x", 1.2)
+    req = EpisodeRequest(target=x_turn)
+    every = planner("x", "y", "z")
+    sequence, stages = every.plan(x_turn, IDENTITY, req)
+    assert [s.axis for s in stages] == ["x"]  # one stage: fewest wins when every axis may run
+    sequence, stages = every.plan(x_turn, IDENTITY, req, on_axes=frozenset("yz"))
+    assert sequence in ("zyz", "yzy") and {s.axis for s in stages} <= {"y", "z"}
+    assert len(stages) == 3  # the same turn by way of y and z
+    # with too few primitives loaded, what covers the goal is kept to the axes too
+    only_z = planner("z")
+    assert only_z.plan(YAW, IDENTITY, req, on_axes=frozenset("yz"))[0] == "zyz"
+    with pytest.raises(RequestError, match="no proper sequence about y, z reaches") as info:
+        planner("x", "z").plan(x_turn, IDENTITY, req, on_axes=frozenset("yz"))
+    assert info.value.field == "sequence"
+
+
 def test_check_refuses_only_what_no_start_pose_could_run():
     only_z = planner("z")
     only_z.check(EpisodeRequest(target=TILT, sequence="zxz"))  # a yaw goal would run

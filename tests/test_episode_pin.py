@@ -11,11 +11,12 @@ changed no bit of any answer. One number is left out: ``/decompose``'s
 (``angle_between``) instead of a second formula of its own, so its value (~1e-16) moved in
 its last digits; ``tests/test_decompose.py`` bounds it. The chained episodes name
 ``mode`` since ``/episode``'s default became ``converge`` (issue 12): with the mode they
-were recorded in, the hash held through that change and the ``tilted_stages`` field.
+were recorded in, the hash held through that change and the ``tilted_stages`` field; they
+are sent with ``RECORDED_DEFAULTS`` since those defaults became z-y-z and ``aware``.
 
 Floating point is only reproducible on the build it was recorded with: torch picks its
 CPU kernels by instruction set, and one rounding difference changes a trajectory. The
-test therefore runs where the recorded platform matches and says why it skips elsewhere;
+test therefore runs where a recorded platform matches and says why it skips elsewhere;
 re-record ``PINNED`` (``print(_answers_hash(...))``) only for a deliberate change.
 """
 
@@ -35,11 +36,22 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.config import Settings
 
-PLATFORM = {"torch": "2.13.0+cpu", "mujoco": "3.11.0", "numpy": "2.4.6", "cpu": "AVX512"}
-"""What the hash below was recorded on."""
-PINNED = "90749de78e8ae63e1b8c0cf36773849e05bef1109385e4b546674901c84d9dc5"
+PLATFORM = {"torch": "2.13.0+cpu", "mujoco": "3.11.0", "numpy": "2.4.6"}
+"""What the hashes below were recorded on, bar the CPU's instruction set (``PINNED``'s key)."""
+PINNED = {
+    "AVX512": "90749de78e8ae63e1b8c0cf36773849e05bef1109385e4b546674901c84d9dc5",
+    "AVX2": "327c2a72b3fb6e383005520e8281c9d07d39e01a373e68701de1bfbfd892b38f",
+}
+"""Per instruction set. The AVX2 hash was recorded on 2026-12-22 (an AMD EPYC, the machines
+CI runs on) twice, equal: with the code and this file of commit 2f5da34, before ``sequence``
+and ``tilted_stages`` took their z-y-z and ``aware`` defaults, and with the change. So from
+then on the test runs in CI too."""
 
 EULER = {"euler": {"sequence": "zxz", "angles": [0.4, 0.6, -0.3]}}
+RECORDED_DEFAULTS: dict[str, Any] = {"sequence": "auto", "tilted_stages": "auto"}
+"""``/episode``'s defaults when the hash was recorded, sent with every episode below that
+does not name its own (as each names ``mode``): the later defaults (z-y-z, ``aware``: #12)
+leave these answers alone: the trainer's requests are the ones they were."""
 EPISODES: list[dict[str, Any]] = [
     {"rotation": EULER, "sequence": "zxz", "steps_per_stage": 6, "seed": 7, "record": "full",
      "mode": "open_loop"},
@@ -65,7 +77,7 @@ DECOMPOSITIONS: list[dict[str, Any]] = [
 
 def _platform() -> dict[str, str]:
     return {"torch": torch.__version__, "mujoco": metadata.version("mujoco"),
-            "numpy": metadata.version("numpy"), "cpu": torch.backends.cpu.get_cpu_capability()}
+            "numpy": metadata.version("numpy")}
 
 
 def _models(root: Path, tasks: tuple[str, ...], seed: int) -> Path:
@@ -83,6 +95,8 @@ def _answers(models_dir: Path, episodes: list[dict[str, Any]],
     with TestClient(create_app(settings)) as client:
         for path, bodies in (("/episode", episodes), ("/decompose", decompositions)):
             for body in bodies:
+                if path == "/episode":
+                    body = {**RECORDED_DEFAULTS, **body}
                 response = client.post(path, json=body)
                 assert response.status_code == 200, response.text
                 answer = response.json()
@@ -103,7 +117,8 @@ def _answers_hash(tmp_path: Path) -> str:
 
 
 def test_seeded_episode_answers_are_bit_for_bit_the_pinned_ones(tmp_path):
-    here = _platform()
-    if here != PLATFORM:
-        pytest.skip(f"answers pinned on {PLATFORM}, this is {here}")
-    assert _answers_hash(tmp_path) == PINNED
+    here, cpu = _platform(), torch.backends.cpu.get_cpu_capability()
+    if here != PLATFORM or cpu not in PINNED:
+        pytest.skip(f"answers pinned on {PLATFORM} with {', '.join(PINNED)}, "
+                    f"this is {here} with {cpu}")
+    assert _answers_hash(tmp_path) == PINNED[cpu]

@@ -242,10 +242,11 @@ def test_converge_re_plans_with_the_likeliest_sequence_and_spends_the_budget(exe
         assert rec.steps == 3 * SPS  # no passes: it runs until the budget is spent
     quat = rec.trajectory["quaternion"]
     rule = executor.planner.likeliest_rule
+    on_its_axes = [c for c in executor.candidates if set(c) <= set("zxz")]
     t, route = 0, rec.sequence
     for k, (prev, stage) in enumerate(zip(rec.stages, rec.stages[1:], strict=False)):
         t += prev.steps
-        seq = route = rule.keeping(route)(rec.target, quat[t], executor.candidates)
+        seq = route = rule.keeping(route)(rec.target, quat[t], on_its_axes)
         plan = [s for s in decompose(rec.target, quat[t], seq).stages
                 if abs(s.angle) >= MIN_STAGE_ANGLE]
         while len(plan) > 1 and abs(plan[0].angle) < SUCCESS_THRESHOLD:
@@ -254,6 +255,22 @@ def test_converge_re_plans_with_the_likeliest_sequence_and_spends_the_budget(exe
         assert stage.attempt == k + 1
     again = executor.run(req)
     assert _same(rec, again)
+
+
+def test_a_converge_re_plan_keeps_to_the_first_plans_axes(executor):
+    """A pure x turn asked for as z-y-z: its re-plans, were rotate-x allowed, would take the
+    one x stage that fewer large stages make the likeliest rule's first choice."""
+    x_turn = quat_from_axis_angle("x", 1.2)
+    req = EpisodeRequest(rotation=x_turn, sequence="zyz", steps_per_stage=SPS, seed=3,
+                         mode="converge", budget=5 * SPS)
+    rec = executor.run(req)
+    assert len(rec.stages) >= 2 and not rec.success  # untrained: it re-planned
+    assert {s.axis for s in rec.stages} <= {"y", "z"}
+    assert "rotate-x" not in rec.models
+    t = rec.stages[0].steps
+    quat = rec.trajectory["quaternion"]
+    assert executor.planner.likeliest_rule(rec.target, quat[t], executor.candidates) \
+        in ("zxz", "xyx", "xzx", "yxy")  # the rule alone would have left y and z
 
 
 def test_a_stage_with_hold_ends_once_its_goal_has_held(models):

@@ -290,8 +290,23 @@ def test_episode_matches_in_process_executor(client, models_dir):
     quat = Rotation.model_validate(ROT).to_quaternion().tolist()  # what the server runs
     local = executor.run(EpisodeRequest(rotation=quat, sequence="zyz", record="full",
                                         split_large=True, steps_per_stage=STEPS, seed=7,
-                                        mode="converge"))  # the server's default
+                                        mode="converge", tilted_stages="aware"))  # defaults
     assert served == local.to_dict()
+
+
+def test_episode_defaults_to_the_best_measured_chain(client):
+    """No sequence, no tilted_stages: z-y-z on the y and z primitives, its re-plans kept to
+    them and its tilted stages off the end-to-end model, though rotate-x and rotate-xyz are
+    loaded; each default still yields to a request that names another."""
+    on_edge = {"rotvec": [0.8, 0.0, 0.0]}  # a tilted start: "auto" hands it to rotate-xyz
+    body = episode_body(initial=on_edge, budget=12 * STEPS, record="summary")
+    served = client.post("/episode", json=body).json()
+    assert served["sequence"] == "zyz" and len(served["stages"]) > 3
+    assert "rotate-z" in served["models"] and set(served["models"]) <= {"rotate-y", "rotate-z"}
+    assert client.get("/models").json()["tilted"].get("z") == "rotate-xyz"
+    auto = client.post("/episode", json={**body, "tilted_stages": "auto"}).json()
+    assert auto["stages"][0]["model"] == "rotate-xyz"
+    assert client.post("/episode", json={**body, "sequence": "zxz"}).json()["sequence"] == "zxz"
 
 
 def test_episode_records_and_policies(client):
@@ -332,6 +347,7 @@ BAD_EPISODE = [
     (episode_body(tilted_stages=""), "tilted_stages", "at least 1"),
     (episode_body(sequence="abc"), "sequence", "zxz"),
     (episode_body(sequence="davenport"), "sequence", "auto"),
+    (episode_body(sequence="zyz", axes=["z", "x", "z"]), "sequence", "davenport"),
     (episode_body(axes=[[1, 0, 0], [1, 1, 0], [0, 0, 1]]), "axes", "orthogonal"),
     (episode_body(axes=[[0, 0, 1], [1, 1, 0], [0, 0, 1]]), "axes", "no primitive"),
     (episode_body(target=ROT), None, "exactly one"),

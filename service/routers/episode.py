@@ -43,7 +43,8 @@ def to_request(body: EpisodeBody, state: ServiceState, record: str | None = None
 
     request = EpisodeRequest(
         target=quat(body.target), rotation=quat(body.rotation), initial=quat(body.initial),
-        sequence=body.sequence, axes=axis_vectors(body.axes) if body.axes is not None else None,
+        sequence=body.resolved_sequence,
+        axes=axis_vectors(body.axes) if body.axes is not None else None,
         policy=body.policy, mode=body.mode, split_large=body.split_large,
         steps_per_stage=body.steps_per_stage, seed=body.seed,
         record=record or body.record, budget=body.budget, tilted_stages=body.tilted_stages,

@@ -243,16 +243,22 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
     - after every stage the rest is re-planned with the sequence the loaded primitives
       most likely complete (``planner.likeliest_rule``: their measured success by
       angle), not the request's, though the route it is on stays unless another is
-      clearly likelier (``planner.ROUTE_MARGIN``); a re-plan's leading stages under the
-      success bar wait while a larger one follows (the large stage moves the cube more
-      than they would correct it; open loop, which never corrects, beat closed loop's
-      immediate corrections), so small residuals are corrected at the end, in short
-      stages (under ``MIN_STAGE_ANGLE`` dropped, as in closed loop);
+      clearly likelier (``planner.ROUTE_MARGIN``), and only among the sequences about
+      the first plan's axes: a z-y-z episode re-plans with y and z. (The manifests'
+      success is measured from flat starts; let re-plans reach a loaded rotate-x, z-y-z
+      episodes ran x stages in 853 of 9,800 test cases and lost 120 and won 97 against
+      the same chain without it, ``results/zyz-all-aware`` against ``results/zyz-yz``.)
+      A re-plan's leading stages under the success bar wait while a larger one follows
+      (the large stage moves the cube more than they would correct it; open loop, which
+      never corrects, beat closed loop's immediate corrections), so small residuals are
+      corrected at the end, in short stages (under ``MIN_STAGE_ANGLE`` dropped, as in
+      closed loop);
     - there are no passes: stages run while budget is left, and the episode ends once
       the target has held at a stage's end.
     """
     sequence, plan = planner.plan(target, start, req, MIN_STAGE_ANGLE)
     replan = req if req.axes is not None else replace(req, sequence="auto")
+    on_axes = frozenset(sequence) if req.axes is None else None
     route = sequence  # the sequence being followed: a re-plan keeps it unless clearly worse
     budget = req.total_budget
     attempt = 0
@@ -274,7 +280,8 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
         attempt += 1
         try:
             route, plan = planner.plan(target, current, replan, MIN_STAGE_ANGLE,
-                                       rule=planner.likeliest_rule.keeping(route))
+                                       rule=planner.likeliest_rule.keeping(route),
+                                       on_axes=on_axes)
         except ValueError as exc:
             return sequence, False, f"re-plan after stage {len(run.records)}: {exc}"
         while len(plan) > 1 and abs(plan[0].angle) < SUCCESS_THRESHOLD:

@@ -357,22 +357,27 @@ class Planner:
                                            f"loaded: {self.loaded()}")
 
     def plan(self, target: np.ndarray, current: np.ndarray, req: EpisodeRequest,
-             skip_below: float = 0.0, rule: SequenceRule | None = None
-             ) -> tuple[str, list[Stage]]:
+             skip_below: float = 0.0, rule: SequenceRule | None = None,
+             on_axes: frozenset[str] | None = None) -> tuple[str, list[Stage]]:
         """The stages from ``current`` to ``target`` and the sequence that gave them.
 
-        ``rule`` overrides the planner's own "auto" rule for this plan.
+        ``rule`` overrides the planner's own "auto" rule for this plan; ``on_axes`` keeps
+        "auto" to the sequences about those axes only (``converge``'s re-plans).
 
         Stages under ``skip_below`` are dropped first (all of them under it: the largest
         still runs, the target is not reached yet); then a stage without a primitive is a
         RequestError naming ``axes`` or ``sequence``.
         """
-        candidates = self.candidates
+        def allowed(names: tuple[str, ...]) -> tuple[str, ...]:
+            return names if on_axes is None else tuple(s for s in names if set(s) <= on_axes)
+
+        candidates = allowed(self.candidates)
         if req.resolved_sequence == "auto" and not candidates:
-            candidates = self.covered(target, current, req.split_large, skip_below)
+            candidates = allowed(self.covered(target, current, req.split_large, skip_below))
             if not candidates:
-                raise RequestError("sequence", "sequence: no proper sequence reaches this "
-                                               f"target with the loaded primitives "
+                on = "" if on_axes is None else f" about {', '.join(sorted(on_axes))}"
+                raise RequestError("sequence", f"sequence: no proper sequence{on} reaches "
+                                               f"this target with the loaded primitives "
                                                f"({self.loaded()})")
         dec = decompose(target, current, req.resolved_sequence, axes=req.axis_vectors(),
                         split_large=req.split_large, candidates=candidates,

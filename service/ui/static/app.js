@@ -424,8 +424,11 @@
 
   function init() {
     const seqSelect = $("sequence");
-    const auto = new Option("auto (fewest stages)", "auto", true, true);
-    seqSelect.append(auto, ...PLAN_SEQUENCES.map((s) => new Option(s.split("").join("-"), s)));
+    // z-y-z first and selected: /episode's default, the best measured chain (#12)
+    const label = (s) => s.split("").join("-") + (s === "zyz" ? " (best measured)" : "");
+    const order = ["zyz", "auto", ...PLAN_SEQUENCES.filter((s) => s !== "zyz")];
+    seqSelect.append(...order.map((s) => new Option(
+      s === "auto" ? "auto (fewest stages)" : label(s), s, s === "zyz", s === "zyz")));
     $("euler-seqs").append(...EULER_SEQUENCES.map((s) => new Option(s, s)));
     $("api-key").value = sessionStorage.getItem(KEY_STORE) || "";
     keyState();
