@@ -627,9 +627,9 @@ components:
           - auto
           - davenport
           title: Sequence
-          description: 'Extrinsic axis sequence of the first plan (converge re-plans keep to its axes),
-            ''auto'' (fewest stages over the loaded primitives), or ''davenport'' with axes (the default
-            when axes are given). Default z-y-z: the best measured chain (results/zyz-yz).'
+          description: 'Extrinsic axis sequence of the first plan (converge re-plans add y or z to its
+            axes, never x), ''auto'' (fewest stages over the loaded primitives), or ''davenport'' with
+            axes (the default when axes are given). Default z-y-z: the best measured chain (results/zyz-yz).'
           default: zyz
         axes:
           items:

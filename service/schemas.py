@@ -239,7 +239,8 @@ class EpisodeBody(Strict):
         None, description="Start orientation; default the RotateZ task's seeded random start.")
     sequence: SequenceName = Field(
         DEFAULT_EPISODE_SEQUENCE, description=(
-            "Extrinsic axis sequence of the first plan (converge re-plans keep to its axes), "
+            "Extrinsic axis sequence of the first plan (converge re-plans add y or z to its "
+            "axes, never x), "
             "'auto' (fewest stages over the loaded primitives), or 'davenport' with axes "
             "(the default when axes are given). Default z-y-z: the best measured chain "
             "(results/zyz-yz)."))

@@ -18,7 +18,7 @@ from trainer.chain.episodes import (
     Trace,
 )
 from trainer.chain.executor import Executor
-from trainer.chain.planner import MIN_STAGE_ANGLE
+from trainer.chain.planner import MIN_STAGE_ANGLE, RE_PLAN_ADDS
 from trainer.chain.request import EpisodeRecord, EpisodeRequest
 from trainer.hand.constants import ACTION_DIM
 from trainer.hand.env import make_env
@@ -242,7 +242,7 @@ def test_converge_re_plans_with_the_likeliest_sequence_and_spends_the_budget(exe
         assert rec.steps == 3 * SPS  # no passes: it runs until the budget is spent
     quat = rec.trajectory["quaternion"]
     rule = executor.planner.likeliest_rule
-    on_its_axes = [c for c in executor.candidates if set(c) <= set("zxz")]
+    on_its_axes = [c for c in executor.candidates if set(c) <= set("zxz") | RE_PLAN_ADDS]
     t, route = 0, rec.sequence
     for k, (prev, stage) in enumerate(zip(rec.stages, rec.stages[1:], strict=False)):
         t += prev.steps
@@ -257,9 +257,10 @@ def test_converge_re_plans_with_the_likeliest_sequence_and_spends_the_budget(exe
     assert _same(rec, again)
 
 
-def test_a_converge_re_plan_keeps_to_the_first_plans_axes(executor):
+def test_a_converge_re_plan_brings_in_no_x_the_request_did_not_ask_for(executor):
     """A pure x turn asked for as z-y-z: its re-plans, were rotate-x allowed, would take the
     one x stage that fewer large stages make the likeliest rule's first choice."""
+    assert "x" not in RE_PLAN_ADDS
     x_turn = quat_from_axis_angle("x", 1.2)
     req = EpisodeRequest(rotation=x_turn, sequence="zyz", steps_per_stage=SPS, seed=3,
                          mode="converge", budget=5 * SPS)

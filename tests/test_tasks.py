@@ -72,10 +72,30 @@ def test_tilted_z_starts_where_a_third_stage_does_and_its_goal_is_a_yaw_of_that_
         flats.append(tilt(flat.cube_pose()[3:]))
     # settled where they were put: most on an edge, where RotateZ's own starts lie flat
     assert np.median(tilts) > 0.3 > np.median(flats)
-    with pytest.raises(ValueError, match="z task only"):
-        make_env("rotate-x", start="tilted")
+    with pytest.raises(ValueError, match="one-axis tasks only"):
+        make_env("rotate-xyz", start="tilted")
     tilted.close()
     flat.close()
+
+
+def test_tilted_x_starts_tipped_about_any_horizontal_axis_and_its_goal_turns_about_x():
+    from trainer.rotation.quaternion import tilt
+
+    env = make_env("rotate-x-tilted")
+    tilts, tip_axes = [], []
+    for seed in range(12):
+        obs, _ = env.reset(seed=seed)
+        start = env._start_quat
+        rel = quat_mul(obs["desired_goal"][3:], start * np.array([1, -1, -1, -1]))
+        assert np.allclose(rel[2:], 0.0, atol=1e-12)  # a rotation about world x
+        tilts.append(tilt(env.cube_pose()[3:]))
+        up = quat_mul(quat_mul(start, [0, 0, 0, 1]), start * np.array([1, -1, -1, -1]))[1:]
+        tip_axes.append(np.arctan2(up[1], up[0]))  # where the cube's own z axis leans
+    assert np.median(tilts) > 0.3
+    # not only about x or y, as the z task's tilted starts are: every direction of lean
+    leans = np.mod(np.asarray(tip_axes), np.pi / 2)
+    assert np.ptp(leans) > 0.5 and np.min(np.abs(leans - np.pi / 4)) < 0.5
+    env.close()
 
 
 def test_fast_observations_are_bitwise_upstream():

@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from trainer.chain.driver import EpisodeGen, StepRequest
-from trainer.chain.planner import MIN_STAGE_ANGLE, Planner
+from trainer.chain.planner import MIN_STAGE_ANGLE, RE_PLAN_ADDS, Planner
 from trainer.chain.request import (
     AUTO_TILTED,
     CHAINED,
@@ -244,10 +244,8 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
       most likely complete (``planner.likeliest_rule``: their measured success by
       angle), not the request's, though the route it is on stays unless another is
       clearly likelier (``planner.ROUTE_MARGIN``), and only among the sequences about
-      the first plan's axes: a z-y-z episode re-plans with y and z. (The manifests'
-      success is measured from flat starts; let re-plans reach a loaded rotate-x, z-y-z
-      episodes ran x stages in 853 of 9,800 test cases and lost 120 and won 97 against
-      the same chain without it, ``results/zyz-all-aware`` against ``results/zyz-yz``.)
+      the first plan's axes and ``planner.RE_PLAN_ADDS``: a z-y-z episode re-plans with y
+      and z, a z-x-z one with all three (x only where the request's sequence has it).
       A re-plan's leading stages under the success bar wait while a larger one follows
       (the large stage moves the cube more than they would correct it; open loop, which
       never corrects, beat closed loop's immediate corrections), so small residuals are
@@ -258,7 +256,7 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
     """
     sequence, plan = planner.plan(target, start, req, MIN_STAGE_ANGLE)
     replan = req if req.axes is not None else replace(req, sequence="auto")
-    on_axes = frozenset(sequence) if req.axes is None else None
+    on_axes = frozenset(sequence) | RE_PLAN_ADDS if req.axes is None else None
     route = sequence  # the sequence being followed: a re-plan keeps it unless clearly worse
     budget = req.total_budget
     attempt = 0

@@ -61,6 +61,8 @@ TASKS: dict[str, TaskSpec] = {
     "rotate-z": TaskSpec("rotate-z", "z", "upstream", "z", "DavenportRotateZ-v1"),
     "rotate-z-tilted": TaskSpec("rotate-z-tilted", "z", "tilted", "z",
                                 "DavenportRotateZTilted-v1"),
+    "rotate-x-tilted": TaskSpec("rotate-x-tilted", "x", "tilted", "x",
+                                "DavenportRotateXTilted-v1"),
     "rotate-y-handover": TaskSpec("rotate-y-handover", "y", "handover", "y",
                                   "DavenportRotateYHandover-v1"),
     "rotate-parallel": TaskSpec(

@@ -26,6 +26,11 @@ random yaw, then a uniform angle about world x or y, as the third stage of an a-
 chain about z receives the cube; the goal is a uniform yaw of that start. Measured
 (``results/start_poses``): the plain z primitive, trained from flat starts only,
 completes 6% of such third stages.
+For RotateX and RotateY (``rotate-x-tilted``), ``tilted`` is a random yaw, then a uniform
+angle about a horizontal axis of uniform direction: an x stage starts tilted after a y
+stage (y-x-y, x-y-x's last) or after an x stage and a z one (x-z-x's last: tipped about x,
+then turned about z, so about any horizontal axis), and z-x-z's x stage after a z stage
+starts flat. The goal is a uniform turn about the task's axis from that start.
 
 And ``handover`` (task ``rotate-y-handover``), for a one-axis task: the hand and the cube
 as a recorded chained episode handed them to a stage about that axis (``trainer.hand.
@@ -85,8 +90,8 @@ class HandRotateEnv(MujocoHandBlockEnv):
         if start not in ("identity", "yaw", "quarter", "upstream", "tilted", "handover"):
             raise ValueError("start must be identity, yaw, quarter, upstream, tilted or "
                              f"handover, not {start!r}")
-        if start == "tilted" and goal_mode != "z":
-            raise ValueError("the tilted start is defined for the z task only")
+        if start == "tilted" and goal_mode not in ("x", "y", "z"):
+            raise ValueError("the tilted start is for the one-axis tasks only")
         if start == "handover" and goal_mode not in ("x", "y", "z"):
             raise ValueError("the handover start is for the one-axis tasks only")
         if start not in ("upstream", "tilted", "handover") and goal_mode not in ("x", "y"):
@@ -201,8 +206,13 @@ class HandRotateEnv(MujocoHandBlockEnv):
             quat = quat_from_axis_angle(self.goal_mode, k * np.pi / 2)
         if self.start in ("yaw", "quarter", "tilted"):
             quat = quat_mul(quat_from_axis_angle("z", self.np_random.uniform(-np.pi, np.pi)), quat)
-        if self.start == "tilted":  # what an x or y stage hands to the z stage after it
+        if self.start == "tilted" and self.goal_mode == "z":  # what an x or y stage hands on
             axis = "xy"[int(self.np_random.integers(2))]
+            quat = quat_mul(quat_from_axis_angle(axis, self.np_random.uniform(-np.pi, np.pi)),
+                            quat)
+        elif self.start == "tilted":  # tipped about any horizontal axis: see the module doc
+            phi = self.np_random.uniform(-np.pi, np.pi)
+            axis = np.array([np.cos(phi), np.sin(phi), 0.0])
             quat = quat_mul(quat_from_axis_angle(axis, self.np_random.uniform(-np.pi, np.pi)),
                             quat)
         pos += self.np_random.normal(size=3, scale=0.005)
