@@ -212,8 +212,8 @@ class HandRotateEnv(MujocoHandBlockEnv):
                             quat)
         elif self.start == "tilted":  # tipped about any horizontal axis: see the module doc
             phi = self.np_random.uniform(-np.pi, np.pi)
-            axis = np.array([np.cos(phi), np.sin(phi), 0.0])
-            quat = quat_mul(quat_from_axis_angle(axis, self.np_random.uniform(-np.pi, np.pi)),
+            tip = np.array([np.cos(phi), np.sin(phi), 0.0])
+            quat = quat_mul(quat_from_axis_angle(tip, self.np_random.uniform(-np.pi, np.pi)),
                             quat)
         pos += self.np_random.normal(size=3, scale=0.005)
         self._start_quat = quat / np.linalg.norm(quat)
