@@ -229,5 +229,5 @@ def test_an_aware_point_holds_the_variant_and_charges_its_parent_run_once(tmp_pa
     assert [(p.env_steps, q.env_steps) for p, q in zip(plain, aware, strict=True)] == [
         (2 * M, M + 2 * M + M // 2), (3 * M, M + 2 * M + M // 2)]
     (tilted / MANIFEST).unlink()  # no shipped variant: the aware curve cannot be drawn
-    with pytest.raises(ValueError, match="shipped rotate-z-tilted"):
+    with pytest.raises(ValueError, match=r"needs a shipped .*rotate-z-tilted"):
         plan_points(root, ["xyz"], ["zxz"], aware=True)
