@@ -217,13 +217,13 @@ def out_and_back(stage: Stage, current: np.ndarray) -> tuple[Stage, Stage]:
 
 RE_PLAN_ADDS = frozenset("yz")
 """The axes a ``converge`` re-plan may bring in beside its first plan's: y and z, never x.
-Measured on the whole test set, every model loaded, ``converge`` + aware, paired by case
-(2026-12-22): a z-y-z episode whose re-plans could take x lost 120 cases and won 97
-against re-plans kept to y and z (``results/zyz-all-aware`` against ``results/zyz-yz``);
-a z-x-z episode whose re-plans could take y won 441 and lost 194 against re-plans kept
-to x and z. rotate-x's chained stages are its weak ones: the manifests' flat-start
-success (x 96.5%, y 96.5%) cannot tell, so the rule is kept here, by axis (as
-``THE_OTHER_WAY`` is)."""
+Measured on the whole test set, every model loaded, ``converge`` + aware, paired by case:
+a z-y-z episode whose re-plans could take x lost 120 cases and won 97 against re-plans
+kept to y and z (2026-12-21, ``results/zyz-all-aware`` against ``results/zyz-yz``); a
+z-x-z episode whose re-plans could take y won 441 and lost 194 against re-plans kept to
+x and z (2026-12-22, ``results/zxz`` against ``results/zxz-xz``). rotate-x's chained
+stages are its weak ones: the manifests' flat-start success (x 96.5%, y 96.5%) cannot
+tell, so the rule is kept here, by axis (as ``THE_OTHER_WAY`` is)."""
 
 
 THE_OTHER_WAY = {"y": 2.2}
