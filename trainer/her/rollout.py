@@ -9,7 +9,8 @@ One worker implementation, ``EnvWorker``, runs behind every backend: a spawned
 process and a pipe here (``WorkerPool``, the default), or a Ray actor
 (``trainer.her.ray_pool.RayWorkerPool``, ``--backend ray``). Both pools take the same
 commands through ``EnvWorker.handle``, so a seed and worker count give the same
-episodes whatever the backend (``tests/test_train_ray.py``).
+episodes whatever the backend (``tests/test_train_ray.py``). ``trainer.her.pools.make_pool``
+picks one; it lives there because the Ray pool imports this module.
 """
 
 from __future__ import annotations
@@ -296,17 +297,3 @@ class WorkerPool(Pool):
             if p.is_alive():
                 p.kill()  # it ignores SIGTERM
                 p.join()
-
-
-def make_pool(spec: RolloutSpec, n_workers: int, backend: str = "local",
-              address: str | None = None) -> Pool:
-    """The env workers of a run: local processes (default) or Ray actors (``address``:
-    join that cluster; None starts a local Ray instance unless Ray is already up)."""
-    from trainer.backends import check_backend
-
-    check_backend(backend, address)
-    if backend == "ray":
-        from trainer.her.ray_pool import RayWorkerPool
-
-        return RayWorkerPool(spec, n_workers, address)
-    return WorkerPool(spec, n_workers)

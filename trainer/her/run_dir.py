@@ -27,9 +27,9 @@ import torch
 from safetensors.torch import load_file as load_torch
 from safetensors.torch import save_file as save_torch
 
+from trainer.checkpoint import MANIFEST, save_policy
 from trainer.files import write_json
 from trainer.her.buffer_store import BufferMismatch, BufferStore
-from trainer.policy import MANIFEST, save_policy
 
 log = logging.getLogger("trainer")
 

@@ -40,9 +40,10 @@ from trainer.her.buffer_store import BufferMismatch, new_run_id
 from trainer.her.config import TrainConfig
 from trainer.her.ddpg import BF16_FLAGS, DDPGLearner, native_bf16
 from trainer.her.networks import network_inputs
+from trainer.her.pools import make_pool
 from trainer.her.presets import preset_name
 from trainer.her.replay import EpisodeBuffer, RewardFn, dropped_fail, sample_her
-from trainer.her.rollout import Pool, RolloutSpec, make_pool
+from trainer.her.rollout import Pool, RolloutSpec
 from trainer.her.run_dir import SMOOTH, STATE_JSON, STATE_TENSORS, RunDir
 from trainer.stopping import StopRequest
 
