@@ -18,6 +18,7 @@ from trainer.evaluation.start_poses import add_parser as add_start_poses
 from trainer.her.config import TrainConfig
 from trainer.her.presets import PRESETS
 from trainer.her.run_dir import STATE_JSON, RunDir
+from trainer.run_store import add_parser as add_pack
 
 
 def _add_config_flags(p: argparse.ArgumentParser) -> None:
@@ -140,6 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_stage_angles(sub)
     add_handovers(sub)
     add_readme_tables(sub)
+    add_pack(sub)
     return parser
 
 
