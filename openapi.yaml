@@ -719,6 +719,12 @@ components:
           - auto
           - plain
           - rotate-xyz
+        perturbation:
+          $ref: '#/components/schemas/PerturbationBody'
+          title: Perturbation
+          description: 'Stress-test the served controller: action latency, observation and action noise,
+            the cube''s friction and mass, the hand''s damping and gains off nominal (docs/robustness.md).
+            Noises are seeded by the episode''s seed. Default: the nominal simulator.'
       additionalProperties: false
       type: object
       title: EpisodeBody
@@ -1035,6 +1041,93 @@ components:
       - primitives
       - unresolved
       title: ModelsResponse
+    PerturbationBody:
+      properties:
+        delay_steps:
+          type: integer
+          maximum: 10.0
+          minimum: 0.0
+          title: Delay Steps
+          description: whole env steps (40 ms each) an action waits before it acts (steps)
+          default: 0
+        delay_substeps:
+          type: integer
+          maximum: 19.0
+          minimum: 0.0
+          title: Delay Substeps
+          description: further substeps (2 ms each, under 20) into the step before the new action acts;
+            the previous action is held until then (substeps)
+          default: 0
+        obs_qpos_std:
+          type: number
+          maximum: 1.0
+          minimum: 0.0
+          title: Obs Qpos Std
+          description: std of Gaussian noise on the observed joint positions (rad)
+          default: 0.0
+        obs_qvel_std:
+          type: number
+          maximum: 10.0
+          minimum: 0.0
+          title: Obs Qvel Std
+          description: std of Gaussian noise on the observed joint velocities (rad/s)
+          default: 0.0
+        obs_cube_pos_std:
+          type: number
+          maximum: 0.1
+          minimum: 0.0
+          title: Obs Cube Pos Std
+          description: std of Gaussian noise on the observed cube position (m)
+          default: 0.0
+        obs_cube_quat_std:
+          type: number
+          maximum: 1.0
+          minimum: 0.0
+          title: Obs Cube Quat Std
+          description: std per world axis of the rotation vector of a random rotation applied to the observed
+            cube quaternion (rad)
+          default: 0.0
+        action_std:
+          type: number
+          maximum: 1.0
+          minimum: 0.0
+          title: Action Std
+          description: std of Gaussian noise on the normalised action, before its clip to [-1, 1]
+          default: 0.0
+        friction_scale:
+          type: number
+          maximum: 10.0
+          minimum: 0.05
+          title: Friction Scale
+          description: the cube's friction times this (its geoms then take priority in contacts)
+          default: 1.0
+        mass_scale:
+          type: number
+          maximum: 10.0
+          minimum: 0.05
+          title: Mass Scale
+          description: the cube's mass and inertia times this (then mj_setConst)
+          default: 1.0
+        damping_scale:
+          type: number
+          maximum: 10.0
+          minimum: 0.0
+          title: Damping Scale
+          description: the hand joints' damping times this
+          default: 1.0
+        kp_scale:
+          type: number
+          maximum: 10.0
+          minimum: 0.05
+          title: Kp Scale
+          description: the position actuators' gain kp times this (gainprm[0] and biasprm[1])
+          default: 1.0
+      additionalProperties: false
+      type: object
+      title: PerturbationBody
+      description: 'Latency, noise and physics off nominal for one episode; an absent field keeps its
+
+        nominal value (docs/robustness.md).'
     Ready:
       properties:
         status:

@@ -28,6 +28,7 @@ from service.rotation import PASS_THROUGH, Bounded, Rotation, Vec3, Vec4
 from trainer.chain.planner import TILTED_ABOVE
 from trainer.chain.request import AWARE_TILTED
 from trainer.hand.constants import ACTION_DIM, GOAL_DIM, OBS_DIM
+from trainer.hand.perturbation import field_specs
 from trainer.rotation.validation import RequestError, davenport_axes
 
 SequenceName = Literal["zxz", "zyz", "xyx", "xzx", "yxy", "yzy",
@@ -226,6 +227,36 @@ class ActResponse(BaseModel):
 
 
 # --------------------------------------------------------------------------- /episode
+_PERTURBATION = field_specs()
+
+
+def _perturbation_field(name: str) -> Any:
+    """A ``PerturbationBody`` field with the trainer's default, bounds and help."""
+    spec = _PERTURBATION[name]
+    unit = f" ({spec['unit']})" if spec["unit"] else ""
+    return Field(spec["default"], ge=spec["min"], le=spec["max"],
+                 description=spec["help"] + unit)
+
+
+class PerturbationBody(Strict):
+    """Latency, noise and physics off nominal for one episode; an absent field keeps its
+    nominal value (docs/robustness.md)."""
+
+    # the trainer's ``Perturbation`` fields, bounds and help (tests/test_perturbation_service)
+
+    delay_steps: int = _perturbation_field("delay_steps")
+    delay_substeps: int = _perturbation_field("delay_substeps")
+    obs_qpos_std: float = _perturbation_field("obs_qpos_std")
+    obs_qvel_std: float = _perturbation_field("obs_qvel_std")
+    obs_cube_pos_std: float = _perturbation_field("obs_cube_pos_std")
+    obs_cube_quat_std: float = _perturbation_field("obs_cube_quat_std")
+    action_std: float = _perturbation_field("action_std")
+    friction_scale: float = _perturbation_field("friction_scale")
+    mass_scale: float = _perturbation_field("mass_scale")
+    damping_scale: float = _perturbation_field("damping_scale")
+    kp_scale: float = _perturbation_field("kp_scale")
+
+
 class EpisodeBody(Strict):
     # Exactly one of target and rotation, said in the schema too.
     model_config = ConfigDict(json_schema_extra={"oneOf": [{"required": ["target"]},
@@ -275,6 +306,11 @@ class EpisodeBody(Strict):
                      "tilted stage when loaded), 'plain' (the primitive, as in the "
                      "paper) or an end-to-end model's name (it then runs every axis's tilted "
                      "stages; the others stay on the primitives)."))
+    perturbation: PerturbationBody | SkipJsonSchema[None] = Field(
+        None, description=("Stress-test the served controller: action latency, observation "
+                           "and action noise, the cube's friction and mass, the hand's damping "
+                           "and gains off nominal (docs/robustness.md). Noises are seeded by "
+                           "the episode's seed. Default: the nominal simulator."))
 
     @field_validator("axes")
     @classmethod

@@ -13,6 +13,7 @@ from trainer.evaluation.budget_curves import add_parser as add_budget_curves
 from trainer.evaluation.paper_tables import add_parser as add_tables
 from trainer.evaluation.readme_tables import add_parser as add_readme_tables
 from trainer.evaluation.record_handovers import add_parser as add_handovers
+from trainer.evaluation.robustness import add_parser as add_robustness
 from trainer.evaluation.stage_angles import add_parser as add_stage_angles
 from trainer.evaluation.start_poses import add_parser as add_start_poses
 from trainer.her.config import TrainConfig
@@ -141,6 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_stage_angles(sub)
     add_handovers(sub)
     add_readme_tables(sub)
+    add_robustness(sub)
     add_pack(sub)
     return parser
 

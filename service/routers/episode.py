@@ -48,6 +48,7 @@ def to_request(body: EpisodeBody, state: ServiceState, record: str | None = None
         policy=body.policy, mode=body.mode, split_large=body.split_large,
         steps_per_stage=body.steps_per_stage, seed=body.seed,
         record=record or body.record, budget=body.budget, tilted_stages=body.tilted_stages,
+        perturbation=None if body.perturbation is None else body.perturbation.model_dump(),
     )
     try:
         state.jobs.check(request)

@@ -14,7 +14,7 @@ import threading
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
-from trainer.chain.driver import drive
+from trainer.chain.driver import EpisodeGen, drive
 from trainer.chain.episodes import episode
 from trainer.chain.planner import Planner, select_handover, select_primitives, select_tilted
 from trainer.chain.request import (
@@ -84,8 +84,7 @@ class Executor:
             chunk = requests[i:i + self.max_batch]
             envs = self._take_envs(len(chunk))
             try:
-                out += drive([episode(env, req, self.planner, self._model_for(req),
-                                      self.tilted_policy(req.tilted_stages))
+                out += drive([self._episode(env, req)
                               for env, req in zip(envs, chunk, strict=True)])
             finally:
                 with self._lock:
@@ -140,6 +139,14 @@ class Executor:
             hits = [p for p in self.models.values() if name in (p.task, p.name)]
             policy = hits[0] if len(hits) == 1 else None
         return policy
+
+    def _episode(self, env: HandRotateEnv, request: EpisodeRequest) -> EpisodeGen:
+        """The episode's generator, its env set to the request's perturbation first (a
+        pooled env keeps no earlier request's): the reset, at the first step, settles
+        under it."""
+        env.set_perturbation(request.perturbation_spec())
+        return episode(env, request, self.planner, self._model_for(request),
+                       self.tilted_policy(request.tilted_stages))
 
     def _model_for(self, request: EpisodeRequest) -> Policy | None:
         return None if request.policy == CHAINED else self.end_to_end(request.policy)

@@ -6,12 +6,13 @@ tables, an HTTP client) builds and checks requests without MuJoCo or torch.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
+from trainer.hand.perturbation import Perturbation, PerturbationError
 from trainer.rotation.decompose import SEQUENCES
 from trainer.rotation.quaternion import Quat
 from trainer.rotation.validation import RequestError, check_quaternion, davenport_axes
@@ -85,6 +86,9 @@ class EpisodeRequest:
     chain-aware variant when loaded, else the primitive; "plain": always the primitive, the
     paper's chain; or the name of a loaded end-to-end model, which then runs every axis's
     tilted stages (and the others stay on the primitives)."""
+    perturbation: Perturbation | Mapping[str, Any] | None = None
+    """Latency, noise and physics off nominal for this episode (``trainer.hand.perturbation``:
+    a spec or a mapping of its fields); None, the nominal simulator."""
 
     def validate(self) -> None:
         """Refuse anything that would be unbounded work or an ambiguous episode."""
@@ -122,6 +126,17 @@ class EpisodeRequest:
             raise RequestError("tilted_stages", f"tilted_stages must be '{AUTO_TILTED}', "
                                                 f"'{AWARE_TILTED}', '{PLAIN_TILTED}' or a "
                                                 f"model's name")
+        self.perturbation_spec()
+
+    def perturbation_spec(self) -> Perturbation | None:
+        """``perturbation`` as a checked spec (RequestError names the key at fault)."""
+        try:
+            return Perturbation.coerce(self.perturbation)
+        except PerturbationError as exc:
+            name = "perturbation" if exc.field is None else f"perturbation.{exc.field}"
+            raise RequestError(name, f"perturbation: {exc.message}") from None
+        except TypeError as exc:  # e.g. a mapping given as a list of pairs
+            raise RequestError("perturbation", f"perturbation: {exc}") from None
 
     @property
     def total_budget(self) -> int:

@@ -22,6 +22,7 @@ JOINT_QVEL = slice(N_JOINTS, 2 * N_JOINTS)
 CUBE_QVEL = slice(2 * N_JOINTS, 2 * N_JOINTS + 6)
 CUBE_POSE = slice(2 * N_JOINTS + 6, OBS_DIM)
 CUBE_POSITION = slice(CUBE_POSE.start, CUBE_POSE.start + 3)
+CUBE_QUAT = slice(CUBE_POSITION.stop, OBS_DIM)
 GOAL_QUAT = slice(3, GOAL_DIM)
 """A goal (and an achieved goal) is the cube's position (ignored by every task), then
 its quaternion."""

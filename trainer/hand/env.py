@@ -36,10 +36,18 @@ And ``handover`` (task ``rotate-y-handover``), for a one-axis task: the hand and
 as a recorded chained episode handed them to a stage about that axis (``trainer.hand.
 handovers``): fingers where the previous stage left them, not at a settled reset. The goal
 is a uniform turn about the axis from that start.
+
+Perturbations (``trainer.hand.perturbation``, ``set_perturbation``): action latency, noise
+on the observation and the action, and the cube's friction and mass, the hand's damping and
+gains off nominal. Training's workers, the evaluation and the service all step this env, so
+a spec acts the same everywhere; the identity spec (the default) takes the unperturbed code
+path, bit for bit.
 """
 
 from __future__ import annotations
 
+from collections import deque
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +66,7 @@ from trainer.hand.constants import (
     ACTION_DIM,
     CUBE_POSE,
     CUBE_POSITION,
+    CUBE_QUAT,
     CUBE_QVEL,
     DROP_HEIGHT,
     GOAL_QUAT,
@@ -70,6 +79,13 @@ from trainer.hand.constants import (
     task_spec,
 )
 from trainer.hand.handovers import Bank, default_bank, load_bank
+from trainer.hand.perturbation import (
+    IDENTITY,
+    NOISE_STREAM,
+    SUBSTEP_S,
+    SUBSTEPS,
+    Perturbation,
+)
 from trainer.rotation.quaternion import quat_from_axis_angle, quat_mul, within_threshold
 
 
@@ -100,6 +116,13 @@ class HandRotateEnv(MujocoHandBlockEnv):
             start = "yaw"
         self.goal_mode = goal_mode
         self.start = start
+        # perturbation state first: the parent's __init__ reads an observation
+        self._perturbation = IDENTITY
+        self._plain = True  # the identity: today's code path, bit for bit
+        self._obs_noise = False
+        self._noise_rng = np.random.default_rng(NOISE_STREAM)
+        self._pending: deque[np.ndarray] = deque()  # delayed ctrl, oldest first
+        self._scratch: mujoco.MjData | None = None
         self._start_quat = np.array([1.0, 0.0, 0.0, 0.0])
         self.handovers: Bank | None = None
         if start == "handover":
@@ -122,6 +145,10 @@ class HandRotateEnv(MujocoHandBlockEnv):
             width=width,
             height=height,
         )
+        if self.n_substeps != SUBSTEPS or self.model.opt.timestep != SUBSTEP_S:
+            raise RuntimeError(f"the hand model steps {self.n_substeps} x "
+                               f"{self.model.opt.timestep} s; trainer.hand.perturbation "
+                               f"assumes {SUBSTEPS} x {SUBSTEP_S} s")
 
     # ------------------------------------------------------------------ fast paths
     def _env_setup(self, initial_qpos: dict) -> None:
@@ -144,6 +171,20 @@ class HandRotateEnv(MujocoHandBlockEnv):
         self._ctrl_lo, self._ctrl_hi = lo, hi
         self._ctrl_center = (hi + lo) / 2.0
         self._ctrl_half = (hi - lo) / 2.0
+        # what a perturbation scales, and the nominal values it scales from
+        self._cube_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "object")
+        self._cube_geoms = np.flatnonzero(model.geom_bodyid == self._cube_body)
+        self._cube_priority = int(model.geom_priority.max()) + 1
+        self._nominal = {
+            "friction": model.geom_friction[self._cube_geoms].copy(),
+            "priority": model.geom_priority[self._cube_geoms].copy(),
+            "mass": float(model.body_mass[self._cube_body]),
+            "inertia": model.body_inertia[self._cube_body].copy(),
+            "damping": model.dof_damping[self._robot_qvel_idx].copy(),
+            "kp": model.actuator_gainprm[:, 0].copy(),
+            "bias": model.actuator_biasprm[:, 1].copy(),
+        }
+        self._scales = IDENTITY.model_scales
 
     def _get_obs(self) -> dict[str, np.ndarray]:
         qpos, qvel = self.data.qpos, self.data.qvel
@@ -151,29 +192,125 @@ class HandRotateEnv(MujocoHandBlockEnv):
         observation = np.concatenate(
             [qpos[self._robot_qpos_idx], qvel[self._robot_qvel_idx], qvel[self._obj_qvel], achieved]
         )
+        if self._obs_noise:
+            observation = self._noisy(observation)
         return {
             "observation": observation,
             "achieved_goal": achieved.copy(),
             "desired_goal": self.goal.ravel().copy(),
         }
 
+    def _ctrl_for(self, action: np.ndarray) -> np.ndarray:
+        return np.clip(self._ctrl_center + action * self._ctrl_half, self._ctrl_lo, self._ctrl_hi)
+
     def _set_action(self, action: np.ndarray) -> None:
-        ctrl = self._ctrl_center + action * self._ctrl_half
-        self.data.ctrl[:] = np.clip(ctrl, self._ctrl_lo, self._ctrl_hi)
+        self.data.ctrl[:] = self._ctrl_for(action)
 
     def step(self, action: np.ndarray
              ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"action must have shape ({ACTION_DIM},), got {action.shape}")
-        self._set_action(np.clip(action, -1.0, 1.0))
-        mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+        if self._plain:
+            self._set_action(np.clip(action, -1.0, 1.0))
+            mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+        else:
+            self._perturbed_step(action)
         if self.render_mode == "human":
             self.render()
         obs = self._get_obs()
         success = float(within_threshold(obs["achieved_goal"][GOAL_QUAT], self.goal[GOAL_QUAT]))
         info = {"is_success": success}
         return obs, success - 1.0, False, False, info
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Upstream's reset; a seeded one also seeds the perturbation noises (their own
+        stream: the start and goal a seed draws are the same under every perturbation)."""
+        if seed is not None:
+            self._noise_rng = np.random.default_rng([int(seed), NOISE_STREAM])
+        self._pending.clear()
+        return super().reset(seed=seed, options=options)
+
+    # ------------------------------------------------------------------ perturbations
+    @property
+    def perturbation(self) -> Perturbation:
+        """The spec in force (``IDENTITY`` unless ``set_perturbation`` said otherwise)."""
+        return self._perturbation
+
+    def set_perturbation(self, spec: Perturbation | Mapping[str, Any] | None) -> None:
+        """Apply ``spec`` (None: the identity) from now on; call it before a reset so the
+        episode settles under it. The model's scaled quantities are always written from
+        their nominal values, so specs do not compound and the identity restores the model
+        bit for bit; queued delayed actions are dropped."""
+        spec = Perturbation.coerce(spec) or IDENTITY
+        if spec.is_identity:
+            spec = IDENTITY
+        self._pending.clear()
+        if spec.model_scales != self._scales:
+            self._scale_model(spec)
+        self._perturbation = spec
+        self._plain = spec.is_identity
+        self._obs_noise = spec.has_obs_noise
+
+    def _scale_model(self, spec: Perturbation) -> None:
+        model, nominal = self.model, self._nominal
+        friction, mass, damping, kp = spec.model_scales
+        geoms = self._cube_geoms
+        model.geom_friction[geoms] = nominal["friction"] * friction
+        # a contact takes the larger friction of its geoms unless their priorities differ:
+        # then the higher one's (the cube's)
+        model.geom_priority[geoms] = (nominal["priority"] if friction == 1.0
+                                      else self._cube_priority)
+        model.dof_damping[self._robot_qvel_idx] = nominal["damping"] * damping
+        model.actuator_gainprm[:, 0] = nominal["kp"] * kp
+        model.actuator_biasprm[:, 1] = nominal["bias"] * kp
+        if mass != self._scales[1]:
+            model.body_mass[self._cube_body] = nominal["mass"] * mass
+            model.body_inertia[self._cube_body] = nominal["inertia"] * mass
+            # dof_M0, invweight0, subtreemass follow the mass only through mj_setConst;
+            # it overwrites the state of the data it is given, so a scratch one
+            if self._scratch is None:
+                self._scratch = mujoco.MjData(model)
+            mujoco.mj_setConst(model, self._scratch)
+        self._scales = spec.model_scales
+
+    def _perturbed_step(self, action: np.ndarray) -> None:
+        """One env step under the spec: action noise, then the delay (see
+        ``trainer.hand.perturbation``)."""
+        spec = self._perturbation
+        if spec.action_std > 0.0:
+            action = action + self._noise_rng.normal(0.0, spec.action_std, ACTION_DIM)
+        ctrl = self._ctrl_for(np.clip(action, -1.0, 1.0))
+        steps, sub = spec.delay_steps, spec.delay_substeps
+        if steps == 0 and sub == 0:
+            self.data.ctrl[:] = ctrl
+            mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+            return
+        self._pending.append(ctrl)
+        if len(self._pending) <= steps:  # nothing due this step: the held ctrl acts
+            mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
+            return
+        if sub:
+            mujoco.mj_step(self.model, self.data, nstep=sub)
+        self.data.ctrl[:] = self._pending.popleft()
+        mujoco.mj_step(self.model, self.data, nstep=self.n_substeps - sub)
+
+    def _noisy(self, observation: np.ndarray) -> np.ndarray:
+        """The observation with the spec's sensor noise (drawn group by group, in order)."""
+        spec, rng = self._perturbation, self._noise_rng
+        for std, part in ((spec.obs_qpos_std, JOINT_QPOS), (spec.obs_qvel_std, JOINT_QVEL),
+                          (spec.obs_cube_pos_std, CUBE_POSITION)):
+            if std > 0.0:
+                observation[part] += rng.normal(0.0, std, part.stop - part.start)
+        if spec.obs_cube_quat_std > 0.0:
+            rotvec = rng.normal(0.0, spec.obs_cube_quat_std, 3)
+            angle = float(np.linalg.norm(rotvec))
+            if angle > 0.0:
+                quat = observation[CUBE_QUAT]
+                turned = quat_mul(quat_from_axis_angle(rotvec, angle), quat)
+                observation[CUBE_QUAT] = turned / np.linalg.norm(turned)
+        return observation
 
     # ------------------------------------------------------------ goal and metric
     def _is_success(self, achieved_goal: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
@@ -270,6 +407,7 @@ class HandRotateEnv(MujocoHandBlockEnv):
         q = np.asarray(quat, dtype=np.float64)
         self.data.qpos[self._obj_qpos.start + 3 : self._obj_qpos.stop] = q / np.linalg.norm(q)
         self.data.qvel[self._obj_qvel] = 0.0
+        self._pending.clear()  # the hand is put at rest: no action is on its way
         self._settle()
 
     def bind_render_context(self) -> None:
