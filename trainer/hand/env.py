@@ -238,11 +238,15 @@ class HandRotateEnv(MujocoHandBlockEnv):
         """The spec in force (``IDENTITY`` unless ``set_perturbation`` said otherwise)."""
         return self._perturbation
 
-    def set_perturbation(self, spec: Perturbation | Mapping[str, Any] | None) -> None:
+    def set_perturbation(self, spec: Perturbation | Mapping[str, Any] | None,
+                         noise_seed: int | None = None) -> None:
         """Apply ``spec`` (None: the identity) from now on; call it before a reset so the
         episode settles under it. The model's scaled quantities are always written from
         their nominal values, so specs do not compound and the identity restores the model
-        bit for bit; queued delayed actions are dropped."""
+        bit for bit; queued delayed actions are dropped. ``noise_seed`` reseeds the noise
+        generator (else a seeded reset does)."""
+        if noise_seed is not None:
+            self._noise_rng = np.random.default_rng([int(noise_seed), NOISE_STREAM])
         spec = Perturbation.coerce(spec) or IDENTITY
         if spec.is_identity:
             spec = IDENTITY

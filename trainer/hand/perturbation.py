@@ -37,6 +37,9 @@ The noises come from the env's own generator, seeded by each seeded reset (and o
 continuing), never from the env's start-and-goal generator: a seed gives the same start and
 goal under every spec, and the same noise under the same spec.
 
+Training (``TrainConfig.perturb``, ``--perturb``) draws a spec per exploring episode with
+``draw_training``; its test episodes stay nominal.
+
 Standard library and numpy only, so a request and the service's schema check a spec
 without MuJoCo.
 """
@@ -47,6 +50,8 @@ import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
+
+import numpy as np
 
 SUBSTEPS = 20
 """MuJoCo substeps per env step (upstream's ``n_substeps``; the env checks its model)."""
@@ -196,6 +201,32 @@ IDENTITY = Perturbation()
 IDENTITY_VALUES = asdict(IDENTITY)
 
 
+TRAINING_DELAY_SUBSTEPS = (0, 2 * SUBSTEPS)
+"""Training's latency (``--perturb``): a whole number of substeps, uniform from none to two
+env steps (80 ms) and every substep between."""
+TRAINING_NOISE: dict[str, float] = {
+    "obs_qpos_std": 0.015, "obs_qvel_std": 0.015, "obs_cube_pos_std": 0.015,
+    "obs_cube_quat_std": 0.03, "action_std": 0.075,
+}
+"""Training's noise stds, each uniform from 0 to this: half again the suite's values."""
+TRAINING_SCALES: dict[str, tuple[float, float]] = {
+    "friction_scale": (0.6, 1.5), "mass_scale": (0.6, 1.6), "damping_scale": (0.8, 1.4),
+    "kp_scale": (0.75, 1.25),
+}
+"""Training's physics scales, each log-uniform over its range, which holds the suite's."""
+
+
+def draw_training(rng: np.random.Generator) -> Perturbation:
+    """One training episode's perturbation (``--perturb``): every kind at once, each drawn
+    from its training range (``TRAINING_*``), in a fixed order."""
+    lo, hi = TRAINING_DELAY_SUBSTEPS
+    steps, sub = divmod(int(rng.integers(lo, hi + 1)), SUBSTEPS)
+    noise = {k: float(rng.uniform(0.0, top)) for k, top in TRAINING_NOISE.items()}
+    scales = {k: float(np.exp(rng.uniform(np.log(a), np.log(b))))
+              for k, (a, b) in TRAINING_SCALES.items()}
+    return Perturbation(delay_steps=steps, delay_substeps=sub, **noise, **scales)
+
+
 def field_specs() -> dict[str, dict[str, Any]]:
     """name -> {type, default, min, max, unit, help}: what a schema (the service's) needs."""
     return {f.name: {"type": "integer" if f.type in ("int", int) else "number",
@@ -208,7 +239,10 @@ __all__ = [
     "STEP_S",
     "SUBSTEPS",
     "SUBSTEP_S",
+    "TRAINING_NOISE",
+    "TRAINING_SCALES",
     "Perturbation",
     "PerturbationError",
+    "draw_training",
     "field_specs",
 ]

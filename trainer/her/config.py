@@ -66,6 +66,14 @@ class TrainConfig:
         metadata={"help": "score a dropped cube -1 whatever its relabelled goal "
                           "(trainer.her.replay.dropped_fail)"},
     )
+    perturb: bool = field(
+        default=False,
+        metadata={"help": "train through a real hand's latency and errors: every exploring "
+                          "episode draws a perturbation (action delay 0-2 steps and the "
+                          "substeps between, observation and action noise, cube friction and "
+                          "mass, joint damping, actuator kp; trainer.hand.perturbation."
+                          "draw_training); test episodes stay nominal"},
+    )
     checkpoint_every_s: float = 300.0
     snapshot_every: int = field(
         default=1_000_000, metadata={"help": "keep the policy every this many env steps (0: off)"},

@@ -44,6 +44,8 @@ class RolloutSpec:
     noise_eps: float
     random_eps: float
     symmetric: bool = False
+    perturb: bool = False
+    """Each exploring episode under a drawn perturbation (``TrainConfig.perturb``)."""
 
 
 Actor = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -119,6 +121,8 @@ class EnvWorker:
         for i, env in enumerate(self.test_envs):
             env.reset(seed=spec.seed * 10_007 + 5_003 + index * 101 + i)
         self.rng = np.random.default_rng([spec.seed, 77, index])
+        # its own stream: exploration draws what it draws with or without --perturb
+        self.perturb_rng = np.random.default_rng([spec.seed, 41, index])
         self.actor = Actor(spec.hidden, spec.layers)
 
     def policy(self, weights: dict[str, np.ndarray], stats: dict[str, np.ndarray]) -> Actor:
@@ -148,6 +152,8 @@ class EnvWorker:
     def rollout(self, weights: dict[str, np.ndarray],
                 stats: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         """One exploring episode per train env: a cycle's share of episodes."""
+        if self.spec.perturb:
+            self.perturb_envs()
         return run_episodes(self.envs, self.policy(weights, stats), self.spec.T, self.explore)
 
     def test(self, weights: dict[str, np.ndarray], stats: dict[str, np.ndarray],
@@ -159,15 +165,30 @@ class EnvWorker:
         return {k: np.concatenate([r[k] for r in results])[:n]
                 for k in ("success", "angle_error")}
 
+    def perturb_envs(self) -> None:
+        """A drawn perturbation (``trainer.hand.perturbation.draw_training``) and noise seed
+        for each train env's next episode, from ``perturb_rng`` alone: the worker's state
+        stays its RNGs'."""
+        from trainer.hand.perturbation import draw_training
+
+        for env in self.envs:
+            spec = draw_training(self.perturb_rng)
+            env.set_perturbation(spec, noise_seed=int(self.perturb_rng.integers(2**62)))
+
     def get_rng(self) -> dict[str, Any]:
         """Every RNG state of the worker (JSON-able): its whole state between requests."""
-        return {"rng": self.rng.bit_generator.state,
-                "envs": [e.np_random.bit_generator.state for e in self.envs],
-                "test_envs": [e.np_random.bit_generator.state for e in self.test_envs]}
+        state = {"rng": self.rng.bit_generator.state,
+                 "envs": [e.np_random.bit_generator.state for e in self.envs],
+                 "test_envs": [e.np_random.bit_generator.state for e in self.test_envs]}
+        if self.spec.perturb:
+            state["perturb"] = self.perturb_rng.bit_generator.state
+        return state
 
     def set_rng(self, state: dict[str, Any]) -> bool:
         """Put the worker back into a state ``get_rng`` returned."""
         self.rng.bit_generator.state = state["rng"]
+        if "perturb" in state:
+            self.perturb_rng.bit_generator.state = state["perturb"]
         for e, st in zip(self.envs, state["envs"], strict=True):
             e.np_random.bit_generator.state = st
         for e, st in zip(self.test_envs, state["test_envs"], strict=True):

@@ -151,7 +151,7 @@ class Trainer:
         cfg = self.cfg
         spec = RolloutSpec(cfg.task, cfg.start, cfg.n_envs, cfg.seed, cfg.episode_steps,
                            cfg.hidden, cfg.layers, cfg.clip_obs, cfg.norm_clip,
-                           cfg.noise_eps, cfg.random_eps, cfg.symmetric)
+                           cfg.noise_eps, cfg.random_eps, cfg.symmetric, perturb=cfg.perturb)
         pool = make_pool(spec, cfg.n_workers, self.backend, self.address)
         bar = _Progress(cfg.total_steps, self.env_steps, self.progress_enabled)
         last_ckpt = time.monotonic()
