@@ -3,7 +3,8 @@
 ``--presets`` (the default): every named preset (``trainer.her.presets``) and a few
 in-between configs train RotateZ for the same env steps in this one process,
 interleaved round by round; each prints env steps/s, updates/s and samples/s,
-and its env-steps/s ratio to ``faithful``. ``--sb3`` runs the comparison below.
+and its env-steps/s ratio to the first config run (``faithful`` when all run). ``--sb3`` runs
+the comparison below.
 
 Both sides train on RotateZ with the same networks (3x256), batch size (256)
 and gradient steps per env step (40 per 200, baselines' ratio), for a fixed
@@ -41,8 +42,11 @@ CONFIGS: dict[str, dict] = {
     "fast40": {"preset": "fast40"},
     # the shipped runs' regime on a CPU without native bf16 (--no-bf16), where the learner
     # sets the pace: does a second torch thread for it pay beside the two env workers?
-    "fast40-sym fp32": {"preset": "fast40-sym", "bf16": False},
-    "fast40-sym fp32 2 threads": {"preset": "fast40-sym", "bf16": False, "torch_threads": 2},
+    "fast40-sym fp32": {"preset": "fast40-sym", "bf16": False, "learner_threads": 1},
+    "fast40-sym fp32 2 threads": {"preset": "fast40-sym", "bf16": False, "torch_threads": 2,
+                                  "learner_threads": 1},
+    # the actor's update beside the next critic update (the same numbers, DDPGLearner.update_many)
+    "fast40-sym fp32 pipelined": {"preset": "fast40-sym", "bf16": False, "learner_threads": 2},
 }
 
 
@@ -94,7 +98,7 @@ def run_sb3(steps: int, threads: int) -> float:
 def compare_presets(steps: int, rounds: int, only: list[str] | None = None) -> None:
     from trainer.her.presets import preset_config
 
-    names = ["faithful", *[n for n in only if n != "faithful"]] if only else list(CONFIGS)
+    names = only if only else list(CONFIGS)
     unknown = set(names) - set(CONFIGS)
     if unknown:
         raise SystemExit(f"unknown configs {sorted(unknown)}; known: {list(CONFIGS)}")
@@ -105,8 +109,8 @@ def compare_presets(steps: int, rounds: int, only: list[str] | None = None) -> N
             times[name].append(run_config(steps, **dict(over)))
         print(f"round {r}: " + ", ".join(f"{n} {t[-1]:.1f} s" for n, t in times.items()),
               flush=True)
-    base = steps / statistics.median(times["faithful"])
-    print(f"\n{'config':>18} {'env steps/s':>12} {'x faithful':>11} {'updates/s':>10} "
+    base = steps / statistics.median(times[names[0]])
+    print(f"\n{'config':>26} {'env steps/s':>12} {'x first':>8} {'updates/s':>10} "
           f"{'samples/s':>10}")
     for name, over in configs.items():
         over = dict(over)
@@ -114,7 +118,7 @@ def compare_presets(steps: int, rounds: int, only: list[str] | None = None) -> N
         wall = statistics.median(times[name])
         cycles = steps // (cfg.n_envs * cfg.episode_steps)
         updates = cycles * cfg.n_batches
-        print(f"{name:>18} {steps / wall:>12.0f} {steps / wall / base:>10.2f}x "
+        print(f"{name:>26} {steps / wall:>12.0f} {steps / wall / base:>7.2f}x "
               f"{updates / wall:>10.1f} {updates * cfg.batch_size / wall:>10.0f}")
     print(f"(median of {rounds} interleaved rounds, {steps} env steps each, RotateZ)")
 
@@ -124,7 +128,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=16000)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--configs", default=None,
-                    help="comma-separated names of CONFIGS to run (faithful always runs)")
+                    help="comma-separated names of CONFIGS to run; ratios are to the first")
     ap.add_argument("--sb3", action="store_true", help="ours (faithful) against SB3 instead")
     ap.add_argument("--sb3-threads", type=int, default=1)
     args = ap.parse_args()

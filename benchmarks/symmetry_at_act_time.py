@@ -17,7 +17,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from trainer.evaluation.held_out import EVAL_SEED_BASE
+from trainer.evaluation.held_out import SELECTION_SEED_BASE
 
 
 def _run(model: str, seeds: list[int], symmetric: bool) -> list[float]:
@@ -46,7 +46,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    seeds = list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + args.episodes))
+    seeds = list(range(SELECTION_SEED_BASE, SELECTION_SEED_BASE + args.episodes))
     parts = [seeds[i::args.workers] for i in range(args.workers)]
     with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn")) as ex:
         for model in args.models:

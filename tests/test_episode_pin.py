@@ -47,6 +47,11 @@ CI runs on) twice, equal: with the code and this file of commit 2f5da34, before 
 and ``tilted_stages`` took their z-y-z and ``aware`` defaults, and with the change. So from
 then on the test runs in CI too."""
 
+READOUT_FIELDS = ("readout", "held_steps", "paper_success")
+"""What the strict read-out (#36) added to every ``/episode`` answer, left out of the hash:
+with them out, the hash recorded before it still holds, so the read-out changed no
+trajectory, stage or ``success`` of these episodes (their budgets are too short to hold a
+goal 25 steps, as they were too short to reach one)."""
 EULER = {"euler": {"sequence": "zxz", "angles": [0.4, 0.6, -0.3]}}
 RECORDED_DEFAULTS: dict[str, Any] = {"sequence": "auto", "tilted_stages": "auto"}
 """``/episode``'s defaults when the hash was recorded, sent with every episode below that
@@ -102,6 +107,8 @@ def _answers(models_dir: Path, episodes: list[dict[str, Any]],
                 answer = response.json()
                 answer.pop("elapsed_s")
                 answer.pop("recomposition_error", None)  # /decompose's: see the docstring
+                for name in READOUT_FIELDS:  # added after the hash: tests/test_readout.py
+                    answer.pop(name, None)
                 out.append(answer)
     return out
 

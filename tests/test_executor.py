@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from trainer.chain.episodes import (
-    HOLD_STEPS,
     MAX_ATTEMPTS,
+    STAGE_HOLD_STEPS,
     STALL_GAIN,
     STALL_MIN_STEPS,
     STALL_WINDOW,
@@ -279,7 +279,8 @@ def test_a_stage_with_hold_ends_once_its_goal_has_held(models):
     obs = env.reset(seed=0)[0]["observation"]
     here = env.cube_pose()[3:]
     policy = models["rotate-z"]
-    run = Run(env, Trace("summary"))
+    # the episode's target lies elsewhere: these stages aim at intermediate goals
+    run = Run(env, Trace("summary"), quat_mul(quat_from_axis_angle("x", 2.0), here))
 
     def drive(stage):
         request = next(stage)
@@ -291,11 +292,12 @@ def test_a_stage_with_hold_ends_once_its_goal_has_held(models):
             return done.value[:2]
 
     # already at its goal: it ends after three steps held
-    assert drive(run.stage(policy, here, 50, obs, hold=HOLD_STEPS)) == (HOLD_STEPS, False)
+    held = drive(run.stage(policy, here, 50, obs, hold=STAGE_HOLD_STEPS))
+    assert held == (STAGE_HOLD_STEPS, False)
     far = quat_mul(quat_from_axis_angle("z", 2.5), here)
     obs = env.observation()["observation"]
     # an untrained policy never holds a goal 2.5 rad away: every step is spent
-    assert drive(run.stage(policy, far, 20, obs, hold=HOLD_STEPS)) == (20, False)
+    assert drive(run.stage(policy, far, 20, obs, hold=STAGE_HOLD_STEPS)) == (20, False)
     env.close()
 
 
@@ -308,7 +310,8 @@ def test_a_converging_stage_that_stalls_ends_and_leaves_its_steps(models):
     def still(hold):
         obs = env.reset(seed=1)[0]["observation"]
         goal = quat_mul(quat_from_axis_angle("z", 0.8), env.cube_pose()[3:])
-        stage, errors = Run(env, Trace("summary")).stage(policy, goal, 100, obs, hold), []
+        run = Run(env, Trace("summary"), goal)  # the stage aims at the episode's target
+        stage, errors = run.stage(policy, goal, 100, obs, hold), []
         next(stage)
         while True:
             try:
@@ -318,7 +321,7 @@ def test_a_converging_stage_that_stalls_ends_and_leaves_its_steps(models):
             finally:  # the step just taken, the last one too
                 errors.append(float(angle_between(env.cube_pose()[3:], goal)))
 
-    (used, dropped), errors = still(HOLD_STEPS)
+    (used, dropped), errors = still(STAGE_HOLD_STEPS)
     assert not dropped and STALL_MIN_STEPS <= used < 100 and len(errors) == used
     best_before = min(errors[:used - STALL_WINDOW])
     assert min(errors[used - STALL_WINDOW:]) > best_before - STALL_GAIN  # no progress at the end

@@ -38,6 +38,40 @@ def test_bf16_update_moves_the_weights_like_fp32():
         assert got[k].dtype == torch.float32  # the weights stay fp32 under autocast
 
 
+def _cycle(learner_threads: int, n: int = 5) -> tuple[DDPGLearner, list[tuple[float, float]]]:
+    learner = DDPGLearner(TrainConfig(hidden=64, adam="fused", learner_threads=learner_threads))
+    batches = (synthetic_batch(512, seed=i) for i in range(n))  # drawn lazily, as in training
+    return learner, learner.update_many(batches)
+
+
+def test_pipelined_actor_steps_compute_exactly_the_sequential_updates():
+    """The actor's step k beside the critic's step k+1: every weight, moment and loss the same
+    bit for bit as critic k, actor k, critic k+1, ... on one thread."""
+    ref, ref_losses = _cycle(1)
+    got, losses = _cycle(2)
+    assert losses == ref_losses
+    ref_state, got_state = ref.state_tensors(), got.state_tensors()
+    assert ref_state.keys() == got_state.keys()
+    for k in ref_state:
+        assert torch.equal(got_state[k], ref_state[k]), k
+    # and the pipelined cycle did move both networks (a test that could fail)
+    fresh = DDPGLearner(TrainConfig(hidden=64, adam="fused")).state_tensors()
+    assert not torch.equal(fresh["actor.net.0.weight"], got_state["actor.net.0.weight"])
+    assert not torch.equal(fresh["critic.net.0.weight"], got_state["critic.net.0.weight"])
+
+
+def test_update_is_one_step_of_update_many():
+    one = DDPGLearner(TrainConfig(hidden=64))
+    many = DDPGLearner(TrainConfig(hidden=64))
+    batch = synthetic_batch(256, seed=3)
+    assert one.update(batch) == many.update_many([batch])[0]
+
+
+def test_learner_threads_beyond_two_are_refused():
+    with pytest.raises(ValueError, match="learner_threads must be 1 or 2"):
+        TrainConfig(learner_threads=3)
+
+
 def test_unknown_adam_is_refused():
     with pytest.raises(ValueError, match="adam must be one of"):
         TrainConfig(adam="lion")

@@ -8,9 +8,16 @@ import json
 import numpy as np
 
 from trainer.cli import main
-from trainer.evaluation.held_out import ANGLE_BINS, binned_report, evaluate_policy
+from trainer.evaluation.held_out import (
+    ANGLE_BINS,
+    REPORT_SEED_BASE,
+    SELECTION_SEED_BASE,
+    binned_report,
+    evaluate_policy,
+)
 from trainer.evaluation.ship import ship
 from trainer.policy import Policy, read_manifest, save_untrained
+from trainer.readout import READOUT
 
 
 def test_binned_report_puts_every_episode_in_one_bin():
@@ -46,6 +53,12 @@ def test_ship_keeps_the_better_policy(tmp_path, monkeypatch):
     shipped = read_manifest(run)
     assert shipped["sha256"] == first["candidate"]["sha256"]
     assert shipped["evaluations"]["rotate-z"]["bins"], "the shipped manifest carries its report"
+    # chosen on the selection seeds, its figure measured on report seeds that chose nothing
+    chose, report = shipped["selection_evaluations"]["rotate-z"], shipped["evaluations"]["rotate-z"]
+    assert chose["seeds"] == [SELECTION_SEED_BASE, SELECTION_SEED_BASE + 3]
+    assert report["seeds"] == [REPORT_SEED_BASE, REPORT_SEED_BASE + 3]
+    assert report["readout"] == chose["readout"] == READOUT
+    assert first["report"]["seeds"] == report["seeds"]
     Policy.load(run)  # loadable, hash checked
     # an equally good candidate with a larger error is not shipped: make the comparison decide
     import trainer.evaluation.ship as ship_mod
@@ -58,7 +71,7 @@ def test_ship_keeps_the_better_policy(tmp_path, monkeypatch):
         rate, err = results.get(sha, (0.5, 0.9))
         return {"task": "rotate-z", "sha256": sha, "success_rate": rate, "episodes": episodes,
                 "mean_angle_error": err, "seeds": [seed_base, seed_base + episodes - 1],
-                "bins": [], "drop_rate": 0.0}
+                "bins": [], "drop_rate": 0.0, "readout": READOUT}
 
     monkeypatch.setattr(ship_mod, "evaluate_policy", fake_eval)
     monkeypatch.setattr(ship_mod, "_recorded", lambda *a: None)
@@ -111,7 +124,8 @@ def test_a_later_snapshot_that_measures_better_ships_in_place_of_the_candidate(
         seen.append(h)
         return {"task": "rotate-z", "sha256": h, "success_rate": rates.get(h, 0.5),
                 "episodes": episodes, "mean_angle_error": 0.1,
-                "seeds": [seed_base, seed_base + episodes - 1], "bins": [], "drop_rate": 0.0}
+                "seeds": [seed_base, seed_base + episodes - 1], "bins": [], "drop_rate": 0.0,
+                "readout": READOUT}
 
     monkeypatch.setattr(ship_mod, "evaluate_policy", fake_eval)
     monkeypatch.setattr(ship_mod, "_recorded", lambda *a: None)
@@ -145,7 +159,8 @@ def test_a_shipped_chain_aware_variant_is_replaced_only_when_asked(tmp_path, mon
         h = read_manifest(model_dir)["sha256"]
         return {"task": "rotate-z-tilted", "sha256": h, "success_rate": rates[h],
                 "episodes": episodes, "mean_angle_error": 0.1,
-                "seeds": [seed_base, seed_base + episodes - 1], "bins": [], "drop_rate": 0.0}
+                "seeds": [seed_base, seed_base + episodes - 1], "bins": [], "drop_rate": 0.0,
+                "readout": READOUT}
 
     monkeypatch.setattr(ship_mod, "evaluate_policy", fake_eval)
     monkeypatch.setattr(ship_mod, "_recorded", lambda *a: None)
@@ -153,7 +168,7 @@ def test_a_shipped_chain_aware_variant_is_replaced_only_when_asked(tmp_path, mon
     out = capsys.readouterr().out
     assert "chain-aware and the chain decides" in out
     assert read_manifest(run)["sha256"] == first
-    assert read_manifest(run / "candidate")["evaluations"]["rotate-z-tilted"]["success_rate"] \
-        == 0.9  # measured and recorded all the same
+    chosen_on = read_manifest(run / "candidate")["selection_evaluations"]["rotate-z-tilted"]
+    assert chosen_on["success_rate"] == 0.9  # measured and recorded all the same
     assert main(["ship", "--run", str(run), "--episodes", "2", "--replace-chain-aware"]) == 0
     assert read_manifest(run)["sha256"] == read_manifest(run / "candidate")["sha256"] != first

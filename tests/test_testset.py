@@ -112,3 +112,19 @@ def test_the_command_writes_a_second_draw_with_seeds_of_its_own(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "trainer.evaluation.testset", str(path),
                           "--seed", "-1"], capture_output=True, text=True)
     assert bad.returncode == 2 and "--seed" in bad.stderr
+
+
+def test_named_draws_are_disjoint_and_the_dev_draw_is_written_once(tmp_path, monkeypatch):
+    from trainer.evaluation.testset import DEFAULT_PATH, DRAWS, testset_path
+
+    monkeypatch.setenv("DAVENPORT_CACHE", str(tmp_path))
+    assert testset_path(None) == testset_path("test") == DEFAULT_PATH
+    dev = testset_path("dev")
+    assert dev.is_file() and dev.parent == tmp_path / "testsets"
+    stamp = dev.stat().st_mtime_ns
+    assert testset_path("dev") == dev and dev.stat().st_mtime_ns == stamp  # not redrawn
+    test_seeds = {c.seed for c in load_testset()}
+    dev_cases = load_testset(dev)
+    assert len(dev_cases) == len(test_seeds) and not test_seeds & {c.seed for c in dev_cases}
+    assert set(DRAWS) == {"test", "dev", "dev2"}
+    assert testset_path(tmp_path / "mine.npz") == tmp_path / "mine.npz"  # a path is a path

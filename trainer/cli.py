@@ -65,10 +65,15 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from trainer.evaluation.held_out import evaluate_policy, format_report, record_evaluation
+    from trainer.evaluation.held_out import (
+        SEED_RANGES,
+        evaluate_policy,
+        format_report,
+        record_evaluation,
+    )
 
     result = evaluate_policy(args.model, episodes=args.episodes, workers=args.workers,
-                             task=args.task)
+                             task=args.task, seed_base=SEED_RANGES[args.seeds])
     print(f"{args.model}: success {result['success_rate']:.3f} over {result['episodes']} episodes "
           f"on {result['task']}, mean final angle error {result['mean_angle_error']:.3f} rad "
           f"(seeds {result['seeds'][0]}..{result['seeds'][1]}, {result['wall_s']} s)")
@@ -84,6 +89,31 @@ def cmd_ship(args: argparse.Namespace) -> int:
     result = ship(args.run, episodes=args.episodes, workers=args.workers,
                   snapshots=args.snapshots, replace_chain_aware=args.replace_chain_aware)
     print(describe(result))
+    return 0
+
+
+def cmd_recipe(args: argparse.Namespace) -> int:
+    """Train one seed of a recipe to its budget (resumable), then ship its best checkpoint."""
+    from trainer.recipes import RECIPES, markdown, train_recipe
+    from trainer.stopping import EXIT_STOPPED
+
+    if args.list:
+        print(markdown())
+        return 0
+    if args.name is None:
+        raise ValueError(f"name a recipe ({', '.join(RECIPES)}) or pass --list")
+    result = train_recipe(args.name, args.seed, root=args.root, progress=not args.no_progress,
+                          backend=args.backend, address=args.address)
+    print(json.dumps(result))
+    if not result["finished"]:
+        return EXIT_STOPPED
+    if args.no_ship:
+        return 0
+    from trainer.evaluation.ship import describe, ship
+    from trainer.recipes import SHIP_SNAPSHOTS
+
+    print(describe(ship(result["run"], episodes=args.episodes, workers=args.workers,
+                        snapshots=SHIP_SNAPSHOTS)))
     return 0
 
 
@@ -121,6 +151,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--workers", type=int, default=1)
     e.add_argument("--task", default=None, help="another task than the checkpoint's own")
+    e.add_argument("--seeds", choices=("report", "selection"), default="report",
+                   help="the episodes: report (5,000,000 on: a figure to publish, chooses "
+                        "nothing) or selection (1,000,000 on: where ship chooses)")
     e.add_argument("--record", action="store_true", help="write the result into the manifest")
     e.set_defaults(func=cmd_evaluate)
 
@@ -135,6 +168,21 @@ def build_parser() -> argparse.ArgumentParser:
                         "that measures better on its own task; without it the chain decides "
                         "(measure both with paper-tables first)")
     s.set_defaults(func=cmd_ship)
+
+    r = sub.add_parser("recipe", help="train one seed of a model's recipe from scratch "
+                                      "(resumable), then ship its best checkpoint")
+    r.add_argument("name", nargs="?", default=None, help="the recipe: rotate-z, rotate-y, ...")
+    r.add_argument("--seed", type=int, default=0, help="which seed (0, 1, 2)")
+    r.add_argument("--root", default="models", help="runs go to ROOT/<name>/seed-<k>")
+    r.add_argument("--list", action="store_true", help="print the recipe table and exit")
+    r.add_argument("--no-ship", action="store_true", help="train only")
+    r.add_argument("--episodes", type=int, default=200, help="ship's episodes per contender")
+    r.add_argument("--workers", type=int, default=1, help="ship's evaluation workers")
+    r.add_argument("--no-progress", action="store_true", help="log lines instead of a bar")
+    r.add_argument("--backend", choices=BACKENDS, default="local",
+                   help="where the env workers run (as for train)")
+    r.add_argument("--address", default=None, help="Ray cluster address (as for train)")
+    r.set_defaults(func=cmd_recipe)
 
     add_tables(sub)
     add_budget_curves(sub)

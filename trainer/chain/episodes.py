@@ -29,11 +29,18 @@ a full chain's, unless the request says otherwise), so the comparison with the o
 loop chain is fair. A drop (``env.cube_dropped()``) ends the episode as a failure and
 is recorded: upstream never checks, so a cube on the floor at the right orientation
 would otherwise count as a success.
+
+Every mode is read the one way ``trainer.readout`` says: success is the cube within the
+bar of the final target, not dropped, for each of the episode's last ``HOLD_STEPS``
+steps. ``converge``, ``closed_loop`` and end-to-end stop as soon as the target has held
+that long (``Run.stop_when_held``); open loop runs its fixed stages and is read at their
+end. The record also keeps the paper's read-out (``paper_success``: the angle alone at
+the last step), labelled as such.
 """
 
 from __future__ import annotations
 
-from collections.abc import Generator
+from collections.abc import Callable, Generator
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
@@ -45,12 +52,14 @@ from trainer.chain.request import (
     AUTO_TILTED,
     CHAINED,
     END_TO_END,
+    MODES,
     EpisodeRecord,
     EpisodeRequest,
     StageRecord,
     unit_quaternion,
 )
 from trainer.hand.constants import ACTION_DIM
+from trainer.readout import READOUT, HoldCounter
 from trainer.rotation.decompose import Stage
 from trainer.rotation.quaternion import SUCCESS_THRESHOLD, angle_between, as_tuple, quat_mul
 
@@ -60,10 +69,14 @@ if TYPE_CHECKING:
 
 MAX_ATTEMPTS = 3
 """Closed-loop passes at most; the budget usually ends an episode first."""
-HOLD_STEPS = 3
-"""A converging stage ends once its goal has held within the success bar this many steps:
-long enough that a cube swinging through the goal does not count, short enough to leave
-most of a quick stage's budget to the next."""
+STAGE_HOLD_STEPS = 3
+"""A converging stage towards an intermediate goal ends once that goal has held within the
+success bar this many steps: long enough that a cube swinging through it does not count,
+short enough to leave most of a quick stage's budget to the next. A stage aimed at the
+final target instead runs until the target has held ``trainer.readout.HOLD_STEPS``, the
+episode's own read-out. (It is not the read-out: an episode is never scored on it.)"""
+AT_TARGET = 1e-6
+"""A stage goal this close (rad) to the final target is aimed at the target itself."""
 STALL_MIN_STEPS, STALL_WINDOW, STALL_GAIN = 30, 20, 0.01
 """A converging stage that has run 30 steps ends once 20 have passed without bringing the
 cube 0.01 rad closer to its goal than before. A primitive that stops short stays stopped:
@@ -111,27 +124,41 @@ class Trace:
 
 @dataclass
 class Run:
-    """One episode's env and what it has recorded so far."""
+    """One episode's env, its final target and what it has recorded so far."""
 
     env: HandRotateEnv
     trace: Trace
+    target: np.ndarray
+    stop_when_held: bool = True
+    """End the episode once the target has held ``HOLD_STEPS`` (every mode but open loop)."""
+    hold: HoldCounter = field(default_factory=HoldCounter)
+    """Steps in a row, up to now, within the bar of the final target: the read-out."""
     records: list[StageRecord] = field(default_factory=list)
     used: dict[str, str] = field(default_factory=dict)
     tilted: Policy | str = AUTO_TILTED
     """The request's ``tilted_stages``, resolved: "auto", "plain" or the model to run them."""
+
+    @property
+    def done(self) -> bool:
+        """The target has held long enough and this mode stops there."""
+        return self.stop_when_held and self.hold.held
 
     def stage(self, policy: Policy, goal: np.ndarray, steps: int, obs: np.ndarray,
               hold: int | None = None
               ) -> Generator[StepRequest, np.ndarray, tuple[int, bool, np.ndarray]]:
         """Up to ``steps`` env steps towards ``goal``; returns (steps used, dropped, obs).
 
-        With ``hold`` (``converge``), the stage also ends once the cube has been within the
-        success bar of ``goal`` for ``hold`` consecutive steps, or once it has stalled: run
+        Every step updates the read-out (``hold``, against the final target); the stage,
+        and with it the episode, ends once that has held where the mode stops there
+        (``done``). With ``hold`` (``converge``), a stage towards an intermediate goal also
+        ends once the cube has been within the success bar of ``goal`` for ``hold``
+        consecutive steps; any converging stage ends once it has stalled: run
         ``STALL_MIN_STEPS`` steps and not come ``STALL_GAIN`` closer than its best in the
         last ``STALL_WINDOW``. The rest of its steps go to later stages.
         """
         env = self.env
         env.set_goal(goal)
+        at_target = float(angle_between(goal, self.target)) < AT_TARGET
         held, best, best_at = 0, np.inf, 0
         for t in range(steps):
             action = yield policy, obs, env.goal.copy()
@@ -140,10 +167,14 @@ class Run:
             self.trace.observe(env, obs)
             if env.cube_dropped():
                 return t + 1, True, obs
+            current = env.cube_pose()[3:]
+            self.hold.observe(float(angle_between(current, self.target)))
+            if self.done:
+                return t + 1, False, obs
             if hold is not None:
-                err = float(angle_between(env.cube_pose()[3:], goal))
+                err = float(angle_between(current, goal))
                 held = held + 1 if err < SUCCESS_THRESHOLD else 0
-                if held >= hold:
+                if held >= hold and not at_target:
                     return t + 1, False, obs
                 if err < best - STALL_GAIN:
                     best, best_at = err, t
@@ -208,9 +239,9 @@ def closed_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndar
         budget -= steps
         if dropped:
             return sequence, True, None
-        current = run.env.cube_pose()[3:]
-        if angle_between(current, target) < SUCCESS_THRESHOLD:
+        if run.done:
             break
+        current = run.env.cube_pose()[3:]
         in_pass += 1
         try:
             _, plan = planner.plan(target, current, req, MIN_STAGE_ANGLE)
@@ -231,7 +262,7 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
     The first plan is the request's (its sequence, so table rows stay per sequence);
     then, unlike ``closed_loop``:
 
-    - a stage ends as soon as its goal has held for ``HOLD_STEPS`` steps, or once it has
+    - a stage ends as soon as its goal has held for ``STAGE_HOLD_STEPS`` steps, or once it has
       stalled (``STALL_WINDOW``), so what a quick or a stuck stage leaves of its
       ``steps_per_stage`` goes to later stages;
     - a stage whose policy is measured likelier to make it as two half turns runs as
@@ -252,7 +283,9 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
       corrected at the end, in short stages (under ``MIN_STAGE_ANGLE`` dropped, as in
       closed loop);
     - there are no passes: stages run while budget is left, and the episode ends once
-      the target has held at a stage's end.
+      the target has held for the read-out's ``HOLD_STEPS`` (a stage aimed at the target
+      runs on until then; one that ends within ``MIN_STAGE_ANGLE`` of it, unheld, is
+      followed by its primitive holding the target).
     """
     sequence, plan = planner.plan(target, start, req, MIN_STAGE_ANGLE)
     replan = req if req.axes is not None else replace(req, sequence="auto")
@@ -260,7 +293,14 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
     route = sequence  # the sequence being followed: a re-plan keeps it unless clearly worse
     budget = req.total_budget
     attempt = 0
-    while plan and budget > 0:
+    last_move: Stage | None = None
+    while budget > 0:
+        if not plan:
+            if last_move is None:
+                break  # nothing to turn and nothing ran: the start is the target
+            # within MIN_STAGE_ANGLE of the target but not yet held there: the last stage's
+            # primitive holds it, aimed at the target, until it holds or the budget ends
+            plan = [replace(last_move, angle=0.0, goal=as_tuple(target))]
         last = run.records[-1] if run.records else None
         missed = last is not None and not last.success and last.axis == plan[0].axis
         for move in planner.moves(plan[0], run.env.cube_pose()[3:], run.tilted,
@@ -268,13 +308,14 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
             if budget <= 0:
                 break
             steps, dropped, obs = yield from run.planned_stage(
-                planner, move, min(req.steps_per_stage, budget), obs, attempt, HOLD_STEPS)
+                planner, move, min(req.steps_per_stage, budget), obs, attempt, STAGE_HOLD_STEPS)
             budget -= steps
+            last_move = move
             if dropped:
                 return sequence, True, None
+            if run.done:
+                return sequence, False, None
         current = run.env.cube_pose()[3:]
-        if angle_between(current, target) < SUCCESS_THRESHOLD:
-            break
         attempt += 1
         try:
             route, plan = planner.plan(target, current, replan, MIN_STAGE_ANGLE,
@@ -285,6 +326,23 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
         while len(plan) > 1 and abs(plan[0].angle) < SUCCESS_THRESHOLD:
             plan.pop(0)  # a correction under the bar waits: the next large stage moves it anyway
     return sequence, False, None
+
+
+ChainMode = Callable[["Run", Planner, EpisodeRequest, np.ndarray, np.ndarray, np.ndarray], Steps]
+CHAIN_MODES: dict[str, ChainMode] = {
+    "open_loop": open_loop,
+    "closed_loop": closed_loop,
+    "converge": converge,
+}
+"""The chained episode of each ``mode``: the one registry the request's ``MODES`` must
+match (checked below, at import), so a mode cannot be requested without a generator, nor
+fall through to another mode's."""
+if set(CHAIN_MODES) != set(MODES):
+    raise ImportError(f"trainer.chain.request.MODES {sorted(MODES)} and the episode "
+                      f"generators {sorted(CHAIN_MODES)} differ")
+STOPS_WHEN_HELD = {"open_loop": False, "closed_loop": True, "converge": True}
+"""Whether a mode ends its episode once the target has held (open loop runs its fixed
+stages, the paper's method, and is read at their end); end to end always does."""
 
 
 def episode(env: HandRotateEnv, req: EpisodeRequest, planner: Planner,
@@ -304,22 +362,25 @@ def episode(env: HandRotateEnv, req: EpisodeRequest, planner: Planner,
     else:
         target = quat_mul(unit_quaternion(req.rotation, "rotation"), start)
         target /= np.linalg.norm(target)
-    run = Run(env, Trace(req.record), tilted=tilted)
+    if req.policy == CHAINED:
+        mode = CHAIN_MODES[req.mode]  # validated: a KeyError here is a bug, not a request
+        stops = STOPS_WHEN_HELD[req.mode]
+    else:
+        stops = True
+    run = Run(env, Trace(req.record), target, stop_when_held=stops, tilted=tilted)
     run.trace.observe(env, obs)
     if req.policy != CHAINED:
         if model is None:
             raise ValueError(f"episode: no end-to-end model given for policy {req.policy!r}")
         outcome = yield from end_to_end(run, model, target, start, req.total_budget, obs)
-    elif req.mode == "open_loop":
-        outcome = yield from open_loop(run, planner, req, target, start, obs)
-    elif req.mode == "closed_loop":
-        outcome = yield from closed_loop(run, planner, req, target, start, obs)
     else:
-        outcome = yield from converge(run, planner, req, target, start, obs)
+        outcome = yield from mode(run, planner, req, target, start, obs)
     sequence, dropped, reason = outcome
     final = float(angle_between(env.cube_pose()[3:], target))
     return EpisodeRecord(
-        success=bool(final < SUCCESS_THRESHOLD and not dropped), angle_error=final,
+        success=bool(run.hold.held and not dropped), angle_error=final,
         steps=sum(r.steps for r in run.records), dropped=bool(dropped), seed=int(req.seed),
         sequence=sequence, target=as_tuple(target), initial=as_tuple(start),
-        stages=run.records, trajectory=run.trace.arrays(), models=run.used, reason=reason)
+        stages=run.records, trajectory=run.trace.arrays(), models=run.used, reason=reason,
+        readout=READOUT, held_steps=int(run.hold.run),
+        paper_success=bool(final < SUCCESS_THRESHOLD))

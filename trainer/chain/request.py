@@ -173,6 +173,7 @@ class EpisodeRecord:
     """A finished episode; ``to_dict`` is JSON-ready."""
 
     success: bool
+    """``trainer.readout``'s: within 0.1 rad, held for the last 25 steps, not dropped."""
     angle_error: float
     steps: int
     dropped: bool
@@ -187,6 +188,14 @@ class EpisodeRecord:
     reason: str | None = None
     """Why the episode stopped before its plan or budget did: a closed-loop re-plan asked
     for a stage that no loaded primitive can run. None when it ran its course."""
+    readout: str = ""
+    """How ``success`` was read (``trainer.readout.READOUT``: within the bar of the target,
+    not dropped, held for the last ``HOLD_STEPS`` steps of the episode)."""
+    held_steps: int = 0
+    """Steps in a row at the episode's end within the bar of the target."""
+    paper_success: bool = False
+    """The paper's read-out, for comparison only: the angle alone at the last step
+    (``trainer.readout.PAPER_READOUT``), drops not checked."""
 
     def to_dict(self) -> dict[str, Any]:
         out = {f.name: getattr(self, f.name) for f in fields(self)}

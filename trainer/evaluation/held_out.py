@@ -3,9 +3,14 @@
 What ``trainer ship`` compares a candidate by, and what a manifest records under
 ``evaluations``; the paper's tables are the other evaluation (``paper_tables``).
 
-Training envs are seeded from small integers; evaluation episodes are reset
-with seeds from ``EVAL_SEED_BASE`` on, one per episode, so a result names
-exactly the episodes it ran and any machine can rerun them.
+Training envs are seeded from small integers; evaluation episodes are reset with seeds
+from one of two disjoint ranges, one per episode, so a result names exactly the episodes it
+ran and any machine can rerun them. ``SELECTION_SEED_BASE`` (1,000,000 on) is where
+``ship`` chooses among a run's candidate, snapshots and the shipped policy;
+``REPORT_SEED_BASE`` (5,000,000 on, clear of the test sets' env seeds too: 2,000,000 +
+100,000 a draw) is where the chosen policy's figure is measured, once, and never chooses
+anything. A success is ``trainer.readout``'s: within 0.1 rad at the end,
+held for the last 25 steps, not dropped.
 """
 
 from __future__ import annotations
@@ -24,12 +29,19 @@ from trainer.hand.constants import EPISODE_STEPS
 from trainer.hand.env import make_env
 from trainer.her.rollout import run_episodes
 from trainer.policy import MANIFEST, Policy, read_manifest
+from trainer.readout import READOUT
 
-EVAL_SEED_BASE = 1_000_000
+SELECTION_SEED_BASE = 1_000_000
+"""Seeds ``ship`` chooses on (they chose every shipped model before the report range existed)."""
+REPORT_SEED_BASE = 5_000_000
+"""Seeds a manifest's figure is measured on; nothing is chosen on them."""
+SEED_RANGES = {"selection": SELECTION_SEED_BASE, "report": REPORT_SEED_BASE}
+MAX_EPISODES = SEED_RANGES["report"] - SEED_RANGES["selection"]
+"""More episodes than this from the selection base would run into the report seeds."""
 BATCH = 10  # episodes stepped side by side, the policy queried once per step for all
 ANGLE_BINS = (0.0, np.pi / 4, np.pi / 2, 3 * np.pi / 4, np.pi)
 """Bins of the goal's rotation from the settled start; the last one includes pi."""
-PER_EPISODE = ("success", "angle_error", "goal_angle", "dropped")
+PER_EPISODE = ("success", "paper_success", "angle_error", "goal_angle", "dropped")
 
 
 def _run_seeds(model_dir: str, task: str, seeds: list[int]) -> dict[str, list[float]]:
@@ -85,8 +97,11 @@ def format_report(result: dict[str, Any]) -> str:
 
 
 def evaluate_policy(model_dir: str | Path, episodes: int = 100, workers: int = 1,
-                    task: str | None = None, seed_base: int = EVAL_SEED_BASE) -> dict[str, Any]:
-    """Deterministic episodes on the policy's task; success is read at the last step."""
+                    task: str | None = None, seed_base: int = REPORT_SEED_BASE) -> dict[str, Any]:
+    """Deterministic episodes on the policy's task, read by ``trainer.readout``."""
+    if not 1 <= episodes <= MAX_EPISODES:
+        raise ValueError(f"episodes must be in 1..{MAX_EPISODES} (the seed ranges are that "
+                         f"far apart), got {episodes}")
     manifest = read_manifest(model_dir)
     task = task or manifest["task"]
     seeds = list(range(seed_base, seed_base + episodes))
@@ -101,15 +116,20 @@ def evaluate_policy(model_dir: str | Path, episodes: int = 100, workers: int = 1
             parts = list(ex.map(_run_seeds, [str(model_dir)] * workers, [task] * workers, chunks))
         order = np.argsort(np.concatenate(chunks))
         parts = [{k: np.concatenate([p[k] for p in parts])[order].tolist() for k in parts[0]}]
-    succ = np.array(parts[0]["success"])
+    succ = np.array(parts[0]["success"], bool)
+    paper = np.array(parts[0]["paper_success"], bool)
     err = np.array(parts[0]["angle_error"])
     goal_angle = np.array(parts[0]["goal_angle"])
-    dropped = np.array(parts[0]["dropped"])
+    dropped = np.array(parts[0]["dropped"], bool)
     return {
         "task": task,
         "episodes": episodes,
         "seeds": [seed_base, seed_base + episodes - 1],
+        "seed_range": next((k for k, v in SEED_RANGES.items() if v == seed_base), "other"),
+        "readout": READOUT,
         "success_rate": float(succ.mean()),
+        "successes": int(succ.sum()),
+        "paper_success_rate": float(paper.mean()),
         "mean_angle_error": float(err.mean()),
         "median_angle_error": float(np.median(err)),
         "drop_rate": float(dropped.mean()),
@@ -119,10 +139,22 @@ def evaluate_policy(model_dir: str | Path, episodes: int = 100, workers: int = 1
     }
 
 
+EVALUATION_KEYS = {"report": "evaluations", "selection": "selection_evaluations"}
+"""Where a manifest keeps an evaluation by its seed range: the report figure under
+``evaluations`` (what tables and ``/models`` read), what chose under
+``selection_evaluations``."""
+
+
 def record_evaluation(model_dir: str | Path, result: dict[str, Any]) -> None:
     """Store a measured evaluation in the manifest (the weights, and so the hash, stay)."""
     manifest = read_manifest(model_dir)
     if result["sha256"] != manifest["sha256"]:
         raise ValueError("evaluation was measured on other weights than the manifest's")
-    manifest.setdefault("evaluations", {})[result["task"]] = result
+    base = result["seeds"][0] if result.get("seeds") else REPORT_SEED_BASE
+    ranges = {v: k for k, v in SEED_RANGES.items()}
+    if base not in ranges:
+        raise ValueError(f"only an evaluation on the report seeds ({REPORT_SEED_BASE} on) or "
+                         f"the selection seeds ({SELECTION_SEED_BASE} on) is recorded")
+    key = EVALUATION_KEYS[ranges[base]]
+    manifest.setdefault(key, {})[result["task"]] = result
     write_json(Path(model_dir) / MANIFEST, manifest)

@@ -61,6 +61,7 @@ from trainer.chain.request import (
     EpisodeRequest,
 )
 from trainer.evaluation import journal, losses, twins
+from trainer.evaluation.intervals import wilson
 from trainer.evaluation.lineage import spent_env_steps
 from trainer.evaluation.runners import (
     Runner,
@@ -69,9 +70,18 @@ from trainer.evaluation.runners import (
     make_runner,
     run_requests,
 )
-from trainer.evaluation.testset import DEFAULT_PATH, PROPER, SUITES, Case, load_testset
+from trainer.evaluation.testset import (
+    DEFAULT_PATH,
+    DRAWS,
+    PROPER,
+    SUITES,
+    Case,
+    load_testset,
+    testset_path,
+)
 from trainer.files import sha256_file, versions
 from trainer.hand.constants import PRIMITIVE_AXES, is_chain_aware
+from trainer.readout import HOLD_STEPS, READOUT
 from trainer.stopping import EXIT_STOPPED, StopRequest
 
 log = logging.getLogger(__name__)
@@ -273,6 +283,7 @@ def _row(job: Job, record: dict[str, Any]) -> dict[str, Any]:
     return {"variant": job.variant.name, "case_id": job.case.case_id, "suite": job.case.suite,
             "sequence": job.case.sequence, "n_rotations": job.case.n_rotations,
             "seed": job.case.seed, "success": record["success"],
+            "paper_success": record.get("paper_success"), "held_steps": record.get("held_steps"),
             "angle_error": record["angle_error"], "steps": record["steps"],
             "dropped": record["dropped"], "stages": stages, "models": dict(record["models"]),
             "digest": job.digest}
@@ -381,9 +392,15 @@ def _pair_twins(jobs: list[Job], todo: list[Job]
 
 
 def cell(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """Episodes, success rate (None without episodes) and drops of some per-case rows."""
-    return {"episodes": len(rows),
-            "success": (sum(r["success"] for r in rows) / len(rows)) if rows else None,
+    """Episodes, success rate (None without episodes), its 95% interval, and drops of some
+    per-case rows; also the paper's read-out where the rows carry it (``trainer.readout``)."""
+    n = len(rows)
+    wins = sum(bool(r["success"]) for r in rows)
+    paper = [r.get("paper_success") for r in rows]
+    return {"episodes": n,
+            "success": wins / n if n else None,
+            "interval": list(wilson(wins, n)) if n else None,
+            "paper_success": (sum(map(bool, paper)) / n) if n and None not in paper else None,
             "dropped": sum(r["dropped"] for r in rows)}
 
 
@@ -422,6 +439,11 @@ def pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f}%"
 
 
+def interval_text(interval: list[float] | None) -> str:
+    """A cell's 95% interval as the tables print it, after its rate: " [97.1, 98.4]"."""
+    return "" if not interval else f" [{100 * interval[0]:.1f}, {100 * interval[1]:.1f}]"
+
+
 def millions(steps: int | None) -> str:
     """Env steps as the tables' "trained" column prints them."""
     return "-" if steps is None else f"{steps / 1e6:.2f}M"
@@ -433,9 +455,12 @@ def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any],
     lines = ["# Paper tables, measured", ""]
     lines.append(f"Test set `{meta['testset']}` ({meta['cases']} cases"
                  + (f", first {meta['limit']} per cell" if meta["limit"] else "") + "), "
-                 f"{meta['steps_per_stage']} steps per stage; success = theta < 0.1 rad at the "
-                 "end of the last stage, a dropped cube counts as a failure. "
-                 "Cells: ours / paper.")
+                 f"{meta['steps_per_stage']} steps per stage; success = "
+                 f"{meta.get('readout', 'theta < 0.1 rad at the end of the last stage')}: "
+                 "within 0.1 rad of the target, not dropped, held for the episode's last "
+                 f"{HOLD_STEPS} steps (`trainer.readout`). Cells: ours [95% interval] / "
+                 "paper; the paper's own read-out (the angle alone at the last step) in the "
+                 "last column, labelled.")
     if meta.get("command"):
         lines += ["", f"Reproduce: `{meta['command']}`"]
     if meta.get("cases_in"):
@@ -465,16 +490,19 @@ def markdown(tables: dict[str, list[dict[str, Any]]], meta: dict[str, Any],
     for suite, rows in tables.items():
         lines += ["", f"## {TABLE_TITLE[suite]}", "",
                   "| Method | 1 rotation | 2 rotations | 3 rotations | episodes | drops "
-                  "| trained |", "|---|---|---|---|---|---|---|"]
+                  "| trained | paper's read-out 1 / 2 / 3 |", "|---|---|---|---|---|---|---|---|"]
         for row in rows:
-            cells = [f"{pct(row['cells'][str(n)]['success'])} / {row['paper'][n - 1]:.2f}%"
-                     for n in (1, 2, 3)]
+            cells = [f"{pct(row['cells'][str(n)]['success'])}"
+                     f"{interval_text(row['cells'][str(n)].get('interval'))}"
+                     f" / {row['paper'][n - 1]:.2f}%" for n in (1, 2, 3)]
+            paper_readout = " / ".join(pct(row["cells"][str(n)].get("paper_success"))
+                                       for n in (1, 2, 3))
             eps = sum(c["episodes"] for c in row["cells"].values())
             drops = sum(c["dropped"] for c in row["cells"].values())
             jobs = row.get("jobs", eps)  # a stopped run's row says how far it got
             shown = f"{eps}" if eps == jobs else f"{eps} of {jobs}"
             lines.append(f"| {row['label']} | {' | '.join(cells)} | {shown} | {drops} "
-                         f"| {millions(row.get('budget_env_steps'))} |")
+                         f"| {millions(row.get('budget_env_steps'))} | {paper_readout} |")
     lines += ["", "Trained: the env steps the models a row's episodes ran were trained, a shared "
               "ancestor once (a fine-tuned variant holds its parent's steps; "
               "``lineage.spent_env_steps``). The paper's chain: 10M (4M + 4M + 2M)."]
@@ -545,7 +573,7 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     if missing:
         raise ValueError(f"--reuse takes directories holding a {CASES}: {', '.join(missing)}")
     variants = variants or choose_variants()
-    path = Path(testset) if testset is not None else DEFAULT_PATH
+    path = testset_path(testset)
     cases = [c for c in load_testset(path, limit)
              if c.sequence in sequences and c.suite in suites]
     jobs, notes = build_jobs(cases, variants, models, steps_per_stage)
@@ -578,7 +606,7 @@ def run_paper_tables(models: dict[str, dict[str, Any]], runner: Runner, out_dir:
     loss_entries = losses.breakdown(rows, [v.name for v in variants if v.policy == CHAINED])
     meta = {"testset": path.name, "testset_sha256": sha256_file(path), "cases": len(cases),
             "limit": limit, "sequences": list(sequences), "suites": list(suites),
-            "steps_per_stage": steps_per_stage,
+            "steps_per_stage": steps_per_stage, "readout": READOUT,
             "variants": [v.name for v in variants], "models": models, "notes": notes,
             "episodes": len(rows), "env_steps": sum(r["steps"] for r in rows),
             "reused": sum(j.digest in done for j in jobs),
@@ -739,7 +767,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--address", default=None, help="Ray cluster address (default: start one)")
     p.add_argument("--steps-per-stage", type=int, default=100)
     p.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="episodes per runner call")
-    p.add_argument("--testset", default=None, help=f"test set file (default {DEFAULT_PATH.name})")
+    p.add_argument("--testset", default=None,
+                   help=f"test set: a named draw ({', '.join(DRAWS)}: test is the paper's, "
+                        f"reported once per release; choose on dev) or a file (default "
+                        f"{DEFAULT_PATH.name}, the test draw)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--fresh", action="store_true",
                    help="run every episode again instead of reusing the journal's")

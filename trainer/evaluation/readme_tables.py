@@ -37,8 +37,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from trainer.evaluation.held_out import REPORT_SEED_BASE
+from trainer.evaluation.intervals import wilson
 from trainer.evaluation.paper_tables import PAPER, millions, pct
 from trainer.files import sha256_file
+from trainer.readout import READOUT
 
 OPEN_MARK = re.compile(r"^<!-- readme-(?P<kind>tables|matrix|models): (?P<args>.+?) -->$",
                        re.MULTILINE)
@@ -133,7 +136,8 @@ def render_models(args: str, root: Path) -> list[str]:
     names = sorted(p.parent.name for p in models_dir.glob("*/manifest.json"))
     if not names:
         raise BlockError(f"readme-models: no */manifest.json under {args.strip()}")
-    lines = ["| model | task | env steps: own (with its parents') | success | by goal angle: "
+    lines = ["| model | task | env steps: own (with its parents') | success [95% interval] "
+             "| by goal angle: "
              "< pi/4, < pi/2, < 3pi/4, <= pi | mean final error | drops | sha256 |",
              "|---|---|---|---|---|---|---|---|"]
     for name in names:
@@ -147,12 +151,18 @@ def render_models(args: str, root: Path) -> list[str]:
         if ev.get("sha256") != m["sha256"]:
             raise BlockError(f"{name}: its evaluation measured weights {ev.get('sha256')!s:.12}, "
                              f"not its own {m['sha256']:.12}: measure it again")
+        if ev.get("readout") != READOUT or ev.get("seeds", [None])[0] != REPORT_SEED_BASE:
+            raise BlockError(f"{name}: its evaluation is not {READOUT} on the report seeds "
+                             f"({REPORT_SEED_BASE} on): trainer evaluate --model "
+                             f"{models_dir.name}/{name} --episodes 200 --record")
         bins = " / ".join(f"{100 * b['success_rate']:.1f}" for b in ev["bins"])
+        lo, hi = wilson(round(ev["success_rate"] * ev["episodes"]), ev["episodes"])
         lines.append(
             f"| `{name}` | {m['task']} | {m['env_steps'] / 1e6:.2f}M "
-            f"({m['budget_env_steps'] / 1e6:.2f}M) | **{100 * ev['success_rate']:.1f}%** of "
-            f"{ev['episodes']} | {bins}% | {ev['mean_angle_error']:.3f} rad "
-            f"| {100 * ev['drop_rate']:.1f}% | `{m['sha256'][:12]}` |")
+            f"({m['budget_env_steps'] / 1e6:.2f}M) | **{100 * ev['success_rate']:.1f}%** "
+            f"[{100 * lo:.1f}, {100 * hi:.1f}] of {ev['episodes']} | {bins}% "
+            f"| {ev['mean_angle_error']:.3f} rad | {100 * ev['drop_rate']:.1f}% "
+            f"| `{m['sha256'][:12]}` |")
     return lines
 
 

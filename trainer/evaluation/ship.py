@@ -3,10 +3,13 @@
 The trainer keeps its best policy by test success in ``<run>/candidate/``; those
 tests are 10-20 episodes an epoch, +-15% noise. ``ship`` runs the candidate
 and, where its record is missing or was taken on other episodes, the shipped
-policy on the same held-out seeds, and replaces ``<run>/policy.safetensors`` and
-``manifest.json`` only when the candidate succeeds more often (equal success: lower
-mean final error). Either way the measured evaluation is recorded in the
-candidate's manifest, so asking again costs nothing until the candidate changes.
+policy on the same held-out *selection* seeds, and replaces ``<run>/policy.safetensors``
+and ``manifest.json`` only when the candidate succeeds more often (equal success: lower
+mean final error). Either way the measured evaluation is recorded in each contender's
+manifest (``selection_evaluations``), so asking again costs nothing until the candidate
+changes. Then the policy that ships is measured once on the *report* seeds, which chose
+nothing, and that is the figure its manifest records (``evaluations``): the best of several
+contenders on the seeds that picked it reads high by the luck of the pick.
 
 ``snapshots=N`` puts the run's last N snapshots beside the candidate. The candidate is the
 best mean of three 20-episode tests, and once three epochs in a row score 100% only
@@ -30,7 +33,10 @@ from pathlib import Path
 from typing import Any
 
 from trainer.evaluation.held_out import (
-    EVAL_SEED_BASE,
+    EVALUATION_KEYS,
+    REPORT_SEED_BASE,
+    SEED_RANGES,
+    SELECTION_SEED_BASE,
     evaluate_policy,
     format_report,
     record_evaluation,
@@ -39,6 +45,7 @@ from trainer.files import atomic_write_bytes, write_json
 from trainer.hand.constants import is_chain_aware
 from trainer.her.run_dir import CANDIDATE, SNAPSHOTS
 from trainer.policy import MANIFEST, WEIGHTS, read_manifest
+from trainer.readout import READOUT
 
 log = logging.getLogger("trainer")
 
@@ -48,12 +55,15 @@ class CandidateChanged(ValueError):
 
 
 def _recorded(model_dir: Path, episodes: int, seed_base: int) -> dict[str, Any] | None:
-    """A stored evaluation of these exact weights on these exact episodes, if any."""
+    """A stored evaluation of these exact weights on these exact episodes, under today's
+    read-out, if any."""
     manifest = read_manifest(model_dir)
-    rec = (manifest.get("evaluations") or {}).get(manifest["task"])
+    ranges = {v: k for k, v in SEED_RANGES.items()}
+    key = EVALUATION_KEYS[ranges[seed_base]]
+    rec = (manifest.get(key) or {}).get(manifest["task"])
     want = [seed_base, seed_base + episodes - 1]
     if rec and rec.get("sha256") == manifest["sha256"] and rec.get("seeds") == want \
-            and "bins" in rec:
+            and "bins" in rec and rec.get("readout") == READOUT:
         return rec
     return None
 
@@ -82,15 +92,16 @@ def last_snapshots(run: Path, n: int) -> list[Path]:
 
 
 def ship(run_dir: str | Path, episodes: int = 200, workers: int = 1,
-         seed_base: int = EVAL_SEED_BASE, snapshots: int = 0,
-         replace_chain_aware: bool = False) -> dict[str, Any]:
+         snapshots: int = 0, replace_chain_aware: bool = False) -> dict[str, Any]:
     """Measure, compare, and replace the shipped policy if the best contender is better.
 
     The contenders are the candidate and the last ``snapshots`` snapshots; the best of them
-    on the held-out episodes (ties: lower error, then the candidate and later snapshots
-    first) is compared with the shipped policy. A shipped chain-aware variant is replaced
-    only with ``replace_chain_aware`` (``held`` in the result says one was not).
+    on the selection episodes (ties: lower error, then the candidate and later snapshots
+    first) is compared with the shipped policy there. A shipped chain-aware variant is
+    replaced only with ``replace_chain_aware`` (``held`` in the result says one was not).
+    Whatever is shipped afterwards is measured on the report episodes (``report``).
     """
+    seed_base = SELECTION_SEED_BASE
     run = Path(run_dir)
     candidate = run / CANDIDATE
     if not (candidate / MANIFEST).is_file():
@@ -116,7 +127,10 @@ def ship(run_dir: str | Path, episodes: int = 200, workers: int = 1,
         manifest["name"] = run.name
         atomic_write_bytes(run / WEIGHTS, weights)  # weights first, manifest (and hash) last
         write_json(run / MANIFEST, manifest)
+    report = _measure(run, episodes, workers, REPORT_SEED_BASE) \
+        if (run / MANIFEST).is_file() else None
     return {"shipped": shipped, "held": held, "candidate": new, "previous": old,
+            "report": report,
             "source": str(source.relative_to(run)),
             "contenders": [{"source": str(d.relative_to(run)), "sha256": r["sha256"],
                             "success_rate": r["success_rate"],
@@ -129,7 +143,8 @@ def describe(result: dict[str, Any]) -> str:
     lines = [f"{c['source']:<20} {c['sha256'][:12]}: {c['success_rate']:.1%}, mean error "
              f"{c['mean_angle_error']:.3f} rad" for c in contenders] if len(contenders) > 1 else []
     lines += [f"best: {result['source']} {new['sha256'][:12]}: {new['success_rate']:.1%} over "
-              f"{new['episodes']} held-out episodes (seeds {new['seeds'][0]}..{new['seeds'][1]})",
+              f"{new['episodes']} selection episodes (seeds {new['seeds'][0]}.."
+              f"{new['seeds'][1]})",
               format_report(new)]
     if old is not None:
         lines.append(f"shipped {old['sha256'][:12]}: {old['success_rate']:.1%}, mean error "
@@ -142,4 +157,10 @@ def describe(result: dict[str, Any]) -> str:
                      "both with paper-tables, and ship --replace-chain-aware if it wins there")
     else:
         lines.append(f"kept the shipped policy: {result['source']} is not better")
+    report = result.get("report")
+    if report is not None:
+        lines.append(f"shipped policy {report['sha256'][:12]} on the report seeds "
+                     f"{report['seeds'][0]}..{report['seeds'][1]} (chose nothing): "
+                     f"{report['success_rate']:.1%}, drops {report['drop_rate']:.1%}, "
+                     f"read {report['readout']}: the figure its manifest records")
     return "\n".join(lines)

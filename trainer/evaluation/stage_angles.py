@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from trainer.evaluation import journal
+from trainer.evaluation.intervals import wilson
 
 EDGES = (0.5, 1.0, 1.4, 1.7, 2.0, 2.2, 2.5, 2.9)
 """|angle| bin edges (rad), mirrored for negative turns, with pi closing both ends; finer
@@ -67,15 +68,6 @@ def markdown(tables: dict[str, list[dict[str, Any]]], sources: Sequence[str]) ->
                   for b in bins]
         lines.append("")
     return "\n".join(lines)
-
-
-def wilson(succeeded: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The 95% Wilson interval of a success rate: bins of 100 stages are noisy, and the
-    picture must show which gaps are wider than that."""
-    p = succeeded / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return min(p, centre - half), max(p, centre + half)  # p itself, whatever the rounding
 
 
 def plot(tables: dict[str, list[dict[str, Any]]], path: Path) -> None:

@@ -201,6 +201,37 @@ def subset(cases: list[Case], limit: int | None) -> list[Case]:
     return out
 
 
+DRAWS = {"test": 0, "dev": 1, "dev2": 2}
+"""The named draws of Table I's construction, and what each may be used for.
+
+- ``test`` (seed 0, ``testset.npz``): the paper's test set. Run once per released
+  configuration, with the code frozen; nothing is chosen on it from now on.
+- ``dev`` (seed 1): the second set, drawn part-way through the converge rules and used as
+  their gate several times, so it is dev data: rules, thresholds, checkpoints and defaults
+  are chosen on it.
+- ``dev2`` (seed 2): a fresh draw no choice has seen, for a choice that must be confirmed
+  on dev data it was not tuned on.
+"""
+
+
+def testset_path(name_or_path: str | Path | None) -> Path:
+    """The file of a named draw (``DRAWS``; a dev draw is written once to the cache) or a path.
+
+    None and "test" are the stored test set.
+    """
+    if name_or_path is None or str(name_or_path) == "test":
+        return DEFAULT_PATH
+    name = str(name_or_path)
+    if name not in DRAWS:
+        return Path(name)
+    from trainer.her.buffer_store import cache_root  # the user's cache, as the replay buffers
+
+    path = cache_root() / "testsets" / f"{name}-seed{DRAWS[name]}.npz"
+    if not path.is_file():
+        save_testset(path, DRAWS[name])
+    return path
+
+
 def load_testset(path: str | Path | None = None, limit: int | None = None) -> list[Case]:
     """The stored test set (``testset.npz`` here by default), optionally its ``limit`` subset."""
     return subset(_cases(read_arrays(path)), limit)

@@ -12,8 +12,9 @@ test set they are a sixth of its env steps:
   stage. About half of the split episodes follow.
 - an end-to-end episode of one stage budget (100 steps) is the first 100 steps of the
   three-budget one (300): the policy sees no clock, an episode's actions do not depend on
-  its batch (``Policy.act`` pads) and a drop ends both alike. The long episode runs with
-  a trajectory, and the short one's end is read from it at step 100.
+  its batch (``Policy.act`` pads) and a drop ends both alike, and so does the read-out's
+  early stop once the target has held (``trainer.readout``). The long episode runs with a
+  trajectory, and the short one's end is read from it at step 100.
 
 ``tests/test_twins.py`` runs both sides of each and compares the rows.
 """
@@ -26,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from trainer.chain.request import CHAINED, EpisodeRequest
+from trainer.readout import held_success
 from trainer.rotation.quaternion import SUCCESS_THRESHOLD, angle_between
 
 TRAJECTORY = "trajectory"
@@ -70,9 +72,14 @@ def cut(record: dict[str, Any], budget: int) -> dict[str, Any]:
     quats = record["trajectory"].get("quaternion")
     if quats is None or len(quats) <= budget:
         raise ValueError(f"cut: the record needs a trajectory of at least {budget + 1} poses")
-    err = float(angle_between(np.asarray(quats[budget], np.float64),
-                              np.asarray(record["target"], np.float64)))
-    ok = bool(err < SUCCESS_THRESHOLD)
-    stage = {**record["stages"][0], "steps": budget, "success": ok, "angle_error": err}
+    # poses after steps 1..budget; the read-out is trainer.readout's, as the episode's own
+    errors = angle_between(np.asarray(quats[1:budget + 1], np.float64),
+                           np.asarray(record["target"], np.float64))
+    err = float(errors[-1])
+    ok = bool(held_success(errors, False))
+    within = errors < SUCCESS_THRESHOLD
+    held = int(budget if within.all() else np.argmin(within[::-1]))
+    stage = {**record["stages"][0], "steps": budget, "success": bool(err < SUCCESS_THRESHOLD),
+             "angle_error": err}
     return {**out, "success": ok, "angle_error": err, "steps": budget, "dropped": False,
-            "stages": [stage]}
+            "stages": [stage], "held_steps": held, "paper_success": bool(err < SUCCESS_THRESHOLD)}

@@ -45,6 +45,12 @@ class TrainConfig:
     norm_clip: float = 5.0
     n_test_episodes: int = field(default=10, metadata={"help": "deterministic tests per epoch"})
     torch_threads: int = 1
+    learner_threads: int = field(
+        default=2,
+        metadata={"help": "1: each gradient step's critic then actor update in turn; 2: the "
+                          "actor's update k beside the critic's update k+1 on a second "
+                          "thread, the same numbers (trainer.her.ddpg.DDPGLearner.update_many)"},
+    )
     bf16: bool = field(
         default=False,
         metadata={"help": "learner forward/backward under bfloat16 autocast (AMX CPUs)"},
@@ -85,6 +91,8 @@ class TrainConfig:
             raise ValueError(f"n_envs ({self.n_envs}) must be a multiple of n_workers")
         if self.n_test_episodes % self.n_workers:
             raise ValueError("n_test_episodes must be a multiple of n_workers")
+        if self.learner_threads not in (1, 2):
+            raise ValueError(f"learner_threads must be 1 or 2, not {self.learner_threads}")
         if self.adam not in ADAM_IMPLS:
             raise ValueError(f"adam must be one of {ADAM_IMPLS}, not {self.adam!r}")
         for name in ("total_steps", "n_envs", "n_cycles", "n_batches", "batch_size"):

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import ctypes
 from collections.abc import Iterable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +52,26 @@ def native_bf16(cpuinfo: str | Path = "/proc/cpuinfo") -> bool | None:
     return None if flags is None else any(f in flags.split() for f in BF16_FLAGS)
 
 
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
+KEEP_FREED_BYTES = 32 << 20
+"""glibc's largest mmap threshold. An fp32 update at batch 1024 allocates dozens of 1 MB
+activations; under glibc's defaults each comes from a fresh mmap and is returned on free, about
+1,000 page faults an update. Kept in the heap instead, an update measured 0.89x its CPU time
+(``benchmarks/bench_update.py --malloc``)."""
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc keep the learner's freed activations for the next update (``KEEP_FREED_BYTES``).
+    Process-wide and for good (glibc's dynamic threshold stays off); False where the C library
+    is not glibc."""
+    try:
+        mallopt = ctypes.CDLL("libc.so.6").mallopt
+    except (OSError, AttributeError):
+        return False
+    return (bool(mallopt(M_MMAP_THRESHOLD, KEEP_FREED_BYTES))
+            and bool(mallopt(M_TRIM_THRESHOLD, 16 * KEEP_FREED_BYTES)))
+
+
 class DDPGLearner:
     """Actor, critic, their targets and optimisers, and the o/g normalisers of one run."""
 
@@ -69,6 +91,10 @@ class DDPGLearner:
         gamma = cfg.discount
         self.gamma = gamma
         self.clip_return = 1.0 / (1.0 - gamma) if cfg.clip_return else np.inf
+        self._frozen_critics = [copy.deepcopy(self.critic) for _ in range(2)]
+        for p in (*self._frozen_critics[0].parameters(), *self._frozen_critics[1].parameters()):
+            p.requires_grad_(False)
+        self._pool: ThreadPoolExecutor | None = None
 
     def _autocast(self) -> contextlib.AbstractContextManager[object]:
         """bf16 runs the matrix products in bfloat16 (AMX on recent x86); weights, Adam's
@@ -86,6 +112,43 @@ class DDPGLearner:
                                            self.cfg.symmetric))
 
     def update(self, batch: dict[str, np.ndarray]) -> tuple[float, float]:
+        """One gradient step of the critic, then one of the actor against the stepped critic."""
+        return self.update_many([batch])[0]
+
+    def update_many(self, batches: Iterable[dict[str, np.ndarray]]) -> list[tuple[float, float]]:
+        """A cycle's gradient steps, in order: (critic loss, actor loss) per batch.
+
+        Step k is the critic's step on batch k, then the actor's against that stepped
+        critic. The critic's step k+1 reads only the critic and the target nets (fixed
+        within a cycle), never the actor, so with ``learner_threads`` 2 the actor's step k
+        runs on a second thread beside the critic's step k+1, against a copy of the
+        critic as step k left it. Each step computes exactly what it computes in turn
+        (``tests/test_learner.py`` checks the weights bit for bit); on two cores the
+        learner, which sets the pace in fp32, nearly halves its wall time
+        (``benchmarks/bench_update.py``). ``batches`` may be a generator: each batch is
+        drawn on this thread just before its critic step, in the same order as ever.
+        """
+        if self.cfg.learner_threads == 1:
+            out = []
+            for batch in batches:
+                c, x = self._critic_step(batch)
+                out.append((c, self._actor_step(self._snapshot_critic(0), x)))
+            return out
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="actor-step")
+        critic_losses: list[float] = []
+        actor_steps: list[Future[float]] = []
+        for k, batch in enumerate(batches):
+            c, x = self._critic_step(batch)
+            critic_losses.append(c)
+            if k >= 2:  # the copy this step writes was read by the actor's step k-2
+                actor_steps[k - 2].result()
+            critic = self._snapshot_critic(k % 2)
+            actor_steps.append(self._pool.submit(self._actor_step, critic, x))
+        return [(c, a.result()) for c, a in zip(critic_losses, actor_steps, strict=True)]
+
+    def _critic_step(self, batch: dict[str, np.ndarray]) -> tuple[float, torch.Tensor]:
+        """Fit Q(o, g, u) to the clipped one-step target: its loss, and the batch's inputs."""
         stats = self.norm_stats()
         x = self._inputs(batch["o"], batch["g"], stats)
         x2 = self._inputs(batch["o2"], batch["g"], stats)
@@ -100,20 +163,27 @@ class DDPGLearner:
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
+        return float(critic_loss.detach()), x
 
-        for p in self.critic.parameters():  # no critic weight grads for the actor's loss
-            p.requires_grad_(False)
+    def _snapshot_critic(self, slot: int) -> Critic:
+        """The critic as it is now, in a frozen copy (no weight grads) the actor's step reads."""
+        frozen = self._frozen_critics[slot]
+        with torch.no_grad():
+            for p, q in zip(self.critic.parameters(), frozen.parameters(), strict=True):
+                q.copy_(p)
+        return frozen
+
+    def _actor_step(self, critic: Critic, x: torch.Tensor) -> float:
+        """Move pi(o, g) up the given critic's Q, with the L2 penalty on its actions."""
         with self._autocast():
             pi = self.actor(x)
-            q_pi = self.critic(x, pi)
+            q_pi = critic(x, pi)
         pi = pi.float()
         actor_loss = -q_pi.float().mean() + self.cfg.action_l2 * torch.mean(torch.square(pi))
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()
-        for p in self.critic.parameters():
-            p.requires_grad_(True)
-        return float(critic_loss.detach()), float(actor_loss.detach())
+        return float(actor_loss.detach())
 
     @torch.no_grad()
     def update_targets(self) -> None:

@@ -38,7 +38,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 _IGNORED = {"task", "start", "seed", "total_steps", "checkpoint_every_s", "snapshot_every",
-            "n_test_episodes", "torch_threads"}
+            "n_test_episodes", "torch_threads", "learner_threads"}
 """Fields that do not make a config another preset (what to train, how long, bookkeeping)."""
 
 

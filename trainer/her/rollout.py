@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from trainer.hand.constants import ACTION_DIM, GOAL_DIM, GOAL_QUAT
+from trainer.readout import held_success
 from trainer.rotation.quaternion import angle_between
 from trainer.stopping import leave_stop_to_parent, stop_signals_blocked
 
@@ -63,7 +64,7 @@ def run_episodes(envs: Sequence[Any], actor_fn: Actor, T: int,
     ag = np.zeros((n, T + 1, GOAL_DIM), np.float64)
     g = np.zeros((n, T, GOAL_DIM), np.float64)
     u = np.zeros((n, T, ACTION_DIM), np.float64)
-    success = np.zeros(n)
+    success = np.zeros(n)  # the env's is_success at the last step: the paper's read-out
     for i, ob in enumerate(obs):
         o[i, 0], ag[i, 0] = ob["observation"], ob["achieved_goal"]
     goals = np.stack([ob["desired_goal"] for ob in obs])
@@ -77,13 +78,17 @@ def run_episodes(envs: Sequence[Any], actor_fn: Actor, T: int,
             success[i] = info["is_success"]
         g[:, t] = goals
         u[:, t] = act
-    err = angle_between(ag[:, T, GOAL_QUAT], goals[:, GOAL_QUAT])
+    # the error after every step; success is the project's read-out (trainer.readout): within
+    # the bar at the end, held over the last HOLD_STEPS steps, not dropped
+    errors = angle_between(ag[:, 1:, GOAL_QUAT], goals[:, None, GOAL_QUAT])
+    err = errors[:, -1]
     # the rotation the episode asked for, from the settled start to the goal
     goal_angle = angle_between(ag[:, 0, GOAL_QUAT], goals[:, GOAL_QUAT])
     dropped = np.array([bool(getattr(env, "cube_dropped", lambda: False)()) for env in envs])
     return {"o": o.astype(np.float32), "ag": ag.astype(np.float32), "g": g.astype(np.float32),
-            "u": u.astype(np.float32), "success": success, "angle_error": err,
-            "goal_angle": goal_angle, "dropped": dropped}
+            "u": u.astype(np.float32), "success": held_success(errors, dropped).astype(float),
+            "paper_success": success, "angle_error": err, "goal_angle": goal_angle,
+            "dropped": dropped}
 
 
 def worker_spec(spec: RolloutSpec, n_workers: int) -> RolloutSpec:

@@ -38,7 +38,7 @@ from trainer.hand.constants import ACTION_DIM, GOAL_DIM, OBS_DIM, task_spec
 from trainer.hand.env import make_env
 from trainer.her.buffer_store import BufferMismatch, new_run_id
 from trainer.her.config import TrainConfig
-from trainer.her.ddpg import BF16_FLAGS, DDPGLearner, native_bf16
+from trainer.her.ddpg import BF16_FLAGS, DDPGLearner, keep_freed_memory, native_bf16
 from trainer.her.networks import network_inputs
 from trainer.her.pools import make_pool
 from trainer.her.presets import preset_name
@@ -108,6 +108,7 @@ class Trainer:
         self.keep_buffer = keep_buffer
         self.spec = task_spec(cfg.task)
         torch.set_num_threads(cfg.torch_threads)
+        keep_freed_memory()
         if cfg.bf16 and native_bf16() is False:
             log.warning("bf16 is on but this CPU has no native bfloat16 (%s): updates run "
                         "many times slower than fp32; pass --no-bf16", "/".join(BF16_FLAGS))
@@ -215,10 +216,9 @@ class Trainer:
             if self.refill_to:
                 log.info("replay buffer refilled (%d episodes): updates resume", self.buffer.size)
                 self.refill_to = 0
-            for _ in range(cfg.n_batches):
-                batch = self.buffer.sample(cfg.batch_size, self.rng, self.reward_fn,
-                                           self.future_p)
-                c, a = self.learner.update(batch)
+            batches = (self.buffer.sample(cfg.batch_size, self.rng, self.reward_fn,
+                                          self.future_p) for _ in range(cfg.n_batches))
+            for c, a in self.learner.update_many(batches):
                 closs.append(c)
                 aloss.append(a)
             self.learner.update_targets()
