@@ -1,7 +1,9 @@
 """``python -m service [serve | openapi | paper-tables]``.
 
 - ``serve`` (the default): uvicorn on ``HOST:PORT`` with ``WORKERS`` processes,
-  every setting from the environment (see ``service.config.Settings``).
+  every setting from the environment (see ``service.config.Settings``), including
+  the ones uvicorn owns (TIMEOUT_KEEP_ALIVE, GRACEFUL_SHUTDOWN_S, HEADER_TIMEOUT_S
+  through ``service.protocol``), and no ``server`` header.
 - ``openapi [--check]``: regenerate (or check) the committed ``openapi.yaml``.
 - ``paper-tables --url URL ...``: the trainer's paper-tables evaluation with
   every episode run by the service at URL (``service.remote_eval``); the
@@ -11,8 +13,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import logging
+import os
+import resource
 import sys
 from pathlib import Path
 from typing import Any
@@ -36,6 +41,15 @@ def log_config(level: str) -> dict[str, Any]:
     return config
 
 
+def _raise_open_files_limit() -> None:
+    """The soft limit on open files up to the hard one: each connection is a descriptor, and
+    a low soft limit (1024 on many hosts) would stop accepting well before the hard one."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if hard == resource.RLIM_INFINITY or soft < hard:
+        with contextlib.suppress(ValueError, OSError):  # not allowed here: keep the soft one
+            resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+
+
 def serve(_: argparse.Namespace) -> int:
     """uvicorn with the environment's settings; exit 2, naming the problem, on a bad one."""
     import uvicorn
@@ -54,13 +68,20 @@ def serve(_: argparse.Namespace) -> int:
             print(f"service: refusing to start: {where + ': ' if where else ''}{message}",
                   file=sys.stderr)
         return 2
+    from service.config import LAUNCHER_ENV
+    from service.protocol import ServiceH11Protocol
+
+    _raise_open_files_limit()
+    os.environ[LAUNCHER_ENV] = "python -m service"  # the app: every setting is applied
     # WORKERS > 1: the workers (spawned, so they inherit it) share metrics through a
     # directory exported before anything imports prometheus_client (service.metrics_dir).
+    # LIMIT_CONCURRENCY is the app's (RequestGuard: requests in flight, with Retry-After);
+    # uvicorn's own limit, which counted idle connections, stays off.
     with multiprocess_dir(settings.workers, settings.metrics_dir):
         uvicorn.run("service.app:app", host=settings.host, port=settings.port,
                     workers=settings.workers, log_level=settings.log_level.lower(),
                     log_config=log_config(settings.log_level), proxy_headers=True,
-                    limit_concurrency=settings.limit_concurrency,
+                    http=ServiceH11Protocol, server_header=False,
                     timeout_keep_alive=settings.timeout_keep_alive,
                     timeout_graceful_shutdown=settings.graceful_shutdown_s)
     return 0

@@ -9,14 +9,23 @@ the lifespan).
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
 import torch
-from fastapi import Depends, FastAPI
+from fastapi import Depends, FastAPI, Request
+from fastapi.openapi.docs import (
+    get_redoc_html,
+    get_swagger_ui_html,
+    get_swagger_ui_oauth2_redirect_html,
+)
+from fastapi.responses import HTMLResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.config import Settings, get_settings, is_loopback
+from service.body import BodyParser
+from service.config import LAUNCHER_ENV, Settings, get_settings, is_loopback
 from service.deps import ServiceState, documents_bearer, settings_of
 from service.errors import install_error_handlers
 from service.metrics import Metrics, route_templates
@@ -31,6 +40,25 @@ log = logging.getLogger("service")
 
 JSON_PATHS = ("/decompose", "/act", "/episode", "/episode/video")
 API_VERSION = "1.0.0"
+DOCS_CSP = ("default-src 'none'; script-src 'unsafe-inline' https://cdn.jsdelivr.net; "
+            "style-src https://cdn.jsdelivr.net; img-src data: https://fastapi.tiangolo.com "
+            "https://cdn.redoc.ly; font-src https://fonts.gstatic.com; connect-src 'self'; "
+            "worker-src blob:")
+"""With DOCS=1: what the Swagger UI and ReDoc pages may load (their CDN), nothing else."""
+
+
+def _warn_if_not_launched_by_main(cfg: Settings) -> None:
+    """``uvicorn service.app:app`` by hand: say which settings uvicorn, not the app, owns."""
+    if os.environ.get(LAUNCHER_ENV) == "python -m service":
+        return
+    log.warning(
+        "not started by `python -m service`: TIMEOUT_KEEP_ALIVE=%d, GRACEFUL_SHUTDOWN_S=%d and "
+        "HEADER_TIMEOUT_S=%g are not applied (uvicorn's own --timeout-keep-alive and "
+        "--timeout-graceful-shutdown are; it has no deadline for a request's headers, so "
+        "idle connections stay open), nor WORKERS, and replies carry uvicorn's server "
+        "header (--no-server-header); LIMIT_CONCURRENCY, the body limits, and the peer and "
+        "Host checks are the app's and apply", cfg.timeout_keep_alive,
+        cfg.graceful_shutdown_s, cfg.header_timeout_s)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -55,18 +83,26 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         log.info("serving %d model(s) from %s with %d pool threads (queue %d), %d for /act, "
                  "%d video(s) at once", len(registry.models), cfg.models_dir, cfg.pool_threads,
                  cfg.queue_size, cfg.act_threads, cfg.video_concurrency)
-        if not is_loopback(cfg.host) and cfg.api_key is None:
+        if cfg.allow_no_auth and cfg.api_key is None and not is_loopback(cfg.host):
             log.warning("serving on %s without API_KEY (ALLOW_NO_AUTH=1): anyone who can reach "
                         "it can use it", cfg.host)
+        elif cfg.loopback_only:
+            log.info("no API_KEY: answering this machine's clients only (loopback peers, %s)",
+                     "Host " + ",".join(cfg.allowed_hosts) if cfg.allowed_hosts
+                     else "loopback Host names")
+        if from_environment:
+            _warn_if_not_launched_by_main(cfg)
         try:
             yield
         finally:
             app.state.service = None
             pool.shutdown()
             act_pool.shutdown()
+            app.state.body_parser.shutdown()
             metrics_.close()  # WORKERS > 1: this worker's gauges stop counting
             torch.set_num_threads(torch_threads)  # process-wide: give back what we found
 
+    from_environment = settings is None
     app = _App(
         title="Davenport chained rotations",
         version=API_VERSION,
@@ -75,11 +111,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     '`{"error": {"code", "message", "field"}}`.',
         lifespan=lifespan,
         generate_unique_id_function=lambda route: route.name,  # operationId = handler name
+        docs_url=None, redoc_url=None,  # served by _add_docs, only with DOCS=1
     )
     app.state.settings = settings
     app.state.service = None
     app.state.metrics = Metrics()
+    app.state.body_parser = BodyParser()
     install_error_handlers(app)
+    _add_docs(app)
     app.include_router(health.router)
     app.include_router(ui_router)  # the browser page (service/ui): not in the schema
     protected = [Depends(documents_bearer)]
@@ -90,6 +129,33 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(RequestMetrics, metrics=app.state.metrics,
                        templates=lambda: route_templates(app.routes))
     return app
+
+
+def _add_docs(app: FastAPI) -> None:
+    """/docs and /redoc, 404 unless DOCS=1: their pages load scripts from a CDN into the
+    service's origin, so they are off by default and, when on, sent with a CSP that allows
+    that CDN and nothing else."""
+
+    def page(request: Request, html: HTMLResponse) -> HTMLResponse:
+        if not settings_of(request.app).docs:
+            raise StarletteHTTPException(404, "Not Found")
+        html.headers["Content-Security-Policy"] = DOCS_CSP
+        return html
+
+    @app.get("/docs", include_in_schema=False)
+    async def swagger_ui(request: Request) -> HTMLResponse:
+        return page(request, get_swagger_ui_html(
+            openapi_url="/openapi.json", title=f"{app.title} - Swagger UI",
+            oauth2_redirect_url="/docs/oauth2-redirect"))
+
+    @app.get("/docs/oauth2-redirect", include_in_schema=False)
+    async def swagger_ui_redirect(request: Request) -> HTMLResponse:
+        return page(request, get_swagger_ui_oauth2_redirect_html())
+
+    @app.get("/redoc", include_in_schema=False)
+    async def redoc(request: Request) -> HTMLResponse:
+        return page(request, get_redoc_html(openapi_url="/openapi.json",
+                                            title=f"{app.title} - ReDoc"))
 
 
 class _App(FastAPI):

@@ -5,6 +5,11 @@ the training stack stays on the server. Every call has a timeout; a 503 with
 ``Retry-After`` (queue full, still starting) is retried after that many seconds
 until the call's retry deadline, as are refused connections; anything else that
 is not a 2xx raises ``ServiceError`` with the server's code, message and field.
+What fails on this side raises a ``ServiceError`` too, never httpx's or json's own:
+``ServiceTimeout`` (no answer within the call's timeout), ``ServiceUnreachable``,
+``ServiceError`` code ``transport_error`` (the connection broke), and
+``InvalidRequest`` (also a ``ValueError``: a NaN or infinity in a body, an API key
+that is not printable ASCII).
 
     with Client("http://127.0.0.1:8000") as c:
         rec = c.episode(rotation=euler("zxz", [0.5, 1.0, 0.0]), seed=3, steps_per_stage=100)
@@ -13,6 +18,7 @@ is not a 2xx raises ``ServiceError`` with the server's code, message and field.
 
 from __future__ import annotations
 
+import json as json_module
 import time
 from collections.abc import Sequence
 from typing import Any, Literal, TypedDict
@@ -124,7 +130,8 @@ class ModelInfo(TypedDict):
 
 # ------------------------------------------------------------------ errors
 class ServiceError(Exception):
-    """A non-2xx answer: ``status``, and the server's ``code``, ``message`` and ``field``."""
+    """A call that failed: a non-2xx answer (``status``, and the server's ``code``,
+    ``message`` and ``field``), or, with ``status`` 0, one that got no answer."""
 
     def __init__(self, status: int, code: str, message: str, field: str | None = None) -> None:
         where = f" [{field}]" if field else ""
@@ -141,6 +148,31 @@ class ServiceUnavailable(ServiceError):
 
 class ServiceUnreachable(ServiceError):
     """No connection could be made before the retry deadline."""
+
+
+class ServiceTimeout(ServiceError):
+    """No answer within the call's timeout (status 0, code 'timeout'); the server may still
+    be working on it, and stops once it sees the connection closed."""
+
+
+class InvalidRequest(ServiceError, ValueError):
+    """Nothing was sent: the request cannot be written (status 0, code 'invalid_request'),
+    e.g. a NaN in a body (JSON has none) or a non-ASCII API key (a header carries bytes)."""
+
+    def __init__(self, message: str, field: str | None = None) -> None:
+        super().__init__(0, "invalid_request", message, field)
+
+
+def _encode(body: Json | None) -> bytes | None:
+    """The body as JSON, refusing NaN and infinity (which the server refuses too)."""
+    if body is None:
+        return None
+    try:
+        return json_module.dumps(body, allow_nan=False, separators=(",", ":")).encode()
+    except ValueError as exc:  # "Out of range float values are not JSON compliant"
+        raise InvalidRequest(f"the request body has a NaN or infinite number: {exc}") from None
+    except TypeError as exc:
+        raise InvalidRequest(f"the request body is not JSON: {exc}") from None
 
 
 def _error(response: httpx.Response) -> ServiceError:
@@ -169,6 +201,10 @@ class Client:
     def __init__(self, base_url: str, *, api_key: str | None = None,
                  timeout: float = DEFAULT_TIMEOUT, retry_deadline: float = DEFAULT_RETRY_DEADLINE,
                  transport: httpx.BaseTransport | None = None) -> None:
+        if api_key and not (api_key.isascii() and api_key.isprintable()
+                            and not any(c.isspace() for c in api_key)):
+            raise InvalidRequest("api_key must be printable ASCII without spaces (as the "
+                                 "server's API_KEY is): a header carries bytes", "api_key")
         headers = {"Authorization": f"Bearer {api_key}"} if api_key else {}
         self.timeout = timeout
         self.retry_deadline = retry_deadline
@@ -190,17 +226,31 @@ class Client:
         """One call, retried on 503 and on refused connections until the retry deadline."""
         give_up = time.monotonic() + (self.retry_deadline if retry_deadline is None
                                       else retry_deadline)
+        content = _encode(json)
+        headers = {"Content-Type": "application/json"} if content is not None else None
         backoff = 0.1
         while True:
             try:
-                response = self._http.request(method, path, json=json, params=params,
+                response = self._http.request(method, path, content=content, headers=headers,
+                                              params=params,
                                               timeout=self.timeout if timeout is None else timeout)
-            except httpx.ConnectError as exc:  # nothing was sent: always safe to retry
+            except (httpx.ConnectError, httpx.ConnectTimeout) as exc:
+                # nothing was sent: always safe to retry
                 if time.monotonic() + backoff > give_up:
-                    raise ServiceUnreachable(0, "unreachable", str(exc)) from exc
+                    raise ServiceUnreachable(0, "unreachable", str(exc) or type(exc).__name__
+                                             ) from exc
                 time.sleep(backoff)
                 backoff = min(2 * backoff, MAX_RETRY_SLEEP)
                 continue
+            except httpx.TimeoutException as exc:  # sent, unanswered: not ours to repeat
+                limit = self.timeout if timeout is None else timeout
+                raise ServiceTimeout(0, "timeout", f"no answer to {method} {path} within "
+                                     f"{limit:g} s ({type(exc).__name__})") from exc
+            except httpx.TransportError as exc:
+                raise ServiceError(0, "transport_error", f"{method} {path}: "
+                                   f"{str(exc) or type(exc).__name__}") from exc
+            except UnicodeEncodeError as exc:  # a header or URL httpx cannot write
+                raise InvalidRequest(f"the request cannot be sent: {exc}") from None
             if response.is_success:
                 return response
             # Only a 503 with Retry-After is transient (busy, starting); one without it
@@ -215,7 +265,13 @@ class Client:
 
     def _json(self, method: str, path: str, body: Json | None = None,
               timeout: float | None = None, **kw: Any) -> Any:
-        return self.request(method, path, json=body, timeout=timeout, **kw).json()
+        response = self.request(method, path, json=body, timeout=timeout, **kw)
+        try:
+            return response.json()
+        except ValueError:  # a 2xx that is not JSON: a proxy's page, not this service
+            raise ServiceError(response.status_code, "invalid_response",
+                               f"{method} {path} answered {response.status_code} without JSON: "
+                               f"{response.text[:200]!r}") from None
 
     # -------------------------------------------------------------- endpoints
     def healthz(self, timeout: float | None = None) -> Json:
@@ -298,7 +354,7 @@ def episode_body(*, target: RotationLike | None = None, rotation: RotationLike |
 
 
 __all__ = [
-    "Client", "DecomposeResult", "EpisodeResult", "ModelInfo", "ServiceError",
-    "ServiceUnavailable", "ServiceUnreachable", "episode_body", "euler", "matrix", "quaternion",
-    "rotvec",
+    "Client", "DecomposeResult", "EpisodeResult", "InvalidRequest", "ModelInfo", "ServiceError",
+    "ServiceTimeout", "ServiceUnavailable", "ServiceUnreachable", "episode_body", "euler",
+    "matrix", "quaternion", "rotvec",
 ]

@@ -8,7 +8,9 @@ default that ``python -m service`` and ``uvicorn service.app:app`` use.
 from __future__ import annotations
 
 import ipaddress
+import math
 import os
+from collections import Counter
 from functools import lru_cache
 from pathlib import Path
 from typing import Annotated, Any
@@ -18,12 +20,20 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 PLACEHOLDER_KEYS = frozenset({"changethis", "changeme", "secret", "password", "apikey", "api_key"})
 MIN_API_KEY_LENGTH = 16
+MIN_API_KEY_BITS = 32
+"""Least entropy an API_KEY may show, estimated as its length times the Shannon entropy of
+its characters: 'aaaaaaaaaaaaaaaa' shows 0 bits, 'abababababababab' 16, 16 random hex digits
+about 50 (the lowest of 20,000 drawn: 33), `openssl rand -hex 24` about 190. A floor against
+keys typed by hand, not a measure of a random key's strength."""
 
 
 CGROUP_ROOT = Path("/sys/fs/cgroup")
 """Where the container's cgroup files are (a test points it elsewhere)."""
 MAX_POOL_THREADS = 64
 """POOL_THREADS' upper bound, and so the cap on its default."""
+LAUNCHER_ENV = "SERVICE_LAUNCHED_BY"
+"""Set by ``python -m service`` for the processes it starts: they run with every setting
+(``service.app`` warns at start-up when it is missing)."""
 LOOPBACK_NAMES = frozenset({"localhost", "localhost.localdomain", "ip6-localhost"})
 
 
@@ -73,6 +83,36 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(name).is_loopback
     except ValueError:
         return False  # any other host name may resolve to a public interface
+
+
+def key_bits(key: str) -> float:
+    """``len(key)`` x the Shannon entropy (bits) of its character frequencies."""
+    counts = Counter(key)
+    n = len(key)
+    return max(0.0, -sum(c * math.log2(c / n) for c in counts.values()))
+
+
+def _repeats_a_unit(key: str) -> bool:
+    """'abcabcabcabc...': the key is a shorter string repeated."""
+    n = len(key)
+    return any(n % size == 0 and key[:size] * (n // size) == key for size in range(1, n // 2 + 1))
+
+
+def host_name(header: str) -> str:
+    """The name of a Host header: '[::1]:8000' -> '::1', 'LocalHost.:80' -> 'localhost'."""
+    value = header.strip()
+    if value.startswith("["):
+        value = value[1:value.find("]")] if "]" in value else value[1:]
+    elif value.count(":") == 1:
+        value = value.partition(":")[0]
+    return value.rstrip(".").lower()
+
+
+def _names(value: Any) -> Any:
+    """``ALLOWED_HOSTS=a.example,b.example`` (or a list) -> ['a.example', 'b.example']."""
+    if not isinstance(value, str):
+        return value
+    return [name.strip() for name in value.split(",") if name.strip()]
 
 
 def _primitive_choice(value: Any) -> Any:
@@ -138,8 +178,9 @@ class Settings(BaseSettings):
         10.0, gt=0, le=600, description="A request body not received within this gets 408.")
     limit_concurrency: int | None = Field(
         256, ge=1, le=100_000,
-        description="uvicorn's limit: connections and tasks per worker process beyond which "
-                    "it answers 503 at once.",
+        description="Requests in flight per worker process beyond which the service answers "
+                    "503 + Retry-After at once (/healthz excepted); idle connections do not "
+                    "count.",
     )
     timeout_keep_alive: int = Field(
         5, ge=1, le=600, description="Seconds uvicorn keeps an idle keep-alive connection.")
@@ -148,6 +189,19 @@ class Settings(BaseSettings):
         description="On SIGTERM, seconds in-flight requests get to finish (docker stop waits "
                     "10 s before SIGKILL).",
     )
+    header_timeout_s: float = Field(
+        10.0, gt=0, le=600,
+        description="A connection must send a complete request head (request line and "
+                    "headers) within this many seconds of opening, or of the first byte of "
+                    "its next request, or it is closed (python -m service).")
+    allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="Host names the service answers to (comma-separated; '*': any), against "
+                    "DNS rebinding. Default: without API_KEY (and without ALLOW_NO_AUTH), "
+                    "loopback names only (localhost, 127.0.0.0/8, ::1); else any.")
+    docs: bool = Field(
+        False, description="Serve /docs and /redoc (Swagger UI and ReDoc, whose scripts "
+                           "the browser loads from a CDN); off by default.")
     primitives: Annotated[dict[str, str], NoDecode] = Field(
         default_factory=dict,
         description="AXIS=MODEL pairs, e.g. 'z=rotate-z-v2', choosing the folder that chains "
@@ -185,6 +239,24 @@ class Settings(BaseSettings):
     def _parse_primitives(cls, value: Any) -> Any:
         return _primitive_choice(value)
 
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _parse_hosts(cls, value: Any) -> Any:
+        return _names(value)
+
+    @property
+    def loopback_only(self) -> bool:
+        """No key and no ALLOW_NO_AUTH: only this machine may use the service, whatever
+        address it was bound to (``RequestGuard`` checks each request's peer)."""
+        return self.api_key is None and not self.allow_no_auth
+
+    def host_allowed(self, header: str) -> bool:
+        """Whether a request's Host header names this service (``ALLOWED_HOSTS``)."""
+        name = host_name(header)
+        if self.allowed_hosts:
+            return "*" in self.allowed_hosts or name in {host_name(h) for h in self.allowed_hosts}
+        return is_loopback(name) if self.loopback_only else True
+
     @model_validator(mode="after")
     def _refuse_open_bind(self) -> Settings:
         """A service reachable from other machines must have a key, or say it needs none."""
@@ -208,6 +280,12 @@ class Settings(BaseSettings):
             # A header carries bytes; a non-ASCII key could never be sent the way it is
             # compared, so nobody could authenticate.
             raise ValueError("API_KEY must be printable ASCII without spaces")
+        bits = key_bits(value)
+        if bits < MIN_API_KEY_BITS or _repeats_a_unit(value):
+            # The message gives the estimate, never the key.
+            raise ValueError(f"API_KEY has little entropy (about {bits:.0f} bits from its "
+                             f"characters; at least {MIN_API_KEY_BITS}, and not a repeated "
+                             "string): use a random one, e.g. `openssl rand -hex 24`")
         return value
 
 

@@ -59,11 +59,36 @@ def _field_path(loc: tuple[Any, ...] | list[Any]) -> str | None:
             if parts:
                 parts[-1] += f"[{item}]"
             continue
-        text = str(item)
-        if "[" in text or text.startswith("function-") or text[:1].isupper():
+        if _is_tag(item):
             continue  # pydantic's tags for union members ('list[float]', 'Euler'): no field
-        parts.append(text)
+        parts.append(str(item))
     return ".".join(parts) or None
+
+
+def _is_tag(item: Any) -> bool:
+    """A union member's tag in a location ('list[float]', 'none', 'function-after[...]',
+    'Euler'), not a field name."""
+    text = str(item)
+    return not isinstance(item, int) and (
+        "[" in text or text.startswith("function-") or text[:1].isupper() or text == "none")
+
+
+def _problem(err: dict[str, Any]) -> tuple[Any, ...]:
+    """Where a problem is: the location up to its first union tag, so the errors of every
+    member of one failed union (``T | None`` says 'Input should be None' too) are one."""
+    loc = tuple(err.get("loc", ()))
+    for i, item in enumerate(loc):
+        if _is_tag(item):
+            return loc[:i]
+    return loc
+
+
+def _first_and_count(errors: list[dict[str, Any]]) -> tuple[dict[str, Any], int]:
+    """The error to report (a union member's 'should be None' only if nothing else) and how
+    many distinct problems there are."""
+    problems = {_problem(e) for e in errors}
+    telling = [e for e in errors if e.get("type") != "none_required"]
+    return (telling or errors)[0], len(problems)
 
 
 def _validation_message(err: dict[str, Any]) -> tuple[int, str, str]:
@@ -88,11 +113,11 @@ async def _on_validation_error(_: Request, exc: RequestValidationError) -> JSONR
     errors = list(exc.errors())
     if not errors:
         return error_response(422, "invalid_request", "invalid request")
-    first = errors[0]
+    first, problems = _first_and_count(errors)
     status, code, msg = _validation_message(first)
     field = None if code == "malformed_json" else _field_path(first.get("loc", ()))
-    if len(errors) > 1:
-        msg += f" (and {len(errors) - 1} more problem{'s' if len(errors) > 2 else ''})"
+    if problems > 1:
+        msg += f" (and {problems - 1} more problem{'s' if problems > 2 else ''})"
     if field and code != "malformed_json":
         msg = f"{field}: {msg}"
     return error_response(status, code, msg, field)
@@ -102,9 +127,15 @@ async def _on_api_error(_: Request, exc: ApiError) -> JSONResponse:
     return error_response(exc.status, exc.code, exc.message, exc.field, exc.headers)
 
 
+BODY_PARSE_FAILED = "There was an error parsing the body"
+"""FastAPI's 400 for a body it could not read as JSON (not a ``json.JSONDecodeError``)."""
+
+
 async def _on_http_error(_: Request, exc: StarletteHTTPException) -> JSONResponse:
     codes = {404: "not_found", 405: "method_not_allowed", 401: "unauthorized"}
     code = codes.get(exc.status_code, "http_error")
+    if exc.status_code == 400 and exc.detail == BODY_PARSE_FAILED:
+        return error_response(400, "malformed_json", "request body is not valid JSON")
     message = exc.detail if isinstance(exc.detail, str) else "request refused"
     return error_response(exc.status_code, code, message, None, getattr(exc, "headers", None))
 

@@ -1,4 +1,5 @@
-"""Pure ASGI middleware: request metrics, then auth, content type and body size.
+"""Pure ASGI middleware: request metrics, then who may ask, load, auth, content type and
+body size, and the client's disconnect.
 
 These run before FastAPI reads a body, so an unauthenticated or oversize
 request costs no parsing, and every refusal uses the same error body as the
@@ -10,22 +11,29 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import ipaddress
 import json
 import time
 from collections.abc import Callable, Iterable
 from typing import Any
 
+import anyio
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.config import Settings
+from service.config import Settings, is_loopback
 from service.errors import ErrorBody, ErrorDetail
 from service.metrics import Metrics, RouteLabels
 from service.schemas import max_batch_rows
 from service.ui import UI_PATHS
 
-PUBLIC_PATHS = frozenset({"/healthz", "/readyz"}) | UI_PATHS
+LIVENESS_PATH = "/healthz"
+"""Never refused for load (LIMIT_CONCURRENCY): answered from the event loop in microseconds,
+and a liveness probe that failed under load would get a busy service restarted."""
+PUBLIC_PATHS = frozenset({LIVENESS_PATH, "/readyz"}) | UI_PATHS
 """Reachable without the API key: orchestrators probe these and hold no secret, and the
 browser page's static files hold no data (its API calls carry the key; see ``service.ui``)."""
+CLIENT_GONE = "service.client_gone"
+"""Set in the scope of a request cancelled because its client disconnected (counted 499)."""
 METRICS_PATH = "/metrics"
 """Behind the key like the API, unless METRICS_PUBLIC says the scraper cannot send one."""
 
@@ -65,6 +73,26 @@ def _closing(send: Send) -> Send:
         await send(message)
 
     return wrapped
+
+
+def _networked(scope: Scope) -> bool:
+    """The request came over an IP socket (uvicorn puts the bound address in ``server``);
+    an in-process ASGI client (``TestClient``: 'testserver') or a Unix socket did not."""
+    server = scope.get("server")
+    if not server:
+        return False
+    try:
+        ipaddress.ip_address(str(server[0]))
+    except ValueError:
+        return False
+    return True
+
+
+def _loopback_peer(scope: Scope) -> bool:
+    """The request's client address (uvicorn's, or a trusted proxy's X-Forwarded-For) is
+    this machine's."""
+    client = scope.get("client")
+    return client is not None and is_loopback(str(client[0]))
 
 
 def _is_json(content_type: str | None) -> bool:
@@ -129,22 +157,36 @@ class RequestMetrics:
         try:
             await self.app(scope, receive, send_wrapper)
         finally:
+            if scope.get(CLIENT_GONE) and status == 500:
+                status = 499  # nginx's "client closed request": nobody was answered
             finish()  # no complete response (an exception, a disconnect): counted as it stands
 
 
 class RequestGuard:
-    """401 without the key (when one is set), 415 for non-JSON posts, 413 over the size limit,
-    408 for a body that does not arrive within BODY_TIMEOUT_S.
+    """In this order: 403 for a peer from another machine when the service has no key (and
+    no ALLOW_NO_AUTH), 400 for a Host header it does not answer to (ALLOWED_HOSTS; DNS
+    rebinding), 503 + Retry-After beyond LIMIT_CONCURRENCY requests in flight, 401 without
+    the key (when one is set), 415 for non-JSON posts, 413 over the size limit, 408 for a
+    body that does not arrive within BODY_TIMEOUT_S.
 
     Only the JSON routes' bodies are read; a body sent anywhere else is never
     waited for, and a refusal sent before an announced body was read closes
     the connection, so a client that announces a body and stalls holds nothing.
+    Once a JSON body is read, the client's disconnect is watched: a client that
+    gives up cancels its request (a queued job is dropped, a running one stops at
+    its next step, ``service.pool``).
+
+    The peer and Host checks apply to requests that came over an IP socket, so they
+    hold whichever way the app was started (``python -m service`` or ``uvicorn
+    service.app:app --host ...``); an in-process test client has no peer.
     """
 
     def __init__(self, app: ASGIApp, settings: Any, json_paths: Iterable[str]) -> None:
         self.app = app
         self._settings = settings  # a callable: the app's settings are fixed only at start-up
         self.json_paths = frozenset(json_paths)
+        self.in_flight = 0
+        """Requests being handled by this process (the event loop's count; /healthz not)."""
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -152,10 +194,34 @@ class RequestGuard:
             return
         settings: Settings = self._settings()
         path = scope["path"]
+        reply = _closing(send) if _announces_body(scope) else send
+        if _networked(scope):
+            if settings.loopback_only and not _loopback_peer(scope):
+                await _send_error(reply, 403, "forbidden",
+                                  "this service has no API_KEY and answers this machine only; "
+                                  "the operator may set API_KEY (or ALLOW_NO_AUTH=1)")
+                return
+            host = _header(scope, b"host")
+            if host is not None and not settings.host_allowed(host):
+                await _send_error(reply, 400, "invalid_host",
+                                  "the Host header names no host this service answers to "
+                                  "(ALLOWED_HOSTS)")
+                return
+        counted = path != LIVENESS_PATH
+        limit = settings.limit_concurrency
+        if counted and limit is not None and self.in_flight >= limit:
+            retry = str(settings.retry_after_s)
+            await _send_error(reply, 503, "busy",
+                              f"the service is busy ({self.in_flight} requests in flight, "
+                              f"LIMIT_CONCURRENCY={limit}); retry after {retry} s",
+                              {"Retry-After": retry})
+            return
         token = max_batch_rows.set(settings.max_batch)  # read by ActRequest's validation
+        self.in_flight += counted
         try:
             await self._guard(scope, receive, send, settings, path)
         finally:
+            self.in_flight -= counted
             max_batch_rows.reset(token)
 
     async def _guard(self, scope: Scope, receive: Receive, send: Send, settings: Settings,
@@ -209,16 +275,8 @@ class RequestGuard:
             if not message.get("more_body", False):
                 break
         body = b"".join(chunks)
-        sent = False
-
-        async def replay() -> Message:
-            nonlocal sent
-            if not sent:
-                sent = True
-                return {"type": "http.request", "body": body, "more_body": False}
-            return await receive()
-
-        await self.app(scope, replay, send)
+        del chunks  # one copy of the body from here on
+        await _run_watching(self.app, scope, receive, send, body)
 
     @staticmethod
     def _authorized(scope: Scope, settings: Settings) -> bool:
@@ -230,3 +288,46 @@ class RequestGuard:
         # Settings refuses a key that is not printable ASCII, which no header could carry.
         return hmac.compare_digest(token.strip().encode("latin-1"),
                                    settings.api_key.encode("latin-1"))
+
+
+async def _run_watching(app: ASGIApp, scope: Scope, receive: Receive, send: Send,
+                        body: bytes) -> None:
+    """``app`` with ``body`` replayed, cancelled if the client disconnects before its answer.
+
+    After a complete body the next ``receive()`` returns only at a disconnect (or once the
+    response is complete), so one task waits on it; the app's own ``receive`` gets the body,
+    then waits on that task's finding. A cancelled app sends nothing: there is nobody to
+    send to.
+    """
+    disconnected = asyncio.Event()
+    answered = False
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        await disconnected.wait()
+        return {"type": "http.disconnect"}
+
+    async def tracking(message: Message) -> None:
+        nonlocal answered
+        if message["type"] == "http.response.body" and not message.get("more_body", False):
+            answered = True
+        await send(message)
+
+    with anyio.CancelScope() as scope_:
+        async def watch() -> None:
+            while (await receive())["type"] != "http.disconnect":
+                pass
+            disconnected.set()
+            if not answered:
+                scope[CLIENT_GONE] = True
+                scope_.cancel()
+
+        watcher = asyncio.create_task(watch())
+        try:
+            await app(scope, replay, tracking)
+        finally:
+            watcher.cancel()

@@ -10,7 +10,9 @@ A thread cannot be killed, so the deadline is cooperative: a job's deadline
 is kept thread-locally and ``check_deadline()`` (called by every policy call,
 see ``service.worker``) raises once it has passed. The request is answered 504
 at the deadline; its thread stops at its next step and only then frees its
-slot, so admission never counts a still-running job as free.
+slot, so admission never counts a still-running job as free. A request that is
+cancelled (its client disconnected, ``service.middleware``) drops its job if it
+is still queued, and a running one stops at its next step the same way.
 
 The service runs two pools: one for episodes and videos (POOL_THREADS), and
 one for ``/act`` (ACT_THREADS), whose calls take a millisecond and must not
@@ -40,20 +42,38 @@ class DeadlineExceeded(Exception):
     """Raised inside a job whose request deadline has passed."""
 
 
+class JobCancelled(DeadlineExceeded):
+    """Raised inside a job whose request was cancelled (its client went away)."""
+
+
+class _Job:
+    """A queued or running job's deadline, and whether its request was cancelled."""
+
+    __slots__ = ("cancelled", "deadline")
+
+    def __init__(self, deadline: float) -> None:
+        self.deadline = deadline
+        self.cancelled = False
+
+
 def check_deadline() -> None:
-    """Raise ``DeadlineExceeded`` if the current job is past its deadline (no-op outside jobs)."""
-    deadline = getattr(_local, "deadline", None)
-    if deadline is not None and time.monotonic() > deadline:
-        raise DeadlineExceeded
+    """Raise ``DeadlineExceeded`` if the current job is past its deadline, ``JobCancelled`` if
+    its request was cancelled (no-op outside jobs)."""
+    job: _Job | None = getattr(_local, "job", None)
+    if job is not None:
+        if job.cancelled:
+            raise JobCancelled
+        if time.monotonic() > job.deadline:
+            raise DeadlineExceeded
 
 
-def _call(deadline: float, fn: Callable[..., T], args: tuple[Any, ...]) -> T:
-    _local.deadline = deadline
+def _call(job: _Job, fn: Callable[..., T], args: tuple[Any, ...]) -> T:
+    _local.job = job
     try:
         check_deadline()  # it may have waited in the queue past its deadline
         return fn(*args)
     finally:
-        _local.deadline = None
+        _local.job = None
 
 
 def _busy(metrics: Metrics, retry_after_s: int, what: str) -> ApiError:
@@ -137,10 +157,16 @@ class WorkPool:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(release)
 
-        future = self._executor.submit(_call, deadline, fn, args)
+        job = _Job(deadline)
+        future = self._executor.submit(_call, job, fn, args)
         future.add_done_callback(done)
         try:
             return await asyncio.wait_for(asyncio.wrap_future(future), timeout=self.deadline_s)
+        except asyncio.CancelledError:
+            # The request was cancelled: a queued job was just dropped with it (its future
+            # cancelled, its slot freed by ``done``); a running one stops at its next step.
+            job.cancelled = True
+            raise
         except (TimeoutError, DeadlineExceeded):
             self.metrics.add("deadline_exceeded", 1)
             raise ApiError(

@@ -26,7 +26,7 @@ from trainer.evaluation.held_out import record_evaluation
 from trainer.policy import Policy, read_manifest
 
 STEPS = 5
-KEY = "k" * 32
+KEY = "api-test-key-4f9c2e7b1d"  # random-looking: Settings refuses low-entropy keys
 ROT = {"euler": {"sequence": "zxz", "angles": [0.4, 0.6, -0.3]}}
 
 

@@ -185,16 +185,28 @@ def test_idle_keep_alive_connection_is_closed_after_timeout_keep_alive(server):
     assert time.monotonic() - start < 3.5  # TIMEOUT_KEEP_ALIVE=2, not uvicorn's default 5
 
 
-def test_limit_concurrency_answers_503_beyond_it(server):
+def test_limit_concurrency_counts_requests_not_idle_connections(server):
+    """LIMIT_CONCURRENCY=12 idle connections refuse nobody (issue 40 found that uvicorn's
+    own limit counted them); 12 requests in flight do, with Retry-After."""
     with ExitStack() as stack:
-        for _ in range(12):  # LIMIT_CONCURRENCY idle connections
+        for _ in range(12):
             stack.enter_context(socket.create_connection(_address(server), timeout=5))
         time.sleep(0.2)
         with httpx.Client(base_url=server.url, timeout=10, trust_env=False) as c:
-            assert c.get("/healthz").status_code == 503
-    time.sleep(0.3)
+            assert c.get("/healthz").status_code == 200
+            assert c.get("/readyz").status_code == 200
+        for _ in range(12):  # bodies that stall: in flight until BODY_TIMEOUT_S=1
+            sock = stack.enter_context(socket.create_connection(_address(server), timeout=5))
+            sock.sendall(b"POST /act HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\n"
+                         b"Authorization: Bearer " + KEY.encode() + b"\r\n"
+                         b"Content-Length: 1000\r\n\r\n{")
+        time.sleep(0.3)
+        with httpx.Client(base_url=server.url, timeout=10, trust_env=False) as c:
+            busy = c.get("/readyz")
+    assert busy.status_code == 503 and "Retry-After" in busy.headers, busy.text
+    time.sleep(1.2)
     with httpx.Client(base_url=server.url, timeout=10, trust_env=False) as c:
-        assert c.get("/healthz").status_code == 200
+        assert c.get("/readyz").status_code == 200
 
 
 # --------------------------------------------------------------------------- 4: /act vs videos
@@ -441,8 +453,8 @@ def test_sigterm_stops_within_docker_stops_ten_seconds(models_dir):
     assert Settings().graceful_shutdown_s < 10
     with serve({"MODELS_DIR": str(models_dir), "BODY_TIMEOUT_S": "60"}) as srv, \
             socket.create_connection(_address(srv), timeout=5) as sock:
-        sock.sendall(b"POST /decompose HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\n"
-                     b"Content-Length: 100\r\n\r\n{")
+        sock.sendall(b"POST /decompose HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+                     b"Content-Type: application/json\r\nContent-Length: 100\r\n\r\n{")
         time.sleep(0.5)
         start = time.monotonic()
         srv.process.terminate()

@@ -30,7 +30,7 @@ from service.config import Settings
 from service.testing import serve, write_models
 
 ROT = {"euler": {"sequence": "zxz", "angles": [0.4, 0.6, -0.3]}}
-KEY = "m" * 32
+KEY = "metrics-test-key-8e3a61c5"  # random-looking: Settings refuses low-entropy keys
 METHODS = {"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS", "TRACE", "CONNECT", "other"}
 STALE_PID = 4242424  # beyond any real pid: the files of an earlier start, to be wiped
 DECOMPOSE_200 = {"method": "POST", "route": "/decompose", "status": "200"}
@@ -103,7 +103,7 @@ def raw_request(url: str, method: str, path: str) -> bytes:
     """A request line no HTTP client library would send, over a plain socket."""
     parts = urlsplit(url)
     with socket.create_connection((parts.hostname, parts.port), timeout=30) as sock:
-        sock.sendall(f"{method} {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n"
+        sock.sendall(f"{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n"
                      "Content-Length: 0\r\n\r\n".encode())
         chunks = []
         while chunk := sock.recv(65536):

@@ -6,11 +6,12 @@ import time
 
 from fastapi import APIRouter
 
+from service.body import JsonBodyRoute
 from service.deps import ServiceDep
 from service.errors import ApiError, responses
 from service.schemas import ActRequest, ActResponse
 
-router = APIRouter(tags=["act"])
+router = APIRouter(tags=["act"], route_class=JsonBodyRoute)
 
 
 @router.post("/act", response_model=ActResponse,

@@ -11,12 +11,13 @@ import time
 
 from fastapi import APIRouter
 
+from service.body import JsonBodyRoute
 from service.errors import responses
 from service.routers.common import invalid
 from service.schemas import DecomposeRequest, DecomposeResponse, axis_vectors
 from trainer.rotation import decompose as dec_lib
 
-router = APIRouter(tags=["decompose"])
+router = APIRouter(tags=["decompose"], route_class=JsonBodyRoute)
 
 
 @router.post("/decompose", response_model=DecomposeResponse,
