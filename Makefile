@@ -1,6 +1,8 @@
 # The two commands of the product (see README):
 #   make serve   set up on a fresh machine and serve the shipped models on :8000
 #   make test    set up on a fresh machine and run the test suite
+# and the quick local loop:
+#   make test-fast  the suite without the tests marked slow (pyproject.toml's markers)
 PY ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -16,7 +18,7 @@ TORCH_WHEELS ?= /opt/wheels
 LOCK_FLAGS := --generate-hashes --python-version 3.11 --python-platform x86_64-manylinux_2_28 \
 	--find-links $(TORCH_WHEELS) --custom-compile-command "make lock" --quiet
 
-.PHONY: setup serve test lint lock train-z bench full-tables clean
+.PHONY: setup serve test test-fast lint lock train-z bench full-tables clean
 
 $(STAMP): pyproject.toml $(DEV_LOCK) $(PIP_LOCK)
 	@command -v $(PY) >/dev/null || { echo "need $(PY) on PATH"; exit 1; }
@@ -48,6 +50,11 @@ test: setup
 	$(BIN)/hadolint Dockerfile
 	$(BIN)/python -m service openapi --check
 	MUJOCO_GL=egl $(BIN)/python -m pytest -q
+
+# The tests not marked slow: under 2 minutes on two cores, for the edit-test loop. make test
+# stays the whole suite (and the checks above); `pytest -m slow` runs only the slow ones.
+test-fast: setup
+	MUJOCO_GL=egl $(BIN)/python -m pytest -q -m "not slow"
 
 lint: setup
 	$(BIN)/ruff check .

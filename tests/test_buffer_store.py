@@ -34,6 +34,7 @@ def _cache() -> Path:
     return Path(os.environ["DAVENPORT_CACHE"])
 
 
+@pytest.mark.slow
 def test_buffer_is_saved_outside_the_run_and_found_on_resume(tmp_path, caplog):
     out = tmp_path / "rz"
     assert main(["train", "--out", str(out), "--steps", "400", *FLAGS]) == 0
@@ -52,6 +53,7 @@ def test_buffer_is_saved_outside_the_run_and_found_on_resume(tmp_path, caplog):
         np.testing.assert_array_equal(trainer.buffer.arrays()[key], saved[key])
 
 
+@pytest.mark.slow
 def test_a_buffer_from_another_save_or_run_is_refused(tmp_path, caplog):
     out = tmp_path / "rz"
     assert main(["train", "--out", str(out), "--steps", "400", *FLAGS]) == 0
@@ -86,6 +88,7 @@ def _actor(trainer: Trainer) -> dict[str, np.ndarray]:
     return {k: v.copy() for k, v in trainer.learner.actor_weights().items()}
 
 
+@pytest.mark.slow
 def test_trained_networks_with_an_empty_buffer_collect_before_they_fit(tmp_path, caplog,
                                                                        monkeypatch):
     """A lost buffer must not cost the networks what they learnt: no gradient step until
@@ -141,6 +144,7 @@ def test_same_capacity_restores_the_ring_slot_for_slot():
     np.testing.assert_array_equal(new.o, old.o)
 
 
+@pytest.mark.slow
 def test_resume_with_a_larger_buffer_size_through_the_cli(tmp_path):
     out = tmp_path / "rz"
     small = ["--buffer-size", "300"]  # 3 episodes: the 4 of the first epoch wrap it

@@ -219,6 +219,7 @@ def test_split_large_example():
 # ---------------------------------------------------------------- auto
 
 
+@pytest.mark.slow
 @FAST
 @given(target=quats, initial=quats)
 def test_auto_is_never_worse_than_a_fixed_sequence(target, initial):

@@ -123,6 +123,7 @@ def _answers_hash(tmp_path: Path) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+@pytest.mark.slow
 def test_seeded_episode_answers_are_bit_for_bit_the_pinned_ones(tmp_path):
     here, cpu = _platform(), torch.backends.cpu.get_cpu_capability()
     if here != PLATFORM or cpu not in PINNED:

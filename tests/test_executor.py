@@ -121,6 +121,7 @@ def test_same_request_same_record_bit_for_bit(executor):
     assert other.initial != first.initial
 
 
+@pytest.mark.slow
 def test_run_batch_equals_run_one_by_one(models, executor):
     requests = [
         EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS, seed=1),

@@ -124,6 +124,7 @@ def test_a_malformed_bank_is_refused_by_name(tmp_path, change, match):
     assert str(path) in str(info.value)
 
 
+@pytest.mark.slow
 def test_the_cli_records_a_bank_from_the_shipped_chain(tmp_path, capsys):
     from trainer.cli import main
 
@@ -139,6 +140,7 @@ def test_the_cli_records_a_bank_from_the_shipped_chain(tmp_path, capsys):
     assert f"wrote {out}" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_the_cli_refuses_the_test_sets_seeds_and_an_empty_bank(tiny_models, tmp_path, capsys):
     from trainer.cli import main
 

@@ -28,6 +28,7 @@ def models_dir(tiny_models_e2e):
     return tiny_models_e2e
 
 
+@pytest.mark.slow
 def test_cli_writes_markdown_json_and_png(models_dir, tmp_path):
     out = tmp_path / "results"
     rc = main(["paper-tables", "--models", str(models_dir), "--limit", "1", "--workers", "1",
@@ -67,6 +68,7 @@ def test_cli_writes_markdown_json_and_png(models_dir, tmp_path):
     assert (out / "paper_tables.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 def test_results_do_not_depend_on_workers(models_dir, tmp_path):
     models = available_models(models_dir)
     kwargs = {"limit": 1, "variants": [OPEN, CLOSED, E2E_FULL], "steps_per_stage": SPS,
@@ -122,6 +124,7 @@ def test_run_requests_keeps_the_order_whatever_finishes_first_and_checks_counts(
         run_requests(list(range(6)), lambda c: [{}] * 2, parallel=2, chunk=3, progress=False)
 
 
+@pytest.mark.slow
 def test_a_stopped_evaluation_resumes_where_it_stopped_and_ends_as_an_unbroken_one(
         models_dir, tmp_path):
     import shutil
@@ -171,6 +174,7 @@ def test_a_stopped_evaluation_resumes_where_it_stopped_and_ends_as_an_unbroken_o
     assert sum(ran) == total
 
 
+@pytest.mark.slow
 def test_parts_run_one_sequence_each_assemble_into_the_whole_table(models_dir, tmp_path):
     """--reuse: a table too long for one sitting runs a sequence at a time, each part's
     per-case file committed; the run over all of them runs nothing and equals one run."""
@@ -283,6 +287,7 @@ def test_chain_aware_rows_name_the_variant_and_loading_it_reruns_no_other_row(mo
     assert OPEN_AWARE.label("zyz", 100) == "z-y-z (chain-aware on tilted stages)"
 
 
+@pytest.mark.slow
 def test_sequences_narrow_every_row_and_a_bad_one_is_refused(models_dir, tmp_path, capsys):
     out = tmp_path / "zyz"
     rc = main(["paper-tables", "--models", str(models_dir), "--limit", "1", "--workers", "1",
@@ -300,6 +305,7 @@ def test_sequences_narrow_every_row_and_a_bad_one_is_refused(models_dir, tmp_pat
     assert "--sequences takes 'all' or some of" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_suite_runs_one_table_and_a_run_of_both_reuses_it(models_dir, tmp_path, capsys):
     """--suite parallel runs Table III's cases only; a later run of both tables that
     reuses it runs just Table II's, and a suite that is not one is refused."""
@@ -325,6 +331,7 @@ def test_suite_runs_one_table_and_a_run_of_both_reuses_it(models_dir, tmp_path, 
     assert "invalid choice: 'tilted'" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_rows_run_exactly_the_named_families_and_a_bad_name_is_refused(models_dir, tmp_path,
                                                                       capsys):
     out = tmp_path / "rows"

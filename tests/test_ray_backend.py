@@ -15,6 +15,7 @@ except ImportError:  # pragma: no cover - depends on the install
                 allow_module_level=True)
 
 
+@pytest.mark.slow
 def test_ray_actors_match_the_local_backend(tmp_path):
     models_dir = tmp_path / "models"
     for i, task in enumerate(("rotate-x", "rotate-y", "rotate-z", "rotate-xyz")):

@@ -49,6 +49,7 @@ def http(server) -> httpx.Client:
     return httpx.Client(base_url=server.url, timeout=60, trust_env=False)
 
 
+@pytest.mark.slow
 def test_decompose_act_episode_over_http(server):
     with http(server) as c:
         assert c.get("/readyz").json()["models"] == 4
@@ -100,6 +101,7 @@ def test_remote_runner_retries_through_503_and_matches_run_batch(server, executo
     assert remote == [r.to_dict() for r in executor.run_batch(requests)]
 
 
+@pytest.mark.slow
 def test_paper_tables_over_http_equal_the_local_run(server, executor, tmp_path):
     from service.__main__ import main
     from service.remote_eval import remote_models
@@ -129,6 +131,7 @@ def test_remote_paper_tables_refuse_an_unknown_row_before_any_request(capsys):
     assert "--rows takes some of" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_healthz_is_fast_while_the_pool_is_saturated(server):
     body = {"rotation": ROT, "steps_per_stage": 150, "record": "summary"}
     codes: list[int] = []

@@ -57,6 +57,7 @@ def fuzz_models():
     return write_models(FUZZ_MODELS)
 
 
+@pytest.mark.slow
 @schema.parametrize()
 @settings(max_examples=MAX_EXAMPLES, deadline=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much,

@@ -117,6 +117,7 @@ JUNK = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("what", "path", "payload", "field"), JUNK, ids=[j[0] for j in JUNK])
 def test_junk_body_is_refused_fast_and_healthz_stays_fast(server, what, path, payload, field):
     body = json.dumps(payload, separators=(",", ":")).encode()
@@ -210,6 +211,7 @@ def test_limit_concurrency_counts_requests_not_idle_connections(server):
 
 
 # --------------------------------------------------------------------------- 4: /act vs videos
+@pytest.mark.slow
 def test_act_is_served_while_a_video_holds_the_only_pool_thread(server):
     video_body = {"rotation": {"euler": {"sequence": "zxz", "angles": [0.4, 0.6, -0.3]}},
                   "sequence": "zxz", "steps_per_stage": 100, "seed": 3}
@@ -290,6 +292,7 @@ def test_loopback_bind_needs_no_key(host):
     assert Settings(host=host).api_key is None
 
 
+@pytest.mark.slow
 def test_open_bind_refused_at_start_up_and_allowed_when_said(models_dir):
     env = {**_clean_env(), "MODELS_DIR": str(models_dir), "HOST": "0.0.0.0",
            "PORT": str(free_port())}
@@ -437,6 +440,7 @@ def test_closed_loop_with_one_primitive_fails_with_a_reason_not_a_422(tmp_path):
 
 
 # --------------------------------------------------------------------------- 12: the image's probes
+@pytest.mark.slow
 def test_healthcheck_asks_for_readiness_not_only_liveness(tmp_path):
     with serve({"MODELS_DIR": str(tmp_path / "no-models")}) as srv:
         env = {**_clean_env(), "PORT": srv.url.rsplit(":", 1)[1]}
@@ -448,6 +452,7 @@ def test_healthcheck_asks_for_readiness_not_only_liveness(tmp_path):
     assert live.returncode == 0, live.stderr
 
 
+@pytest.mark.slow
 def test_sigterm_stops_within_docker_stops_ten_seconds(models_dir):
     """A request still in flight (its body stalled) must not hold the shutdown past 10 s."""
     assert Settings().graceful_shutdown_s < 10

@@ -138,6 +138,7 @@ def server(models_dir, metrics_dir):
         yield srv
 
 
+@pytest.mark.slow
 def test_request_counts_are_exact_and_never_decrease_across_workers(server, metrics_dir):
     sent, reads = 0, []
     deadline = time.monotonic() + 240
@@ -198,6 +199,7 @@ def test_odd_methods_and_random_paths_add_no_series(server):
     assert label_values(after, "service_request_duration_seconds_count", "route") <= templates
 
 
+@pytest.mark.slow
 def test_a_killed_worker_keeps_its_counts_and_leaves_no_live_gauges(server, metrics_dir):
     """SIGKILL a worker mid-episode: its counts stay, its in-flight and pool gauges go."""
     post_decompose(server.url, 6)

@@ -38,6 +38,7 @@ def episode(steps: int, seed: int = 0) -> dict:
     return {"rotation": ROT, "steps_per_stage": steps, "seed": seed, "record": "summary"}
 
 
+@pytest.mark.slow
 def test_full_queue_answers_503_with_retry_after(models_dir):
     app = create_app(Settings(models_dir=models_dir, pool_threads=1, queue_size=1,
                               retry_after_s=2))
@@ -88,6 +89,7 @@ def _rss_mb() -> float:
     raise RuntimeError("no VmRSS")
 
 
+@pytest.mark.slow
 def test_memory_stays_flat_over_many_episodes(models_dir):
     app = create_app(Settings(models_dir=models_dir, pool_threads=1))
     with TestClient(app) as c:

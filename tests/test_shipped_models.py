@@ -38,6 +38,7 @@ SLACK = 0.25
 """A 20-episode estimate under the 200-episode one by more than this: p < 1% by chance."""
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not (ROTATE_Z / "manifest.json").is_file(), reason="no shipped rotate-z")
 def test_rotate_z_succeeds_on_20_fixed_seeds():
     """85% once its run is complete; while it trains, no worse than its own recorded evaluation."""

@@ -109,6 +109,7 @@ def test_histogram_keeps_overflow_in_the_last_bin():
     assert h["counts"][-1] == 2 and h["counts"][0] == 1
 
 
+@pytest.mark.slow
 def test_cli_writes_histograms_for_every_stage_and_training_start(tiny_models, tmp_path, capsys):
     from trainer.cli import main
 
@@ -142,6 +143,7 @@ def test_cli_refuses_a_selection_without_cases(tiny_models, tmp_path, capsys):
     assert "no test cases" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_every_stage_runs_on_its_plain_primitive_whatever_else_is_loaded(tiny_models):
     """The paper's chain: with rotate-xyz loaded, "auto" would hand it the tilted stages and
     measure a hybrid's starts instead."""

@@ -97,6 +97,7 @@ def test_the_hand_treats_a_relabelled_cube_alike():
         assert np.abs(obs[:24] - base[:24]).max() < 2e-3  # the hand's joints, rad
 
 
+@pytest.mark.slow
 def test_a_symmetric_run_serves_a_policy_blind_to_relabelling(tmp_path, capsys):
     out = tmp_path / "rx"
     assert main(["train", "--out", str(out), "--steps", "400", "--symmetric", *FLAGS]) == 0

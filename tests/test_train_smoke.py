@@ -18,6 +18,7 @@ FLAGS = ["--task", "rotate-z", "--n-cycles", "2", "--n-batches", "2", "--batch-s
          "--hidden", "32", "--n-test-episodes", "2", "--buffer-size", "2000", "--no-progress"]
 
 
+@pytest.mark.slow
 def test_two_cycles_then_resume(tmp_path):
     out = tmp_path / "rz"
     assert main(["train", "--out", str(out), "--steps", "400", *FLAGS]) == 0
@@ -38,6 +39,7 @@ def test_two_cycles_then_resume(tmp_path):
     assert state["env_steps"] == 800 and state["buffer_n_stored"] == 8
 
 
+@pytest.mark.slow
 def test_a_finished_run_keeps_its_last_policy_as_a_snapshot(tmp_path):
     """The candidate is picked on a few noisy test episodes and may be an early epoch's (a
     fine-tune's was its parent before any update), so the end of a run shorter than
@@ -62,6 +64,7 @@ def test_a_finished_run_keeps_its_last_policy_as_a_snapshot(tmp_path):
     assert sorted(p.name for p in (out / "snapshots").iterdir()) == [snap.name, "000001200"]
 
 
+@pytest.mark.slow
 def test_an_interrupted_run_resumed_is_the_uninterrupted_run(tmp_path):
     """Stopped after its first epoch and resumed: networks, optimisers, normaliser, buffer,
     counters and every RNG come back, so the second epoch is the one it would have been."""
@@ -71,6 +74,7 @@ def test_an_interrupted_run_resumed_is_the_uninterrupted_run(tmp_path):
     assert_same_run(run_record(halves, "--steps", "800", "--resume", *FLAGS), whole)
 
 
+@pytest.mark.slow
 def test_same_seed_same_run(tmp_path):
     for name in ("a", "b"):
         assert main(["train", "--out", str(tmp_path / name), "--steps", "400", *FLAGS]) == 0
@@ -79,6 +83,7 @@ def test_same_seed_same_run(tmp_path):
     assert a == b
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("to_group", [False, True], ids=["to-the-trainer", "to-the-group"])
 def test_sigterm_saves_the_state_and_exits_cleanly(tmp_path, to_group):
     """A session's end signals the whole process group, env workers too: they must leave
@@ -104,6 +109,7 @@ def test_sigterm_saves_the_state_and_exits_cleanly(tmp_path, to_group):
                  str(state["env_steps"] + 400), *FLAGS]) == 0
 
 
+@pytest.mark.slow
 def test_init_from_starts_a_variant_from_another_runs_learner(tmp_path, capsys):
     """A chain-aware variant fine-tunes its plain primitive: it starts from the parent's
     saved networks, optimisers and normaliser (not its buffer or counters), on its own
@@ -167,6 +173,7 @@ def test_init_from_starts_a_variant_from_another_runs_learner(tmp_path, capsys):
     assert spent_env_steps(available_models(alone), ["g2"]) == 1600  # ancestry charged
 
 
+@pytest.mark.slow
 def test_init_from_the_same_task_lends_the_parents_buffer(tmp_path, caplog):
     """A fine-tune of the same task (say, a lower learning rate) starts with the parent's
     saved episodes, not a cold buffer; where the cache lacks them it starts empty and says
@@ -203,6 +210,7 @@ def test_init_from_the_same_task_lends_the_parents_buffer(tmp_path, caplog):
     assert "empty replay buffer" in caplog.text and state["run_id"] in caplog.text
 
 
+@pytest.mark.slow
 def test_init_from_refuses_what_cannot_be_a_start(tmp_path, capsys):
     parent = tmp_path / "rz"
     assert main(["train", "--out", str(parent), "--steps", "400", *FLAGS]) == 0
@@ -219,6 +227,7 @@ def test_init_from_refuses_what_cannot_be_a_start(tmp_path, capsys):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
+@pytest.mark.slow
 def test_dropped_fails_is_a_setting_of_the_run(tmp_path):
     """``--dropped-fails`` reaches the learner's rewards and the run's records, and a
     resumed run keeps it without the flag."""

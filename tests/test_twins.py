@@ -41,6 +41,7 @@ def models_dir(tiny_models_e2e):
     return tiny_models_e2e
 
 
+@pytest.mark.slow
 def test_rows_that_follow_from_their_twins_equal_the_episodes_run(models_dir):
     models = available_models(models_dir)
     cases = [c for c in load_testset(limit=1) if c.sequence in ("zyz", "xyx")]
@@ -65,6 +66,7 @@ def test_rows_that_follow_from_their_twins_equal_the_episodes_run(models_dir):
     assert sum(sent) == len(jobs) - n_e2e - len(follow)
 
 
+@pytest.mark.slow
 def test_a_split_twin_of_a_done_open_row_follows_without_running_it(models_dir, tmp_path):
     models = available_models(models_dir)
     kwargs = {"limit": 1, "sequences": ["zyz"], "steps_per_stage": SPS, "progress": False}
@@ -101,6 +103,7 @@ def test_cut_reads_a_shorter_budget_from_the_trajectory_and_keeps_an_early_drop(
         cut({**record, "trajectory": {}}, 100)
 
 
+@pytest.mark.slow
 def test_a_stop_keeps_the_chunks_in_flight_and_writes_a_partial_table(models_dir, tmp_path):
     models = available_models(models_dir)
     kwargs = {"limit": 1, "sequences": ["zyz", "zxz"], "variants": [OPEN, E2E_FULL],
@@ -138,6 +141,7 @@ def test_a_stop_keeps_the_chunks_in_flight_and_writes_a_partial_table(models_dir
                      stop=lambda: True)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["local", "ray"])
 def test_sigterm_stops_the_cli_with_its_episodes_kept(models_dir, tmp_path, backend):
     """The group a session's end signals holds the workers too (and, on Ray, the local
@@ -198,6 +202,7 @@ print("signals", len(got), "workers", len(runner.pids))
 """
 
 
+@pytest.mark.slow
 def test_workers_outlive_a_sigterm_that_comes_while_they_start(models_dir):
     # a SIGTERM to the whole group every 2 ms, from before the pool exists until its
     # workers are up: none may die of one (the flaky CI run of the test above)
