@@ -3,6 +3,7 @@
 #   make test    set up on a fresh machine and run the test suite
 # and the quick local loop:
 #   make test-fast  the suite without the tests marked slow (pyproject.toml's markers)
+#   make test-all   the suite with the heavy tests make test leaves out
 PY ?= python3.11
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -18,7 +19,7 @@ TORCH_WHEELS ?= /opt/wheels
 LOCK_FLAGS := --generate-hashes --python-version 3.11 --python-platform x86_64-manylinux_2_28 \
 	--find-links $(TORCH_WHEELS) --custom-compile-command "make lock" --quiet
 
-.PHONY: setup serve test test-fast lint lock train-z bench full-tables clean
+.PHONY: setup serve test test-fast test-all lint lock train-z bench full-tables clean
 
 $(STAMP): pyproject.toml $(DEV_LOCK) $(PIP_LOCK)
 	@command -v $(PY) >/dev/null || { echo "need $(PY) on PATH"; exit 1; }
@@ -49,10 +50,14 @@ test: setup
 	$(BIN)/mypy
 	$(BIN)/hadolint Dockerfile
 	$(BIN)/python -m service openapi --check
+	MUJOCO_GL=egl $(BIN)/python -m pytest -q -m "not heavy"
+
+# Everything, the heavy tests too (Docker's install replayed, Ray actors killed): ~5 min more.
+test-all: setup
 	MUJOCO_GL=egl $(BIN)/python -m pytest -q
 
-# The tests not marked slow: under 2 minutes on two cores, for the edit-test loop. make test
-# stays the whole suite (and the checks above); `pytest -m slow` runs only the slow ones.
+# The tests not marked slow, for the edit-test loop. make test runs the slow ones too (all
+# but the heavy), with the checks above; `pytest -m slow` runs only the slow ones.
 test-fast: setup
 	MUJOCO_GL=egl $(BIN)/python -m pytest -q -m "not slow"
 

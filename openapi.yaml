@@ -733,6 +733,22 @@ components:
         success:
           type: boolean
           title: Success
+          description: Within 0.1 rad of the target, not dropped, and held there for the episode's last
+            25 steps (see readout).
+        readout:
+          type: string
+          title: Readout
+          description: 'How success was read: ''held-25'', the project''s one read-out for every mode
+            and evaluation.'
+        held_steps:
+          type: integer
+          title: Held Steps
+          description: Steps in a row at the end within 0.1 rad of the target.
+        paper_success:
+          type: boolean
+          title: Paper Success
+          description: 'The paper''s read-out, for comparison only: the angle alone at the last step,
+            drops not checked.'
         angle_error:
           type: number
           title: Angle Error
@@ -789,6 +805,9 @@ components:
       type: object
       required:
       - success
+      - readout
+      - held_steps
+      - paper_success
       - angle_error
       - steps
       - dropped

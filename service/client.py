@@ -82,6 +82,10 @@ class StageResult(TypedDict):
 
 class EpisodeResult(TypedDict):
     success: bool
+    """Within 0.1 rad of the target, not dropped, held for the episode's last 25 steps."""
+    readout: str
+    held_steps: int
+    paper_success: bool
     angle_error: float
     steps: int
     dropped: bool

@@ -353,7 +353,14 @@ class Trajectory(BaseModel):
 
 
 class EpisodeResponse(BaseModel):
-    success: bool
+    success: bool = Field(description="Within 0.1 rad of the target, not dropped, and held "
+                                      "there for the episode's last 25 steps (see readout).")
+    readout: str = Field(description="How success was read: 'held-25', the project's one "
+                                     "read-out for every mode and evaluation.")
+    held_steps: int = Field(description="Steps in a row at the end within 0.1 rad of the "
+                                        "target.")
+    paper_success: bool = Field(description="The paper's read-out, for comparison only: the "
+                                            "angle alone at the last step, drops not checked.")
     angle_error: float = Field(description="Final sign-invariant angle to target (rad).")
     steps: int
     dropped: bool

@@ -32,6 +32,7 @@ DOCKERFILE = ROOT / "Dockerfile"
 
 pytestmark = [
     pytest.mark.slow,
+    pytest.mark.heavy,
     pytest.mark.skipif(os.environ.get("SKIP_DOCKER_INSTALL_TEST") == "1",
                        reason="SKIP_DOCKER_INSTALL_TEST=1"),
 ]

@@ -126,7 +126,8 @@ def test_the_models_table_reads_each_manifests_own_measurement(models_readme):
     assert [r.split(" | ")[0] for r in rows] == ["| `rotate-y`", "| `rotate-z`"]
     m = json.loads((ROOT / "models" / "rotate-y" / "manifest.json").read_text())
     ev = m["evaluations"]["rotate-y"]
-    assert f"**{100 * ev['success_rate']:.1f}%** of {ev['episodes']}" in rows[0]
+    assert f"**{100 * ev['success_rate']:.1f}%** [" in rows[0]
+    assert f"] of {ev['episodes']} |" in rows[0]
     assert f"`{m['sha256'][:12]}`" in rows[0]
     assert main(["readme-tables", "--check", str(models_readme)]) == 0
 
@@ -137,6 +138,11 @@ def test_a_measurement_of_other_weights_is_refused(models_readme):
     m["evaluations"]["rotate-z"]["sha256"] = "0" * 64  # measured before the weights changed
     manifest.write_text(json.dumps(m))
     with pytest.raises(BlockError, match="rotate-z: its evaluation measured weights 000000000000"):
+        rewrite(models_readme.read_text(), models_readme.parent)
+    m["evaluations"]["rotate-z"]["sha256"] = m["sha256"]
+    m["evaluations"]["rotate-z"]["readout"] = "last step"  # measured before #36's read-out
+    manifest.write_text(json.dumps(m))
+    with pytest.raises(BlockError, match="rotate-z: its evaluation is not held-25 on the report"):
         rewrite(models_readme.read_text(), models_readme.parent)
     del m["evaluations"]["rotate-z"]
     manifest.write_text(json.dumps(m))

@@ -64,6 +64,7 @@ def test_ray_backend_gives_the_local_run_bitwise(ray_instance, local_run, tmp_pa
     assert_same_run(train(tmp_path / "ray", *STEPS, "--backend", "ray"), local_run)
 
 
+@pytest.mark.heavy
 @pytest.mark.slow
 @pytest.mark.parametrize(("how", "at_rollout", "victim"),
                          [("ray.kill", 2, 0), ("os.kill", 3, 1)])
@@ -93,6 +94,7 @@ def test_a_killed_actor_loses_no_episode_and_counts_none_twice(
     assert_same_run(got, local_run)
 
 
+@pytest.mark.heavy
 @pytest.mark.slow
 def test_resume_on_ray_continues_a_local_run(ray_instance, local_run, tmp_path):
     """Half a run on the local pool, the rest on Ray: the run it would have been."""
@@ -112,6 +114,7 @@ def test_bad_backend_settings_are_refused_before_any_work(ray_instance, tmp_path
     assert not out.exists()
 
 
+@pytest.mark.heavy
 @pytest.mark.slow
 def test_an_actor_that_keeps_dying_stops_the_run(ray_instance, monkeypatch):
     """A worker that cannot even start (here: an unknown task) fails the run after
@@ -133,6 +136,7 @@ def test_an_actor_that_keeps_dying_stops_the_run(ray_instance, monkeypatch):
         pool.close()
 
 
+@pytest.mark.heavy
 @pytest.mark.slow
 def test_a_group_sigterm_mid_epoch_saves_the_state_and_leaves_no_ray_process(tmp_path):
     """A session's end signals the job's whole process group, which holds the local Ray

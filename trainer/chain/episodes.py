@@ -40,7 +40,7 @@ the last step), labelled as such.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Generator
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
@@ -283,9 +283,11 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
       corrected at the end, in short stages (under ``MIN_STAGE_ANGLE`` dropped, as in
       closed loop);
     - there are no passes: stages run while budget is left, and the episode ends once
-      the target has held for the read-out's ``HOLD_STEPS`` (a stage aimed at the target
-      runs on until then; one that ends within ``MIN_STAGE_ANGLE`` of it, unheld, is
-      followed by its primitive holding the target).
+      the target has held for the read-out's ``HOLD_STEPS``. A stage aimed at the target
+      runs on until then; a stage that ends with the cube within the success bar of the
+      target (or a re-plan with nothing left above ``MIN_STAGE_ANGLE``) is followed by
+      its primitive holding the target, not by corrections: one that drifts out of the
+      bar while holding is re-planned as before.
     """
     sequence, plan = planner.plan(target, start, req, MIN_STAGE_ANGLE)
     replan = req if req.axes is not None else replace(req, sequence="auto")
@@ -294,17 +296,24 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
     budget = req.total_budget
     attempt = 0
     last_move: Stage | None = None
+    hold = False
     while budget > 0:
         if not plan:
             if last_move is None:
                 break  # nothing to turn and nothing ran: the start is the target
-            # within MIN_STAGE_ANGLE of the target but not yet held there: the last stage's
-            # primitive holds it, aimed at the target, until it holds or the budget ends
-            plan = [replace(last_move, angle=0.0, goal=as_tuple(target))]
-        last = run.records[-1] if run.records else None
-        missed = last is not None and not last.success and last.axis == plan[0].axis
-        for move in planner.moves(plan[0], run.env.cube_pose()[3:], run.tilted,
-                                  handover=bool(run.records), missed=missed):
+            hold = True  # within MIN_STAGE_ANGLE of the target, not yet held: hold it
+        if hold:
+            # the last stage's primitive, aimed at the target itself, until the target has
+            # held (the episode ends), the stage stalls or its steps are spent
+            if last_move is None:
+                break
+            moves: Sequence[Stage] = [replace(last_move, angle=0.0, goal=as_tuple(target))]
+        else:
+            last = run.records[-1] if run.records else None
+            missed = last is not None and not last.success and last.axis == plan[0].axis
+            moves = planner.moves(plan[0], run.env.cube_pose()[3:], run.tilted,
+                                  handover=bool(run.records), missed=missed)
+        for move in moves:
             if budget <= 0:
                 break
             steps, dropped, obs = yield from run.planned_stage(
@@ -317,6 +326,9 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
                 return sequence, False, None
         current = run.env.cube_pose()[3:]
         attempt += 1
+        hold = bool(angle_between(current, target) < SUCCESS_THRESHOLD)
+        if hold:
+            continue  # within the bar at a stage's end: hold there rather than correct
         try:
             route, plan = planner.plan(target, current, replan, MIN_STAGE_ANGLE,
                                        rule=planner.likeliest_rule.keeping(route),
