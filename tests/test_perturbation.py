@@ -98,8 +98,14 @@ def served_request(**kwargs: object) -> EpisodeRequest:
     return EpisodeRequest(**{**base, **kwargs})  # type: ignore[arg-type]
 
 
+READOUT_FIELDS = ("readout", "held_steps", "paper_success")
+"""Added to every record by the strict read-out (#36) after the pin; left out of it, so the
+pin still says the episode's trajectory, stages and success are the ones recorded."""
+
+
 def record_digest(record: dict[str, object]) -> str:
-    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()
+    kept = {k: v for k, v in record.items() if k not in READOUT_FIELDS}
+    return hashlib.sha256(json.dumps(kept, sort_keys=True).encode()).hexdigest()
 
 
 # ------------------------------------------------------------------------ the spec
