@@ -762,7 +762,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--models", default="models", help="directory of model directories")
     p.add_argument("--workers", type=int, default=default_workers(),
                    help="worker processes / Ray actors")
-    p.add_argument("--out", default="results", help="output directory")
+    p.add_argument("--out", default="runs/paper-tables",
+                   help="output directory (default runs/paper-tables, which git ignores: the "
+                        "committed results/ are written only when named, e.g. --out results/x)")
     p.add_argument("--backend", choices=BACKENDS, default="local")
     p.add_argument("--address", default=None, help="Ray cluster address (default: start one)")
     p.add_argument("--steps-per-stage", type=int, default=100)
