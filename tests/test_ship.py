@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from trainer.cli import main
 from trainer.evaluation.held_out import (
@@ -14,6 +15,10 @@ from trainer.evaluation.held_out import (
     SELECTION_SEED_BASE,
     binned_report,
     evaluate_policy,
+    evaluation_key,
+    record_evaluation,
+    seed_range,
+    seed_role,
 )
 from trainer.evaluation.ship import ship
 from trainer.policy import Policy, read_manifest, save_untrained
@@ -39,6 +44,27 @@ def test_evaluation_reports_bins_and_drops_that_add_up(tmp_path):
     assert 0.0 <= res["drop_rate"] <= 1.0
     weighted = sum(b["episodes"] * b["success_rate"] for b in res["bins"] if b["episodes"])
     assert abs(weighted / 6 - res["success_rate"]) < 1e-12
+
+
+def test_a_recorded_first_seed_names_its_range_and_manifest_key(tmp_path):
+    """One lookup from a result's first seed to its role: evaluate labels, record files and
+    ship reads back by it."""
+    assert seed_range(SELECTION_SEED_BASE, 4) == [SELECTION_SEED_BASE, SELECTION_SEED_BASE + 3]
+    assert seed_role(SELECTION_SEED_BASE) == "selection"
+    assert seed_role(REPORT_SEED_BASE) == "report"
+    assert seed_role(REPORT_SEED_BASE + 1) is None
+    assert evaluation_key(SELECTION_SEED_BASE) == "selection_evaluations"
+    assert evaluation_key(REPORT_SEED_BASE) == "evaluations"
+    with pytest.raises(ValueError, match="report seeds"):
+        evaluation_key(7)
+    save_untrained(tmp_path / "m", "rotate-z", seed=3)
+    sha = read_manifest(tmp_path / "m")["sha256"]
+    with pytest.raises(ValueError, match="from seed 7"):
+        record_evaluation(tmp_path / "m", {"sha256": sha, "task": "rotate-z", "seeds": [7, 9]})
+    res = evaluate_policy(tmp_path / "m", episodes=2, seed_base=SELECTION_SEED_BASE)
+    assert res["seed_range"] == "selection" and res["seeds"] == seed_range(SELECTION_SEED_BASE, 2)
+    record_evaluation(tmp_path / "m", res)
+    assert read_manifest(tmp_path / "m")["selection_evaluations"]["rotate-z"] == res
 
 
 def _as_candidate(run, seed):

@@ -38,10 +38,35 @@ REPORT_SEED_BASE = 5_000_000
 SEED_RANGES = {"selection": SELECTION_SEED_BASE, "report": REPORT_SEED_BASE}
 MAX_EPISODES = SEED_RANGES["report"] - SEED_RANGES["selection"]
 """More episodes than this from the selection base would run into the report seeds."""
+EVALUATION_KEYS = {"report": "evaluations", "selection": "selection_evaluations"}
+"""Where a manifest keeps an evaluation by its seed range: the report figure under
+``evaluations`` (what tables and ``/models`` read), what chose under
+``selection_evaluations``."""
 BATCH = 10  # episodes stepped side by side, the policy queried once per step for all
 ANGLE_BINS = (0.0, np.pi / 4, np.pi / 2, 3 * np.pi / 4, np.pi)
 """Bins of the goal's rotation from the settled start; the last one includes pi."""
 PER_EPISODE = ("success", "paper_success", "angle_error", "goal_angle", "dropped")
+
+
+def seed_range(base: int, episodes: int) -> list[int]:
+    """The first and last seed of ``episodes`` episodes from ``base``: a result's ``seeds``."""
+    return [base, base + episodes - 1]
+
+
+def seed_role(first_seed: int) -> str | None:
+    """The range (``"selection"`` or ``"report"``) a recorded first seed opens, else None."""
+    return next((role for role, base in SEED_RANGES.items() if base == first_seed), None)
+
+
+def evaluation_key(first_seed: int) -> str:
+    """The manifest key an evaluation from ``first_seed`` is kept under (``EVALUATION_KEYS``);
+    a ValueError for a first seed that opens neither range (such a result is not recorded)."""
+    role = seed_role(first_seed)
+    if role is None:
+        raise ValueError(f"only an evaluation on the report seeds ({REPORT_SEED_BASE} on) or "
+                         f"the selection seeds ({SELECTION_SEED_BASE} on) is recorded, not "
+                         f"one from seed {first_seed}")
+    return EVALUATION_KEYS[role]
 
 
 def _run_seeds(model_dir: str, task: str, seeds: list[int]) -> dict[str, list[float]]:
@@ -124,8 +149,8 @@ def evaluate_policy(model_dir: str | Path, episodes: int = 100, workers: int = 1
     return {
         "task": task,
         "episodes": episodes,
-        "seeds": [seed_base, seed_base + episodes - 1],
-        "seed_range": next((k for k, v in SEED_RANGES.items() if v == seed_base), "other"),
+        "seeds": seed_range(seed_base, episodes),
+        "seed_range": seed_role(seed_base) or "other",
         "readout": READOUT,
         "success_rate": float(succ.mean()),
         "successes": int(succ.sum()),
@@ -139,22 +164,11 @@ def evaluate_policy(model_dir: str | Path, episodes: int = 100, workers: int = 1
     }
 
 
-EVALUATION_KEYS = {"report": "evaluations", "selection": "selection_evaluations"}
-"""Where a manifest keeps an evaluation by its seed range: the report figure under
-``evaluations`` (what tables and ``/models`` read), what chose under
-``selection_evaluations``."""
-
-
 def record_evaluation(model_dir: str | Path, result: dict[str, Any]) -> None:
     """Store a measured evaluation in the manifest (the weights, and so the hash, stay)."""
     manifest = read_manifest(model_dir)
     if result["sha256"] != manifest["sha256"]:
         raise ValueError("evaluation was measured on other weights than the manifest's")
-    base = result["seeds"][0] if result.get("seeds") else REPORT_SEED_BASE
-    ranges = {v: k for k, v in SEED_RANGES.items()}
-    if base not in ranges:
-        raise ValueError(f"only an evaluation on the report seeds ({REPORT_SEED_BASE} on) or "
-                         f"the selection seeds ({SELECTION_SEED_BASE} on) is recorded")
-    key = EVALUATION_KEYS[ranges[base]]
+    key = evaluation_key(result["seeds"][0] if result.get("seeds") else REPORT_SEED_BASE)
     manifest.setdefault(key, {})[result["task"]] = result
     write_json(Path(model_dir) / MANIFEST, manifest)

@@ -33,13 +33,13 @@ from pathlib import Path
 from typing import Any
 
 from trainer.evaluation.held_out import (
-    EVALUATION_KEYS,
     REPORT_SEED_BASE,
-    SEED_RANGES,
     SELECTION_SEED_BASE,
     evaluate_policy,
+    evaluation_key,
     format_report,
     record_evaluation,
+    seed_range,
 )
 from trainer.files import atomic_write_bytes, write_json
 from trainer.hand.constants import is_chain_aware
@@ -58,10 +58,8 @@ def _recorded(model_dir: Path, episodes: int, seed_base: int) -> dict[str, Any] 
     """A stored evaluation of these exact weights on these exact episodes, under today's
     read-out, if any."""
     manifest = read_manifest(model_dir)
-    ranges = {v: k for k, v in SEED_RANGES.items()}
-    key = EVALUATION_KEYS[ranges[seed_base]]
-    rec = (manifest.get(key) or {}).get(manifest["task"])
-    want = [seed_base, seed_base + episodes - 1]
+    rec = (manifest.get(evaluation_key(seed_base)) or {}).get(manifest["task"])
+    want = seed_range(seed_base, episodes)
     if rec and rec.get("sha256") == manifest["sha256"] and rec.get("seeds") == want \
             and "bins" in rec and rec.get("readout") == READOUT:
         return rec
