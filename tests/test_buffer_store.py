@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from trainer.cli import main
+from trainer.files import cache_root
 from trainer.her.buffer_store import BufferMismatch, BufferStore
 from trainer.her.replay import EpisodeBuffer
 from trainer.her.train import Trainer
@@ -32,6 +33,19 @@ def _episodes(first: int, n: int, T: int = 4) -> dict[str, np.ndarray]:
 
 def _cache() -> Path:
     return Path(os.environ["DAVENPORT_CACHE"])
+
+
+def test_the_cache_is_davenport_cache_else_xdg_else_home(monkeypatch, tmp_path):
+    """``trainer.files.cache_root``, where the buffers and the dev test-set draws go."""
+    monkeypatch.setenv("DAVENPORT_CACHE", str(tmp_path / "mine"))
+    assert cache_root() == tmp_path / "mine"
+    assert BufferStore("rz-1").dir == tmp_path / "mine" / "replay" / "rz-1"
+    monkeypatch.delenv("DAVENPORT_CACHE")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache_root() == tmp_path / "xdg" / "davenport-hrl"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    assert cache_root() == tmp_path / ".cache" / "davenport-hrl"
 
 
 @pytest.mark.slow

@@ -1,4 +1,5 @@
-"""Files the project writes: atomically, as JSON, hashed, with the versions behind them.
+"""Files the project writes: atomically, as JSON, hashed, with the versions behind them,
+and where the user's cache for them is (``cache_root``).
 
 Standard library only, so the evaluation's bookkeeping and the service's helpers need
 neither torch nor MuJoCo for it.
@@ -13,6 +14,18 @@ import tempfile
 from importlib import metadata
 from pathlib import Path
 from typing import Any
+
+CACHE_ENV = "DAVENPORT_CACHE"
+
+
+def cache_root() -> Path:
+    """The user's cache for what is too big to commit and can be made again (the replay
+    buffers, the dev test-set draws): ``$DAVENPORT_CACHE``, else
+    ``$XDG_CACHE_HOME/davenport-hrl``, else ``~/.cache/davenport-hrl``."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "davenport-hrl"
 
 
 def versions() -> dict[str, str]:

@@ -56,6 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
+from trainer.files import cache_root
 from trainer.rotation.decompose import PROPER_SEQUENCES as PROPER
 from trainer.rotation.quaternion import AXES, Quat, as_tuple, quat_mul
 
@@ -224,8 +225,6 @@ def testset_path(name_or_path: str | Path | None) -> Path:
     name = str(name_or_path)
     if name not in DRAWS:
         return Path(name)
-    from trainer.her.buffer_store import cache_root  # the user's cache, as the replay buffers
-
     path = cache_root() / "testsets" / f"{name}-seed{DRAWS[name]}.npz"
     if not path.is_file():
         save_testset(path, DRAWS[name])

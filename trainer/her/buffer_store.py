@@ -2,8 +2,8 @@
 
 A 1e6-transition buffer is ~400 MB, too big to commit and too costly to lose: a
 resumed run with an empty buffer relearns from scratch what the old episodes
-taught the critic. So it is saved under the user's cache
-(``$DAVENPORT_CACHE``, else ``$XDG_CACHE_HOME/davenport-hrl``, else
+taught the critic. So it is saved under the user's cache (``trainer.files.cache_root``:
+``$DAVENPORT_CACHE``, else ``$XDG_CACHE_HOME/davenport-hrl``, else
 ``~/.cache/davenport-hrl``), in ``replay/<run_id>/``, beside a small JSON that
 says which run and which env step it belongs to. ``--resume`` on the same
 machine finds it; on another machine, or when the counters disagree with the
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import secrets
 import shutil
 import time
@@ -23,17 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
+from trainer.files import cache_root
+
 log = logging.getLogger("trainer")
 
 BUFFER_FILE = "replay.npz"
 INFO_FILE = "replay.json"
-
-
-def cache_root() -> Path:
-    if os.environ.get("DAVENPORT_CACHE"):
-        return Path(os.environ["DAVENPORT_CACHE"])
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "davenport-hrl"
 
 
 def new_run_id(task: str, seed: int) -> str:
