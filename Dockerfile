@@ -38,6 +38,8 @@ COPY pyproject.toml README.md ./
 # trainer/ brings its package data along: the paper's test set (trainer/evaluation/testset.npz)
 COPY trainer ./trainer
 COPY service ./service
+# the light client's package (davenport_client, which service.client re-exports)
+COPY client ./client
 # The project alone: its dependencies are all in the lock, and `pip check` proves it.
 RUN pip install --no-cache-dir --no-deps --no-build-isolation . \
     && pip check

@@ -150,6 +150,7 @@ def test_dockerfile_install_serves(tmp_path):
     # Served from the venv, outside the checkout, so only the installed package is importable.
     shutil.rmtree(app / "trainer")
     shutil.rmtree(app / "service")
+    shutil.rmtree(app / "client")
     assert env_vars["HOST"] == "0.0.0.0" and env_vars["PORT"] == "8000"
     env = {k: v for k, v in env_vars.items() if k not in ("HOST", "PORT")}  # a free loopback port
     env.update(MODELS_DIR=str(app / "models"), PYTHONPATH="")
@@ -174,9 +175,11 @@ def test_dockerfile_install_serves(tmp_path):
                                env={**os.environ, "PORT": port}, timeout=30)
         assert check.returncode == 0
         installed = subprocess.run(
-            [python, "-c", "import service, trainer; print(service.__file__)"],
+            [python, "-c", "import service, trainer, davenport_client, service.client; "
+                           "print(service.__file__, davenport_client.__file__); "
+                           "assert service.client.Client is davenport_client.Client"],
             cwd=tmp_path, capture_output=True, text=True, check=True)
-        assert str(venv) in installed.stdout
+        assert installed.stdout.count(str(venv)) == 2, installed.stdout
         # the paper's test set is package data: the image can run paper-tables too
         testset = subprocess.run(
             [python, "-c", "from trainer.evaluation.testset import DEFAULT_PATH, read_arrays; "

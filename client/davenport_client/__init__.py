@@ -1,7 +1,11 @@
-"""A small client for the service that needs only httpx (no numpy, torch or MuJoCo).
+"""A small client for the Davenport service that needs only httpx (no numpy, torch or MuJoCo).
 
-A robot or an evaluation box can ``pip install httpx`` and call the service;
-the training stack stays on the server. Every call has a timeout; a 503 with
+The ``davenport-client`` distribution (``pip install ./client`` from a checkout): a
+robot, a laptop or an evaluation box installs it, with httpx as its one dependency, and
+calls the service; the training stack stays on the server. The server's project
+re-exports it as ``service.client`` (the same code, not a copy).
+
+Every call has a timeout; a 503 with
 ``Retry-After`` (queue full, still starting) is retried after that many seconds
 until the call's retry deadline, as are refused connections; anything else that
 is not a 2xx raises ``ServiceError`` with the server's code, message and field.
@@ -358,7 +362,8 @@ def episode_body(*, target: RotationLike | None = None, rotation: RotationLike |
 
 
 __all__ = [
-    "Client", "DecomposeResult", "EpisodeResult", "InvalidRequest", "ModelInfo", "ServiceError",
-    "ServiceTimeout", "ServiceUnavailable", "ServiceUnreachable", "episode_body", "euler",
-    "matrix", "quaternion", "rotvec",
+    "DEFAULT_RETRY_DEADLINE", "DEFAULT_TIMEOUT", "ActResult", "Client", "DecomposeResult",
+    "EpisodeResult", "InvalidRequest", "Json", "ModelInfo", "RotationLike", "ServiceError",
+    "ServiceTimeout", "ServiceUnavailable", "ServiceUnreachable", "StageResult", "episode_body",
+    "euler", "matrix", "quaternion", "rotvec",
 ]
