@@ -55,9 +55,17 @@ import httpx
 
 warnings.filterwarnings("ignore")
 from service.client import Client, ServiceError  # noqa: E402
-from service.testing import RunningServer, free_port, serve, write_models  # noqa: E402
+from service.testing import (  # noqa: E402
+    RunningServer,
+    abandon_episodes,
+    free_port,
+    numeric_act_body,
+    other_address,
+    proc_status_mb,
+    serve,
+    write_models,
+)
 
-GOAL = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
 CODE: Path | None = None
 """The checkout the servers run from (None: this tree, as installed)."""
 Result = tuple[str, dict[str, float]]
@@ -69,18 +77,6 @@ def code_env() -> dict[str, str]:
 
 def launch(env: dict[str, str]) -> AbstractContextManager[RunningServer]:
     return serve({**env, **code_env()}, cwd=CODE)
-
-
-def address(url: str) -> tuple[str, int]:
-    host, port = url.removeprefix("http://").rsplit(":", 1)
-    return host, int(port)
-
-
-def rss_mb(pid: int) -> tuple[float, float]:
-    """(VmRSS, VmHWM) of ``pid`` in MB."""
-    fields = dict(line.split(":", 1) for line in Path(f"/proc/{pid}/status").read_text()
-                  .splitlines() if ":" in line)
-    return (int(fields["VmRSS"].split()[0]) / 1e3, int(fields["VmHWM"].split()[0]) / 1e3)
 
 
 class Probe:
@@ -150,7 +146,7 @@ def _probe(url: str, fresh: str, pause_s: str) -> int:
 
 def idle(models: Path) -> Result:
     with launch({"MODELS_DIR": str(models), "LOG_LEVEL": "error"}) as srv, ExitStack() as stack:
-        socks = [stack.enter_context(socket.create_connection(address(srv.url), timeout=5))
+        socks = [stack.enter_context(socket.create_connection(srv.address, timeout=5))
                  for _ in range(300)]
         with Probe(srv.url, fresh=True, pause_s=0.25) as probe:
             time.sleep(15)
@@ -168,18 +164,11 @@ def idle(models: Path) -> Result:
                                                     "closed": closed}
 
 
-def numeric_body(rng: random.Random) -> bytes:
-    rows = [[rng.random() for _ in range(61)] for _ in range(1550)]
-    body = json.dumps({"model": "rotate-z", "observation": rows, "desired_goal": GOAL}).encode()
-    assert 1_800_000 < len(body) < 2_000_000, len(body)
-    return body
-
-
 def numeric(models: Path) -> Result:
     rng = random.Random(0)
-    bodies = [numeric_body(rng) for _ in range(30)]
+    bodies = [numeric_act_body(rng) for _ in range(30)]
     with launch({"MODELS_DIR": str(models), "LOG_LEVEL": "error"}) as srv:
-        before = rss_mb(srv.process.pid)[0]
+        before = proc_status_mb(srv.process.pid, "VmRSS")
         statuses: list[int] = []
 
         def post(body: bytes) -> None:
@@ -197,7 +186,8 @@ def numeric(models: Path) -> Result:
             took = time.perf_counter() - start
             time.sleep(0.3)
         time.sleep(1.0)
-        after, peak = rss_mb(srv.process.pid)
+        after = proc_status_mb(srv.process.pid, "VmRSS")
+        peak = proc_status_mb(srv.process.pid, "VmHWM")
         return (f"numeric: 30 x {len(bodies[0]) / 1e6:.2f} MB in {took:.1f} s, statuses "
                 f"{sorted(set(statuses))}; {probe.summary()}; RSS {before:.0f} MB -> peak "
                 f"{peak:.0f} MB (+{peak - before:.0f}), after {after:.0f} MB"), {
@@ -207,23 +197,8 @@ def numeric(models: Path) -> Result:
 
 def abandoned(models: Path) -> Result:
     env = {"MODELS_DIR": str(models), "POOL_THREADS": "1", "LOG_LEVEL": "error"}
-    long = {"rotation": {"euler": {"sequence": "zyz", "angles": [0.4, 1.0, -0.3]}},
-            "mode": "open_loop", "steps_per_stage": 200, "record": "summary"}
     with launch(env) as srv:
-        codes: list[str] = []
-
-        def give_up(seed: int) -> None:
-            try:
-                with httpx.Client(base_url=srv.url, timeout=0.3, trust_env=False) as c:
-                    codes.append(str(c.post("/episode", json={**long, "seed": seed}).status_code))
-            except httpx.TimeoutException:
-                codes.append("gave up")
-
-        threads = [threading.Thread(target=give_up, args=(i,)) for i in range(10)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
+        codes = abandon_episodes(srv, 10)
         start = time.perf_counter()
         with Client(srv.url, retry_deadline=60) as c:
             try:
@@ -239,23 +214,13 @@ def abandoned(models: Path) -> Result:
 
 def host(models: Path) -> Result:
     with launch({"MODELS_DIR": str(models), "LOG_LEVEL": "error"}) as srv:
-        port = address(srv.url)[1]
+        port = srv.address[1]
         out = []
         for name in ("attacker.example", f"attacker.example:{port}", "127.0.0.1",
                      f"127.0.0.1:{port}", "localhost", f"localhost:{port}"):
             r = httpx.get(srv.url + "/models", headers={"Host": name}, trust_env=False)
             out.append(f"{name}: {r.status_code}")
         return "host: keyless loopback service, GET /models with Host " + ", ".join(out), {}
-
-
-def other_address() -> str | None:
-    """This machine's first non-loopback IPv4 address (what another machine would reach)."""
-    try:
-        names = subprocess.run(["hostname", "-I"], capture_output=True, text=True,
-                               timeout=5).stdout.split()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return next((a for a in names if "." in a and not a.startswith("127.")), None)
 
 
 def peer(models: Path) -> Result:
@@ -299,7 +264,7 @@ def small(models: Path) -> Result:
         r = httpx.get(srv.url + "/healthz", trust_env=False)
         server = r.headers.get("server")
         for _ in range(4):
-            s = stack.enter_context(socket.create_connection(address(srv.url), timeout=5))
+            s = stack.enter_context(socket.create_connection(srv.address, timeout=5))
             s.sendall(b"POST /decompose HTTP/1.1\r\nHost: 127.0.0.1\r\n"
                       b"Content-Type: application/json\r\nContent-Length: 100\r\n\r\n{")
         time.sleep(1.0)
@@ -318,7 +283,7 @@ def parse(_: Path) -> Result:
     from service.body import BodyParser
     from service.schemas import ActRequest, max_batch_rows
 
-    body = numeric_body(random.Random(0))
+    body = numeric_act_body(random.Random(0))
     max_batch_rows.set(1024)
 
     async def lagged(work: Callable[[], Awaitable[None]]) -> tuple[float, float]:

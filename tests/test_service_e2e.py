@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import statistics
 import threading
-import time
 
 import httpx
 import numpy as np
@@ -17,7 +16,7 @@ import pytest
 
 from service.client import Client, ServiceError, quaternion
 from service.remote_eval import HttpEpisodeRunner, local_record
-from service.testing import serve, write_models
+from service.testing import healthz_while, serve, write_models
 from trainer.chain.executor import Executor
 from trainer.chain.request import EpisodeRequest
 from trainer.policy import Policy
@@ -140,21 +139,14 @@ def test_healthz_is_fast_while_the_pool_is_saturated(server):
         with http(server) as c:
             codes.append(c.post("/episode", json={**body, "seed": seed}).status_code)
 
-    workers = [threading.Thread(target=run, args=(s,)) for s in range(3)]
-    for w in workers:
-        w.start()
-    latencies, busy = [], []
-    with http(server) as c:
-        c.get("/healthz")  # connection set up outside the measurement
-        while any(w.is_alive() for w in workers):
-            if len(latencies) % 5 == 0:
-                busy.append(_metric(server, "service_pool_jobs"))
-            start = time.perf_counter()
-            assert c.get("/healthz").status_code == 200
-            latencies.append(time.perf_counter() - start)
-            time.sleep(0.02)
-    for w in workers:
-        w.join()
+    busy: list[float] = []
+
+    def sample(i: int) -> None:
+        if i % 5 == 0:
+            busy.append(_metric(server, "service_pool_jobs"))
+
+    latencies = healthz_while(server, [threading.Thread(target=run, args=(s,)) for s in range(3)],
+                              each=sample)
     assert codes == [200, 200, 200]
     assert max(busy) >= 2, "the pool was never saturated during the measurement"
     latencies.sort()

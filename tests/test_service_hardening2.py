@@ -31,7 +31,16 @@ from service.client import Client, InvalidRequest, ServiceTimeout
 from service.config import Settings
 from service.metrics import Metrics
 from service.pool import WorkPool, check_deadline
-from service.testing import free_port, serve, write_models
+from service.testing import (
+    abandon_episodes,
+    free_port,
+    healthz_while,
+    numeric_act_body,
+    other_address,
+    proc_status_mb,
+    serve,
+    write_models,
+)
 
 GOAL = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
 YAW = {"rotvec": [0.0, 0.0, 0.6]}
@@ -53,11 +62,6 @@ def server(models_dir):
            "TIMEOUT_KEEP_ALIVE": "5", "LOG_LEVEL": "warning"}
     with serve(env) as srv:
         yield srv
-
-
-def _address(url: str) -> tuple[str, int]:
-    host, port = url.removeprefix("http://").rsplit(":", 1)
-    return host, int(port)
 
 
 def _closed_by_server(sock: socket.socket, within_s: float) -> bool:
@@ -84,21 +88,14 @@ def load_factor() -> float:
     return max(1.0, os.getloadavg()[0] / (os.cpu_count() or 1))
 
 
-def _rss_mb(pid: int, field: str) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith(field + ":"):
-            return int(line.split()[1]) / 1e3
-    raise KeyError(field)
-
-
 # --------------------------------------------------------------------------- 1: idle connections
 def test_idle_connections_neither_count_nor_stay(server):
     """60 silent sockets (LIMIT_CONCURRENCY=40) and one that stalls in its headers: every
     request is still served, and all of them are closed after HEADER_TIMEOUT_S=1."""
     with ExitStack() as stack:
-        idle = [stack.enter_context(socket.create_connection(_address(server.url), timeout=5))
+        idle = [stack.enter_context(socket.create_connection(server.address, timeout=5))
                 for _ in range(LIMIT + 20)]
-        partial = stack.enter_context(socket.create_connection(_address(server.url), timeout=5))
+        partial = stack.enter_context(socket.create_connection(server.address, timeout=5))
         partial.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # no blank line
         time.sleep(0.3)
         with httpx.Client(base_url=server.url, timeout=10, trust_env=False) as c:
@@ -111,7 +108,7 @@ def test_idle_connections_neither_count_nor_stay(server):
 
 
 def test_a_kept_alive_connection_that_starts_a_head_and_stalls_is_closed(server):
-    with socket.create_connection(_address(server.url), timeout=5) as sock:
+    with socket.create_connection(server.address, timeout=5) as sock:
         sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
         sock.settimeout(5)
         reply = b""
@@ -124,39 +121,25 @@ def test_a_kept_alive_connection_that_starts_a_head_and_stalls_is_closed(server)
 
 # --------------------------------------------------------------------------- 2: numeric bodies
 def test_thirty_numeric_bodies_at_once_keep_the_loop_and_the_memory(server):
-    rng = random.Random(0)
-    rows = [[rng.random() for _ in range(61)] for _ in range(1550)]  # over MAX_BATCH
-    body = json.dumps({"model": "rotate-z", "observation": rows, "desired_goal": GOAL}).encode()
+    body = numeric_act_body(random.Random(0))  # over MAX_BATCH
     assert 1_800_000 < len(body) < 2_000_000
     head = (b"POST /act HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
             b"Content-Length: " + str(len(body)).encode() + b"\r\n\r\n")
     pid = server.process.pid
-    start_rss = _rss_mb(pid, "VmRSS")
+    start_rss = proc_status_mb(pid, "VmRSS")
     statuses: list[bytes] = []
 
     def post() -> None:  # raw sockets: the sending costs this process next to nothing
-        with socket.create_connection(_address(server.url), timeout=60) as sock:
+        with socket.create_connection(server.address, timeout=60) as sock:
             sock.sendall(head + body)
             sock.settimeout(60)
             statuses.append(sock.recv(65536)[:12])
 
-    latencies: list[float] = []
-    senders = [threading.Thread(target=post) for _ in range(30)]
-    with httpx.Client(base_url=server.url, timeout=30, trust_env=False) as c:
-        c.get("/healthz")
-        for t in senders:
-            t.start()
-        while any(t.is_alive() for t in senders):
-            t0 = time.perf_counter()
-            assert c.get("/healthz").status_code == 200
-            latencies.append(time.perf_counter() - t0)
-            time.sleep(0.02)
-    for t in senders:
-        t.join()
+    latencies = healthz_while(server, [threading.Thread(target=post) for _ in range(30)])
     assert len(statuses) == 30 and all(s.startswith(b"HTTP/1.1 4") for s in statuses), statuses
     limit = 1.0 * load_factor()  # the issue's 1 s on an idle machine
     assert max(latencies) < limit, f"/healthz waited {max(latencies):.2f} s (limit {limit:.1f})"
-    grown = _rss_mb(pid, "VmHWM") - start_rss
+    grown = proc_status_mb(pid, "VmHWM") - start_rss
     assert grown < 400, f"RSS peaked {grown:.0f} MB above where it started"
 
 
@@ -201,20 +184,9 @@ def test_large_bodies_are_validated_off_the_event_loop():
 def test_abandoned_episodes_give_their_slots_back(server):
     """Ten 600-step episodes whose clients give up after 0.3 s, on one pool thread: a 1-step
     episode after them is answered within 5 s (their jobs are dropped or stopped)."""
-    long = {"rotation": {"euler": {"sequence": "zyz", "angles": [0.4, 1.0, -0.3]}},
-            "sequence": "zyz", "mode": "open_loop", "steps_per_stage": 200,
-            "record": "summary"}
-
-    def give_up(seed: int) -> None:
-        with httpx.Client(base_url=server.url, timeout=0.3, trust_env=False) as c, \
-                pytest.raises(httpx.TimeoutException):
-            c.post("/episode", json={**long, "seed": seed})
-
-    threads = [threading.Thread(target=give_up, args=(i,)) for i in range(10)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+    outcomes = abandon_episodes(server, 10)
+    # one pool thread and QUEUE_SIZE 8: the ones past the queue may get their 503 in time
+    assert "gave up" in outcomes and set(outcomes) <= {"gave up", "503"}, outcomes
     start = time.monotonic()
     with Client(server.url, retry_deadline=30) as c:
         rec = c.episode(rotation=YAW, sequence="zyz", steps_per_stage=1, record="summary")
@@ -284,20 +256,11 @@ def test_a_key_or_allow_no_auth_opens_other_peers():
                       "/healthz", host="192.0.2.2").status_code == 200
 
 
-def _other_address() -> str | None:
-    try:
-        names = subprocess.run(["hostname", "-I"], capture_output=True, text=True,
-                               timeout=5).stdout.split()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return next((a for a in names if "." in a and not a.startswith("127.")), None)
-
-
 def test_uvicorn_by_hand_on_all_interfaces_answers_this_machine_only(models_dir):
     """``uvicorn service.app:app --host 0.0.0.0`` without a key: a request from another of the
     machine's addresses gets 403, loopback 200; the start-up log says which settings uvicorn
     owns there."""
-    ip = _other_address()
+    ip = other_address()
     if ip is None:
         pytest.skip("no non-loopback address on this machine")
     port = free_port()
@@ -333,7 +296,7 @@ def test_uvicorn_by_hand_on_all_interfaces_answers_this_machine_only(models_dir)
 
 # --------------------------------------------------------------------------- 5: Host check
 def test_keyless_loopback_service_refuses_other_host_names(server):
-    port = _address(server.url)[1]
+    port = server.address[1]
     for host, status in (("attacker.example", 400), (f"attacker.example:{port}", 400),
                          ("127.0.0.1", 200), (f"localhost:{port}", 200), ("localhost", 200),
                          (f"[::1]:{port}", 200), ("127.0.0.2", 200)):
@@ -419,7 +382,7 @@ def test_limit_concurrency_503_carries_retry_after_and_spares_healthz(server):
     Retry-After, /healthz still 200; once they are answered (408), all is served again."""
     with ExitStack() as stack:
         for _ in range(LIMIT):
-            s = stack.enter_context(socket.create_connection(_address(server.url), timeout=5))
+            s = stack.enter_context(socket.create_connection(server.address, timeout=5))
             s.sendall(b"POST /decompose HTTP/1.1\r\nHost: 127.0.0.1\r\n"
                       b"Content-Type: application/json\r\nContent-Length: 100\r\n\r\n{")
         time.sleep(0.5)
