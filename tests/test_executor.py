@@ -490,6 +490,28 @@ def test_missing_primitive_is_refused_before_running(models):
     assert xz.run(EpisodeRequest(rotation=ZXZ, steps_per_stage=2)).sequence in xz.candidates
 
 
+def test_a_one_axis_model_is_no_end_to_end_policy(models, tiny_models, tmp_path):
+    """``policy`` runs the whole episode on one model, so a one-axis one (a primitive, a
+    chain-aware variant) is refused before any step, as the service refuses it (its 422 is
+    this RequestError); an end-to-end model runs."""
+    save_untrained(tmp_path / "rotate-z-tilted", "rotate-z-tilted", hidden=32, seed=9)
+    legacy = Policy.load(tiny_models / "rotate-y")
+    legacy.axis = None  # a manifest from before ``axis`` was recorded: its task tells
+    ex = Executor({**models, "rotate-z-tilted": Policy.load(tmp_path / "rotate-z-tilted"),
+                   "old-y": legacy})
+    for name, axis in (("rotate-z", "z"), ("rotate-x", "x"), ("rotate-z-tilted", "z"),
+                       ("old-y", "y")):
+        with pytest.raises(RequestError, match=rf"is a one-axis model \(axis {axis}\)") as info:
+            ex.run_batch([EpisodeRequest(rotation=ZXZ, policy=name, steps_per_stage=SPS)])
+        assert info.value.field == "policy"
+        assert str(info.value).endswith("'chained' or one of: rotate-xyz"), str(info.value)
+    with pytest.raises(RequestError, match="unknown model 'nope'") as info:
+        ex.check(EpisodeRequest(rotation=ZXZ, policy="nope"))
+    assert info.value.field == "policy"
+    rec = ex.run(EpisodeRequest(rotation=ZXZ, policy="rotate-xyz", steps_per_stage=SPS))
+    assert [s.model for s in rec.stages] == ["rotate-xyz"]
+
+
 def test_one_executor_serves_concurrent_threads(executor):
     """The service calls one executor from a thread pool: each call gets its own envs."""
     from concurrent.futures import ThreadPoolExecutor

@@ -20,7 +20,7 @@ from service.errors import ApiError, responses
 from service.render import RenderUnavailable
 from service.routers.common import invalid
 from service.schemas import EpisodeBody, EpisodeResponse, axis_vectors
-from trainer.chain.request import CHAIN_LENGTH, CHAINED, EpisodeRequest
+from trainer.chain.request import CHAIN_LENGTH, EpisodeRequest
 
 router = APIRouter(tags=["episode"], route_class=JsonBodyRoute)
 
@@ -39,8 +39,6 @@ def to_request(body: EpisodeBody, state: ServiceState, record: str | None = None
         raise ApiError(422, "steps_too_large", f"budget={body.budget} exceeds {CHAIN_LENGTH} x "
                        f"MAX_STEPS_PER_STAGE={CHAIN_LENGTH * cap}", "budget")
 
-    _refuse_one_axis_policy(body.policy, state)
-
     def quat(rot: Any) -> list[float] | None:
         return None if rot is None else rot.to_quaternion().tolist()
 
@@ -53,32 +51,11 @@ def to_request(body: EpisodeBody, state: ServiceState, record: str | None = None
         record=record or body.record, budget=body.budget, tilted_stages=body.tilted_stages,
         perturbation=None if body.perturbation is None else body.perturbation.model_dump(),
     )
-    try:
+    try:  # the executor's check: among others, a one-axis model is no end-to-end ``policy``
         state.jobs.check(request)
     except ValueError as exc:
         raise _invalid(exc, state) from None
     return request
-
-
-def _refuse_one_axis_policy(name: str, state: ServiceState) -> None:
-    """A ``policy`` other than 'chained' runs the whole episode on one model, which must
-    pursue any orientation goal: an end-to-end model, as for ``tilted_stages``. A one-axis
-    model (a primitive, a chain-aware variant) learned goals about its axis only; the
-    trainer's executor would run it. Names resolve as the executor's do (key, else the one
-    model with that task or name); an unknown one is the executor's 422."""
-    if name == CHAINED:
-        return
-    models = state.registry.models
-    policy = models.get(name)
-    if policy is None:
-        hits = [p for p in models.values() if name in (p.task, p.name)]
-        policy = hits[0] if len(hits) == 1 else None
-    if policy is not None and policy.axis is not None:
-        known = sorted(n for n, p in models.items() if p.axis is None)
-        raise ApiError(422, "invalid_field",
-                       f"policy: {name!r} is a one-axis model (axis {policy.axis}); 'chained' "
-                       f"or one of: {', '.join(known) or '(no end-to-end models loaded)'}",
-                       "policy")
 
 
 def _invalid(exc: ValueError, state: ServiceState) -> ApiError:

@@ -25,13 +25,23 @@ from trainer.chain.request import (
     EpisodeRecord,
     EpisodeRequest,
 )
-from trainer.hand.constants import CHAIN_ENV_TASK, PRIMITIVE_AXES
+from trainer.hand.constants import CHAIN_ENV_TASK, TASKS
 from trainer.hand.env import HandRotateEnv, make_env
 from trainer.rotation.decompose import SequenceRule
 from trainer.rotation.validation import RequestError
 
 if TYPE_CHECKING:
     from trainer.policy import Policy
+
+
+def one_axis(policy: Policy) -> str | None:
+    """The axis a one-axis model (a primitive, a chain-aware variant) learned its goals
+    about: its manifest's, else its task's (a manifest from before ``axis`` was recorded);
+    None for an end-to-end model, the only kind that may run a whole episode."""
+    if policy.axis is not None:
+        return policy.axis
+    spec = TASKS.get(policy.task)
+    return None if spec is None else spec.axis
 
 
 class Executor:
@@ -112,26 +122,37 @@ class Executor:
         if name in (AUTO_TILTED, AWARE_TILTED, PLAIN_TILTED):
             return name
         policy = self._find(name)
-        if policy is None or policy.axis is not None:
-            known = sorted(n for n, p in self.models.items() if p.axis is None)
+        if policy is None or one_axis(policy) is not None:
             why = "a one-axis model" if policy is not None else "not a loaded model"
             raise RequestError("tilted_stages", f"tilted_stages: {name!r} is {why}; "
                                f"'{AUTO_TILTED}', '{AWARE_TILTED}', '{PLAIN_TILTED}' or one of: "
-                               f"{', '.join(known) or '(none loaded)'}")
+                               f"{', '.join(self._end_to_end_names()) or '(none loaded)'}")
         return policy
 
     def end_to_end(self, name: str) -> Policy:
-        """The end-to-end model a request's ``policy`` names (its key, task or name)."""
+        """The end-to-end model a request's ``policy`` names (its key, task or name).
+
+        That model runs the whole episode, so it must pursue any orientation goal, as for
+        ``tilted_stages``: a one-axis model (a primitive, a chain-aware variant) learned
+        goals about its axis only, and is refused. The service's 422 for such a ``policy``
+        is this RequestError (``check``, on the event loop).
+        """
         policy = self._find(name)
+        listed = ", ".join(self._end_to_end_names()) or "(no end-to-end models loaded)"
         if policy is None:
-            known = sorted(n for n, p in self.models.items()
-                           if p.axis is None and p.task not in PRIMITIVE_AXES)
-            listed = ", ".join(known) or "(no end-to-end models loaded)"
             raise RequestError("policy", f"policy: unknown model {name!r}; 'chained' or one "
                                          f"of: {listed}")
+        axis = one_axis(policy)
+        if axis is not None:
+            raise RequestError("policy", f"policy: {name!r} is a one-axis model (axis {axis}); "
+                                         f"'chained' or one of: {listed}")
         return policy
 
     # ---------------------------------------------------------------- plumbing
+    def _end_to_end_names(self) -> list[str]:
+        """The keys of the models a ``policy`` or ``tilted_stages`` may name, sorted."""
+        return sorted(n for n, p in self.models.items() if one_axis(p) is None)
+
     def _find(self, name: str) -> Policy | None:
         """The model ``name`` names: its key here, else the one model with that task or name."""
         policy = self.models.get(name)
@@ -163,4 +184,4 @@ class Executor:
         return envs + [make_env(CHAIN_ENV_TASK) for _ in range(n - k)]
 
 
-__all__ = ["Executor"]
+__all__ = ["Executor", "one_axis"]
