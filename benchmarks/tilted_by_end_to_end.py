@@ -17,7 +17,6 @@ The hybrid's training budget is the primitives' plus the end-to-end run's; both 
 from __future__ import annotations
 
 import argparse
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -33,17 +32,14 @@ SIDES = {"plain": PLAIN_TILTED, "hybrid": E2E}
 """Row label -> the requests' ``tilted_stages``."""
 
 
-def model_dir(models: Path, e2e: Path, root: Path) -> Path:
-    """Links to the primitives and to the end-to-end checkpoint (as ``E2E``)."""
-    for task in PRIMITIVES:
-        (root / task).symlink_to((models / task).resolve(), target_is_directory=True)
-    (root / E2E).symlink_to(e2e.resolve(), target_is_directory=True)
-    return root
+def model_dirs(models: Path, e2e: Path) -> dict[str, Path]:
+    """What the runner loads: the primitives, and the end-to-end checkpoint as ``E2E``."""
+    return {**{task: models / task for task in PRIMITIVES}, E2E: e2e}
 
 
-def budget(models_dir: Path, names: tuple[str, ...]) -> int:
+def budget(loads: dict[str, Path], names: tuple[str, ...]) -> int:
     return sum(int(m.get("budget_env_steps", m["env_steps"]))
-               for m in (read_manifest(models_dir / n) for n in names))
+               for m in (read_manifest(loads[n]) for n in names))
 
 
 def main() -> None:
@@ -57,30 +53,29 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=40)
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory(prefix="davenport-hybrid-") as tmp:
-        d = model_dir(Path(args.models), Path(args.e2e), Path(tmp))
-        print("models:", {k: v["sha256"][:12] for k, v in available_models(d).items()})
-        print(f"budget: plain {budget(d, PRIMITIVES) / 1e6:.2f}M env steps, hybrid "
-              f"{budget(d, (*PRIMITIVES, E2E)) / 1e6:.2f}M")
-        print(f"{'suite':>9} {'seq':>4} {'mode':>10} {'side':>7} "
-              + " ".join(f"{f'n={n}':>7}" for n in (1, 2, 3)))
-        with make_runner("local", d, args.workers) as (runner, parallel):
-            for suite in args.suites.split(","):
-                for seq in args.sequences.split(","):
-                    cases = [c for c in load_testset(limit=args.limit)
-                             if c.sequence == seq and c.suite == suite]
-                    for mode in args.modes.split(","):
-                        for side, tilted in SIDES.items():
-                            requests = [EpisodeRequest(rotation=c.rotation, seed=c.seed,
-                                                       sequence=seq, mode=mode,
-                                                       record="summary", tilted_stages=tilted)
-                                        for c in cases]
-                            records = run_requests(requests, runner, parallel, progress=False)
-                            rates = [np.mean([r["success"] for c, r in
-                                              zip(cases, records, strict=True)
-                                              if c.n_rotations == n]) for n in (1, 2, 3)]
-                            print(f"{suite:>9} {seq:>4} {mode:>10} {side:>7} "
-                                  + " ".join(f"{100 * x:>6.1f}%" for x in rates), flush=True)
+    d = model_dirs(Path(args.models), Path(args.e2e))
+    print("models:", {k: v["sha256"][:12] for k, v in available_models(d).items()})
+    print(f"budget: plain {budget(d, PRIMITIVES) / 1e6:.2f}M env steps, hybrid "
+          f"{budget(d, (*PRIMITIVES, E2E)) / 1e6:.2f}M")
+    print(f"{'suite':>9} {'seq':>4} {'mode':>10} {'side':>7} "
+          + " ".join(f"{f'n={n}':>7}" for n in (1, 2, 3)))
+    with make_runner("local", d, args.workers) as (runner, parallel):
+        for suite in args.suites.split(","):
+            for seq in args.sequences.split(","):
+                cases = [c for c in load_testset(limit=args.limit)
+                         if c.sequence == seq and c.suite == suite]
+                for mode in args.modes.split(","):
+                    for side, tilted in SIDES.items():
+                        requests = [EpisodeRequest(rotation=c.rotation, seed=c.seed,
+                                                   sequence=seq, mode=mode,
+                                                   record="summary", tilted_stages=tilted)
+                                    for c in cases]
+                        records = run_requests(requests, runner, parallel, progress=False)
+                        rates = [np.mean([r["success"] for c, r in
+                                          zip(cases, records, strict=True)
+                                          if c.n_rotations == n]) for n in (1, 2, 3)]
+                        print(f"{suite:>9} {seq:>4} {mode:>10} {side:>7} "
+                              + " ".join(f"{100 * x:>6.1f}%" for x in rates), flush=True)
     print(f"({args.limit} cases per cell; the e2e checkpoint: {args.e2e})")
 
 

@@ -157,10 +157,12 @@ def test_a_second_run_reuses_every_episode_and_a_new_point_costs_only_itself(
         runs, tmp_path):
     root, _ = runs
     episodes: list[int] = []
+    loaded: list = []
 
     @contextmanager
-    def counting(backend, models_dir, workers, address):
-        with make_runner(backend, models_dir, workers, address) as (runner, parallel):
+    def counting(backend, models, workers, address):
+        loaded.append(models)
+        with make_runner(backend, models, workers, address) as (runner, parallel):
             def run(requests):
                 episodes.append(len(requests))
                 return runner(requests)
@@ -170,6 +172,10 @@ def test_a_second_run_reuses_every_episode_and_a_new_point_costs_only_itself(
               "steps_per_stage": 2, "progress": False, "runner_factory": counting}
     first = run_budget_curves(root, tmp_path / "out", **kwargs)
     assert sum(episodes) == first["meta"]["episodes"] == 9
+    # each point's checkpoints reach its runner as data, task -> the checkpoint's own
+    # directory (no directory of links), in the points' order
+    assert [{t: str(d.relative_to(root)) for t, d in m.items()} for m in loaded] == [
+        {c["task"]: c["path"] for c in p["checkpoints"]} for p in first["points"]]
     episodes.clear()
     second = run_budget_curves(root, tmp_path / "out", **kwargs)
     assert episodes == []

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 
 from trainer.cli import main
+from trainer.evaluation import paper_tables
 from trainer.evaluation.journal import read_rows
 from trainer.evaluation.paper_tables import (
     CASES,
@@ -17,7 +19,13 @@ from trainer.evaluation.paper_tables import (
     build_jobs,
     run_paper_tables,
 )
-from trainer.evaluation.runners import InProcessRunner, ProcessRunner, available_models
+from trainer.evaluation.runners import (
+    InProcessRunner,
+    ProcessRunner,
+    available_models,
+    make_runner,
+    model_dirs,
+)
 from trainer.evaluation.testset import PROPER, load_testset
 
 SPS = 4
@@ -351,24 +359,67 @@ def test_rows_run_exactly_the_named_families_and_a_bad_name_is_refused(models_di
     assert not (tmp_path / "bad").exists()  # refused before any work
 
 
-def test_only_loads_just_the_named_models_and_a_name_not_there_is_refused(models_dir, tmp_path,
-                                                                         capsys):
-    """Without rotate-x loaded no plan takes an x stage, and the row's cost leaves it out."""
+def test_only_loads_just_the_named_models_and_a_name_not_there_is_refused(
+        models_dir, tmp_path, capsys, monkeypatch):
+    """Without rotate-x loaded no plan takes an x stage, and the row's cost leaves it out.
+
+    The subset reaches the runner as data (name -> the model's own directory), and the
+    rows are those of a directory that holds only those models."""
+    loaded: list = []
+
+    def recording(backend, models, *rest):
+        loaded.append(models)
+        return make_runner(backend, models, *rest)
+
+    monkeypatch.setattr(paper_tables, "make_runner", recording)
     out = tmp_path / "yz"
-    rc = main(["paper-tables", "--models", str(models_dir), "--limit", "1", "--workers", "1",
-               "--steps-per-stage", str(SPS), "--out", str(out), "--no-progress",
-               "--sequences", "zyz", "--rows", "converge", "--only", "rotate-y,rotate-z"])
+    argv = ["--limit", "1", "--workers", "1", "--steps-per-stage", str(SPS), "--no-progress",
+            "--sequences", "zyz", "--rows", "converge"]
+    rc = main(["paper-tables", "--models", str(models_dir), "--out", str(out), *argv,
+               "--only", "rotate-y,rotate-z"])
     assert rc == 0
+    assert loaded == [{"rotate-y": models_dir / "rotate-y", "rotate-z": models_dir / "rotate-z"}]
     doc = json.loads((out / "paper_tables.json").read_text())
     assert sorted(doc["meta"]["models"]) == ["rotate-y", "rotate-z"]
     rows = read_rows(out / CASES)
     assert rows and all(set(r["models"]) <= {"rotate-y", "rotate-z"} for r in rows)
     assert all(st["axis"] != "x" for r in rows for st in r["stages"])
-    whole = available_models(models_dir)  # the links keep the hashes
+    whole = available_models(models_dir)
     assert all(doc["meta"]["models"][n]["sha256"] == whole[n]["sha256"] for n in whole
                if n in doc["meta"]["models"])
+    # the same rows, journal and meta's models as from a directory of just those two
+    alone = tmp_path / "alone"
+    for name in ("rotate-y", "rotate-z"):
+        shutil.copytree(models_dir / name, alone / name)
+    assert main(["paper-tables", "--models", str(alone), "--out", str(tmp_path / "copy"),
+                 *argv]) == 0
+    assert loaded[1] == alone
+    assert read_rows(tmp_path / "copy" / CASES) == rows
+    journals = [[json.loads(line) for line in (d / JOURNAL).read_text().splitlines()]
+                for d in (out, tmp_path / "copy")]
+    assert journals[0] and journals[0] == journals[1]
+    copy = json.loads((tmp_path / "copy" / "paper_tables.json").read_text())
+    assert copy["meta"]["models"] == doc["meta"]["models"]
+    assert copy["tables"] == doc["tables"]
     assert main(["paper-tables", "--models", str(models_dir), "--only", "rotate-y,rotate-w",
                  "--out", str(tmp_path / "bad")]) == 2
     err = capsys.readouterr().err
     assert "--only names models under" in err and "rotate-xyz" in err and "rotate-w" in err
     assert not (tmp_path / "bad").exists()
+
+
+def test_a_model_subset_is_a_mapping_of_the_models_own_directories(models_dir, tmp_path):
+    """``--only`` as data: no directory of links; a listed directory without a manifest is
+    refused, and every ``ModelSet`` form reads the same manifests."""
+    assert paper_tables.only_models(models_dir, None) == models_dir
+    chosen = paper_tables.only_models(models_dir, "rotate-z, rotate-y")
+    assert chosen == {"rotate-z": models_dir / "rotate-z", "rotate-y": models_dir / "rotate-y"}
+    assert list(model_dirs(chosen)) == ["rotate-y", "rotate-z"]  # sorted, as a directory's
+    whole = available_models(models_dir)
+    assert available_models(chosen) == {n: whole[n] for n in ("rotate-y", "rotate-z")}
+    with pytest.raises(ValueError, match=r"--only names models under .*rotate-xyz.*rotate-w"):
+        paper_tables.only_models(models_dir, "rotate-y,rotate-w")
+    with pytest.raises(ValueError, match="--only names models under"):
+        paper_tables.only_models(models_dir, " , ")
+    with pytest.raises(FileNotFoundError, match=r"manifest\.json for rotate-z"):
+        available_models({"rotate-z": tmp_path})

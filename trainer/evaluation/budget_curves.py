@@ -55,13 +55,14 @@ suite's measured cases, so with ``--limit`` the three rotation counts weigh alik
 full test set has 600/2000/4000 per sequence).
 
 **How it runs**: each point gets its own runner (``runners.make_runner``: this process,
-a local process pool or Ray actors) over a directory of links named by task, so the
-executor chains exactly the point's checkpoints; jobs and rows are ``paper_tables``'
-(``build_jobs``, ``run_jobs``). Every record's model hashes are checked against the
-point's, so the JSON's hashes are what ran, not what was meant to. Every finished
-episode also goes to ``budget_curves.journal.jsonl`` in ``--out``, and a later run
-reuses the ones whose digest matches (``trainer.evaluation.journal``), so a run with a
-new snapshot measures only the points that changed (``--fresh``: all of them).
+a local process pool or Ray actors) given the point's checkpoints by task (task ->
+checkpoint directory, no directory of links), so the executor chains exactly them; jobs
+and rows are ``paper_tables``' (``build_jobs``, ``run_jobs``). Every record's model
+hashes are checked against the point's, so the JSON's hashes are what ran, not what was
+meant to. Every finished episode also goes to ``budget_curves.journal.jsonl`` in
+``--out``, and a later run reuses the ones whose digest matches
+(``trainer.evaluation.journal``), so a run with a new snapshot measures only the points
+that changed (``--fresh``: all of them).
 """
 
 from __future__ import annotations
@@ -70,7 +71,6 @@ import argparse
 import itertools
 import json
 import logging
-import tempfile
 import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -398,8 +398,9 @@ def measure(point: Point, cases: list[Case], variant: Variant, runner_factory: C
             ) -> tuple[list[dict[str, Any]], list[str]]:
     """Run ``point`` on its cases; (per-case rows, the model hashes its rows name).
 
-    The runner loads a directory of links ``<task> -> checkpoint``, so it holds exactly
-    the point's models; a record naming any other hash is an error. Rows in ``done``
+    The runner loads the point's checkpoints as ``<task> -> checkpoint directory``
+    (``runners.ModelSet``), so it holds exactly the point's models; a record naming any
+    other hash is an error. Rows in ``done``
     with a job's digest (which covers the point's hashes) are reused, new ones go to
     ``store`` (``paper_tables.run_jobs``).
     """
@@ -410,21 +411,22 @@ def measure(point: Point, cases: list[Case], variant: Variant, runner_factory: C
     if notes:
         raise RuntimeError(f"point at {point.env_steps} env steps cannot run: {notes[0]}")
     expected = {c.sha256 for c in point.checkpoints}
-    with tempfile.TemporaryDirectory(prefix="davenport-budget-") as tmp:
-        for c in point.checkpoints:
-            (Path(tmp) / c.task).symlink_to(c.path.resolve(), target_is_directory=True)
-        with runner_factory(backend, tmp, workers, address) as (runner, parallel):
-            def checked(requests: list[Any], runner: Runner = runner) -> list[dict[str, Any]]:
-                records = runner(requests)
-                used = {h for r in records for h in r["models"].values()}
-                if not used <= expected:
-                    raise RuntimeError(f"the runner ran models {sorted(used - expected)}, "
-                                       f"not the point's {sorted(expected)}")
-                return records
+    loads = {c.task: c.path for c in point.checkpoints}
+    if len(loads) != len(point.checkpoints):
+        raise RuntimeError(f"point at {point.env_steps} env steps has two checkpoints of one "
+                           f"task: {[c.task for c in point.checkpoints]}")
+    with runner_factory(backend, loads, workers, address) as (runner, parallel):
+        def checked(requests: list[Any], runner: Runner = runner) -> list[dict[str, Any]]:
+            records = runner(requests)
+            used = {h for r in records for h in r["models"].values()}
+            if not used <= expected:
+                raise RuntimeError(f"the runner ran models {sorted(used - expected)}, "
+                                   f"not the point's {sorted(expected)}")
+            return records
 
-            rows = run_jobs(jobs, checked, parallel, chunk, progress,
-                            desc=f"{point.method} @ {point.env_steps / 1e6:g}M",
-                            store=store, done=done, stop=stop)
+        rows = run_jobs(jobs, checked, parallel, chunk, progress,
+                        desc=f"{point.method} @ {point.env_steps / 1e6:g}M",
+                        store=store, done=done, stop=stop)
     return rows, sorted({h for r in rows for h in r["models"].values()})
 
 

@@ -43,10 +43,8 @@ import argparse
 import json
 import logging
 import shlex
-import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -64,10 +62,12 @@ from trainer.evaluation import journal, losses, twins
 from trainer.evaluation.intervals import wilson
 from trainer.evaluation.lineage import spent_env_steps
 from trainer.evaluation.runners import (
+    ModelSet,
     Runner,
     Stopped,
     available_models,
     make_runner,
+    model_dirs,
     run_requests,
 )
 from trainer.evaluation.testset import (
@@ -696,29 +696,25 @@ def check_run_args(args: argparse.Namespace) -> None:
         raise ValueError("--chunk must be positive")
 
 
-@contextmanager
-def only_models(models_dir: str | Path, only: str | None) -> Iterator[Path]:
-    """``models_dir``, or with ``--only`` a directory of links to just the named models in it.
+def only_models(models_dir: str | Path, only: str | None) -> ModelSet:
+    """What a runner loads: ``models_dir``, or with ``--only`` just the named models in it,
+    as name -> model directory (``runners.ModelSet``; no directory of links).
 
     A chain plans with every primitive loaded, so which models are loaded is part of the
     method: without ``rotate-x`` every plan and re-plan of z-y-z goes through y and z, and
-    the row's training budget leaves x's steps out. The links keep the models' hashes, so
-    the journal's rows are the same as from a directory holding only those models.
+    the row's training budget leaves x's steps out. The runner loads the chosen model
+    directories themselves, so their hashes, and the journal's rows, are the same as from
+    a directory holding only those models.
     """
     if only is None:
-        yield Path(models_dir)
-        return
+        return Path(models_dir)
     names = [n.strip() for n in only.split(",") if n.strip()]
-    found = available_models(models_dir)
+    found = model_dirs(models_dir)
     unknown = sorted(set(names) - set(found))
     if unknown or not names:
         raise ValueError(f"--only names models under {models_dir}: "
                          f"{', '.join(sorted(found)) or 'none there'}; not {only!r}")
-    with tempfile.TemporaryDirectory(prefix="davenport-only-") as tmp:
-        for name in names:
-            (Path(tmp) / name).symlink_to((Path(models_dir) / name).resolve(),
-                                          target_is_directory=True)
-        yield Path(tmp)
+    return {name: found[name] for name in names}
 
 
 def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any] | None = None
@@ -728,10 +724,10 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
     sequences = parse_sequences(args.sequences)
     variants = variants_from_args(args)
     factory = runner_factory or make_runner
-    with only_models(args.models, args.only) as models_dir, \
-            factory(args.backend, models_dir, args.workers, args.address) as (runner, parallel), \
+    chosen = only_models(args.models, args.only)
+    with factory(args.backend, chosen, args.workers, args.address) as (runner, parallel), \
             StopRequest("keeping the episodes in flight, then writing what ran") as stop:
-        models = available_models(models_dir)
+        models = available_models(chosen)
         doc = run_paper_tables(
             models, runner, args.out, parallel=parallel, testset=args.testset, limit=args.limit,
             variants=variants, sequences=sequences, suites=parse_suite(args.suite),

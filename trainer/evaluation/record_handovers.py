@@ -18,7 +18,7 @@ from typing import Any
 from trainer.backends import BACKENDS
 from trainer.chain.request import AUTO_TILTED, EpisodeRequest
 from trainer.evaluation.paper_tables import only_models
-from trainer.evaluation.runners import available_models, make_runner, run_requests
+from trainer.evaluation.runners import ModelSet, available_models, make_runner, run_requests
 from trainer.evaluation.testset import SUITES, generate_testset, subset
 from trainer.files import versions
 from trainer.hand.handovers import default_bank, from_records, save_bank
@@ -28,12 +28,13 @@ TEST_SET_SEEDS = (0, 1)
 DEFAULT_SEED = 3
 
 
-def record_handovers(models_dir: str | Path, axis: str, out: str | Path, *,
+def record_handovers(models: ModelSet, axis: str, out: str | Path, *,
                      sequences: Sequence[str] = ("zyz",), suites: Sequence[str] = SUITES,
                      seed: int = DEFAULT_SEED, limit: int | None = 100,
                      backend: str = "local", workers: int = 1, address: str | None = None,
                      progress: bool = True, argv: Sequence[str] = ()) -> dict[str, Any]:
-    """Run the episodes, write the bank; returns its meta (with ``handovers``, the count)."""
+    """Run the episodes with ``models`` loaded (a directory of model directories, or name ->
+    model directory), write the bank; returns its meta (with ``handovers``, the count)."""
     if axis not in ("x", "y", "z"):
         raise ValueError(f"--axis must be x, y or z, not {axis!r}")
     if seed in TEST_SET_SEEDS:
@@ -47,8 +48,8 @@ def record_handovers(models_dir: str | Path, axis: str, out: str | Path, *,
     requests = [EpisodeRequest(rotation=c.rotation, seed=c.seed, sequence=c.sequence,
                                mode="converge", record="full", tilted_stages=AUTO_TILTED)
                 for c in cases]
-    models = available_models(models_dir)
-    with make_runner(backend, models_dir, workers, address) as (runner, parallel):
+    loaded = available_models(models)
+    with make_runner(backend, models, workers, address) as (runner, parallel):
         records = run_requests(requests, runner, parallel, progress=progress,
                                desc="hand-overs")
     observation, action = from_records(records, axis)
@@ -58,7 +59,7 @@ def record_handovers(models_dir: str | Path, axis: str, out: str | Path, *,
     meta = {"axis": axis, "command": " ".join(["python -m trainer", *argv]),
             "seed": seed, "episodes": len(records), "sequences": list(sequences),
             "suites": list(suites), "mode": "converge", "tilted_stages": AUTO_TILTED,
-            "models": {name: m["sha256"] for name, m in sorted(models.items())},
+            "models": {name: m["sha256"] for name, m in sorted(loaded.items())},
             "used": sorted({h for r in records for h in r["models"].values()}),
             "versions": versions()}
     save_bank(out, observation, action, meta)
@@ -67,12 +68,11 @@ def record_handovers(models_dir: str | Path, axis: str, out: str | Path, *,
 
 def cmd_handovers(args: argparse.Namespace) -> int:
     out = args.out or default_bank(args.axis)
-    with only_models(args.models, args.only) as models_dir:
-        meta = record_handovers(
-            models_dir, args.axis, out, sequences=args.sequences.split(","),
-            suites=args.suites.split(","), seed=args.seed, limit=args.limit,
-            backend=args.backend, workers=args.workers, address=args.address,
-            progress=not args.no_progress, argv=getattr(args, "argv", ()))
+    meta = record_handovers(
+        only_models(args.models, args.only), args.axis, out,
+        sequences=args.sequences.split(","), suites=args.suites.split(","), seed=args.seed,
+        limit=args.limit, backend=args.backend, workers=args.workers, address=args.address,
+        progress=not args.no_progress, argv=getattr(args, "argv", ()))
     print(f"{meta['handovers']} hand-overs to {args.axis} stages from {meta['episodes']} "
           f"episodes: wrote {out}")
     return 0

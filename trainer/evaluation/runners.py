@@ -16,6 +16,11 @@ Every worker runs torch with one thread and ``Executor.run_batch``; since
 or with which neighbours, so results are identical whatever the backend and number
 of workers (``tests/test_ray_backend.py``, ``tests/test_paper_tables.py``).
 
+Which models a runner loads is its ``models`` argument (``ModelSet``): a directory of
+model directories (every one that holds a manifest), or the chosen ones as data, name ->
+model directory (``paper-tables --only``, a budget curve's point), so choosing a subset
+makes no directory of links.
+
 Ray is optional (``pip install .[ray]``) and imported only when a Ray runner is made.
 Models reach Ray actors as file bytes through the object store, not as paths, so a
 remote cluster needs no copy of ``models/``; ``Policy.load`` then checks each file's
@@ -28,7 +33,7 @@ import logging
 import queue
 import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
 from pathlib import Path
@@ -42,6 +47,9 @@ from trainer.stopping import leave_stop_to_parent, stop_signals_blocked
 log = logging.getLogger(__name__)
 
 Runner = Callable[[list[Any]], list[dict[str, Any]]]
+
+ModelSet = str | Path | Mapping[str, str | Path]
+"""The models a runner loads: a directory of model directories, or name -> model directory."""
 
 
 class Stopped(Exception):
@@ -120,15 +128,22 @@ def run_requests(requests: Sequence[Any], runner: Runner, parallel: int = 1, chu
     return [r for part in out for r in part]
 
 
-def model_dirs(models_dir: str | Path) -> dict[str, Path]:
-    """Every sub-directory of ``models_dir`` that holds a manifest, by name (sorted)."""
-    root = Path(models_dir)
+def model_dirs(models: ModelSet) -> dict[str, Path]:
+    """name -> model directory, sorted by name: every sub-directory of a directory that
+    holds a manifest, or a mapping's own entries (each must hold one)."""
+    if isinstance(models, Mapping):
+        chosen = {str(name): Path(d) for name, d in sorted(models.items())}
+        missing = [f"{name} ({d})" for name, d in chosen.items() if not (d / MANIFEST).is_file()]
+        if missing:
+            raise FileNotFoundError(f"no {MANIFEST} for {', '.join(missing)}")
+        return chosen
+    root = Path(models)
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: no models directory")
     return {d.name: d for d in sorted(root.iterdir()) if (d / MANIFEST).is_file()}
 
 
-def available_models(models_dir: str | Path) -> dict[str, dict[str, Any]]:
+def available_models(models: ModelSet) -> dict[str, dict[str, Any]]:
     """name -> {task, sha256, untrained, env_steps, run_id, own_env_steps, parent} from the
     manifests only (no torch).
 
@@ -136,18 +151,18 @@ def available_models(models_dir: str | Path) -> dict[str, dict[str, Any]]:
     rest place it on its run, so ``lineage.spent_env_steps`` counts a shared ancestor once.
     """
     out = {}
-    for name, d in model_dirs(models_dir).items():
+    for name, d in model_dirs(models).items():
         m = read_manifest(d)
         out[name] = {"task": m["task"], "sha256": m["sha256"],
                      "untrained": bool(m.get("untrained", False)), **manifest_lineage(m)}
     return out
 
 
-def load_models(models_dir: str | Path) -> dict[str, Any]:
-    """Every model under ``models_dir`` through ``Policy.load`` (hash and shapes checked)."""
+def load_models(models: ModelSet) -> dict[str, Any]:
+    """Every model of ``models`` through ``Policy.load`` (hash and shapes checked)."""
     from trainer.policy import Policy
 
-    return {name: Policy.load(d) for name, d in model_dirs(models_dir).items()}
+    return {name: Policy.load(d) for name, d in model_dirs(models).items()}
 
 
 def _single_thread_torch() -> None:
@@ -160,11 +175,11 @@ def _single_thread_torch() -> None:
 class InProcessRunner:
     """Runs requests with an ``Executor`` in this process (the one-worker backend)."""
 
-    def __init__(self, models_dir: str | Path) -> None:
+    def __init__(self, models: ModelSet) -> None:
         from trainer.chain.executor import Executor
 
         _single_thread_torch()
-        self.executor = Executor(load_models(models_dir))
+        self.executor = Executor(load_models(models))
 
     def __call__(self, requests: list[Any]) -> list[dict[str, Any]]:
         return [r.to_dict() for r in self.executor.run_batch(requests)]
@@ -173,7 +188,7 @@ class InProcessRunner:
 _WORKER_EXECUTOR: Any = None
 
 
-def _init_worker(models_dir: str) -> None:
+def _init_worker(models: dict[str, str]) -> None:
     global _WORKER_EXECUTOR
     from trainer.chain.executor import Executor
 
@@ -181,7 +196,7 @@ def _init_worker(models_dir: str) -> None:
     # chunks in flight finish (``run_requests``), so the workers must not die of it
     leave_stop_to_parent()
     _single_thread_torch()
-    _WORKER_EXECUTOR = Executor(load_models(models_dir))
+    _WORKER_EXECUTOR = Executor(load_models(models))
 
 
 def _run_in_worker(requests: list[Any]) -> list[dict[str, Any]]:
@@ -201,11 +216,13 @@ class ProcessRunner:
     have kept the chunks in flight exited 1 (a flaky CI run).
     """
 
-    def __init__(self, models_dir: str | Path, workers: int) -> None:
+    def __init__(self, models: ModelSet, workers: int) -> None:
         import multiprocessing as mp
 
+        # the chosen directories, resolved here: a worker loads exactly these
+        chosen = {name: str(d) for name, d in model_dirs(models).items()}
         self.pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"),
-                                        initializer=_init_worker, initargs=(str(models_dir),))
+                                        initializer=_init_worker, initargs=(chosen,))
         with stop_signals_blocked():
             started = [self.pool.submit(_ready) for _ in range(workers)]
         self.pids = sorted(self.pool._processes)  # the pool has no public list of them
@@ -223,10 +240,10 @@ class ProcessRunner:
         self.pool.shutdown(cancel_futures=True)
 
 
-def model_files(models_dir: str | Path) -> dict[str, dict[str, bytes]]:
+def model_files(models: ModelSet) -> dict[str, dict[str, bytes]]:
     """name -> {file name: bytes} of each model's manifest and weights, to ship to workers."""
     out = {}
-    for name, d in model_dirs(models_dir).items():
+    for name, d in model_dirs(models).items():
         weights = read_manifest(d)["weights"]
         out[name] = {MANIFEST: (d / MANIFEST).read_bytes(), weights: (d / weights).read_bytes()}
     return out
@@ -261,10 +278,10 @@ class RayRunner:
     cluster and leaves it up. Each actor asks for one CPU.
     """
 
-    def __init__(self, models_dir: str | Path, workers: int, address: str | None = None) -> None:
+    def __init__(self, models: ModelSet, workers: int, address: str | None = None) -> None:
         self.ray, self.started = connect_ray(address, workers)
         ray = self.ray
-        files = ray.put(model_files(models_dir))
+        files = ray.put(model_files(models))
         actor = ray.remote(num_cpus=1)(_RayWorker)
         self.actors = [actor.remote(files) for _ in range(workers)]
         self.idle: queue.Queue = queue.Queue()
@@ -286,19 +303,20 @@ class RayRunner:
 
 
 @contextmanager
-def make_runner(backend: str, models_dir: str | Path, workers: int = 1,
+def make_runner(backend: str, models: ModelSet, workers: int = 1,
                 address: str | None = None) -> Iterator[tuple[Runner, int]]:
-    """(runner, how many calls it can run at once), closed on exit."""
+    """(runner, how many calls it can run at once), closed on exit; it loads ``models``
+    (a directory of model directories, or name -> model directory)."""
     check_backend(backend, address)
     if workers < 1:
         raise ValueError(f"workers must be positive, got {workers}")
     runner: Any
     if backend == "ray":
-        runner = RayRunner(models_dir, workers, address)
+        runner = RayRunner(models, workers, address)
     elif workers == 1:
-        runner = InProcessRunner(models_dir)
+        runner = InProcessRunner(models)
     else:
-        runner = ProcessRunner(models_dir, workers)
+        runner = ProcessRunner(models, workers)
     try:
         yield runner, workers
     finally:
