@@ -627,9 +627,10 @@ components:
           - auto
           - davenport
           title: Sequence
-          description: 'Extrinsic axis sequence of the first plan (converge re-plans add y or z to its
-            axes, never x), ''auto'' (fewest stages over the loaded primitives), or ''davenport'' with
-            axes (the default when axes are given). Default z-y-z: the best measured chain (results/zyz-yz).'
+          description: 'Extrinsic axis sequence of the first plan (converge re-plans choose again among
+            every sequence of the loaded primitives), ''auto'' (the plan the models'' stage tables predict
+            likeliest, over every proper and Tait-Bryan sequence), or ''davenport'' with axes (the default
+            when axes are given). Default z-y-z: the best measured chain (docs/chain.md).'
           default: zyz
         axes:
           items:
@@ -666,10 +667,9 @@ components:
           - converge
           title: Mode
           description: 'converge (default): re-plan from the cube''s pose after every stage until the
-            target holds, in two halves where a primitive is measured surer of them, a small correction
-            after a miss out and back, a large negative y turn the other way round, a stalled stage cut
-            short: the best measured (results/zyz-yz); open_loop: the paper''s method; closed_loop: re-plan
-            and retry every stage at once.'
+            target holds, each stage run whole, in halves, the other way round or out and back, whichever
+            the models'' stage tables predict likeliest, a stalled stage cut short; open_loop: the paper''s
+            method; closed_loop: re-plan and retry every stage at once.'
           default: converge
         split_large:
           type: boolean
@@ -705,14 +705,12 @@ components:
           maxLength: 200
           minLength: 1
           title: Tilted Stages
-          description: 'Who runs a chained stage that starts off its primitive''s training start: after
-            the episode''s first stage (where the last one left the hand), or tilted, its cube''s own
-            z axis over 0.3 rad from upright (every primitive trained upright). ''aware'' (default: the
-            axis''s chain-aware variant when loaded, /models ''handover'' and ''tilted'', never an end-to-end
-            model; measured surer than ''auto'', results/zyz-all-aware), ''auto'' (as ''aware'', else
-            rotate-xyz for a tilted stage when loaded), ''plain'' (the primitive, as in the paper) or
-            an end-to-end model''s name (it then runs every axis''s tilted stages; the others stay on
-            the primitives).'
+          description: 'Which models may run a chained stage beside its axis''s primitive; of those, the
+            one its stage table predicts likeliest from the stage''s start runs it. ''aware'' (default):
+            the axis''s chain-aware variants (/models ''handover'' and ''tilted''), never an end-to-end
+            model; ''auto'': also rotate-xyz where its table measured the axis; ''plain'': the primitive
+            only, as in the paper; or an end-to-end model''s name: it runs every stage that starts tilted
+            (the cube''s own z axis 0.3 rad or more from upright), the others stay on the primitives.'
           default: aware
           examples:
           - aware
@@ -725,6 +723,12 @@ components:
           description: 'Stress-test the served controller: action latency, observation and action noise,
             the cube''s friction and mass, the hand''s damping and gains off nominal (docs/robustness.md).
             Noises are seeded by the episode''s seed. Default: the nominal simulator.'
+        rules:
+          $ref: '#/components/schemas/RulesBody'
+          title: Rules
+          description: 'The chain''s policy where the models'' stage tables say nothing: hold steps, the
+            stall cut, how sparse table cells are read, the moves a stage may run as. Default: the trainer''s
+            DEFAULT_RULES.'
       additionalProperties: false
       type: object
       title: EpisodeBody
@@ -1004,6 +1008,12 @@ components:
             type: string
           type: object
           title: Versions
+        stage_table:
+          anyOf:
+          - $ref: '#/components/schemas/StageTableInfo'
+          - type: 'null'
+          description: 'The measured stage table the planner scores this model''s stages from (trainer
+            stage-table); null: unmeasured, its stages are predicted at the rules'' unmeasured_success.'
       type: object
       required:
       - name
@@ -1041,19 +1051,18 @@ components:
             type: string
           type: object
           title: Tilted
-          description: Axis -> the chain-aware variant (e.g. rotate-z-tilted) that runs the axis's stages
-            whose cube's z axis starts over 0.3 rad from upright, in place of the primitive; the other
-            stages stay on the primitive. An end-to-end model here runs them only under tilted_stages
-            'auto'. Each stage's record in /episode names the model that ran it.
+          description: Axis -> the chain-aware variant (e.g. rotate-z-tilted) that may run the axis's
+            stages beside the primitive, where its stage table predicts it likelier. An end-to-end model
+            here may run them only under tilted_stages 'auto'. Each stage's record in /episode names the
+            model that ran it.
         handover:
           additionalProperties:
             type: string
           type: object
           title: Handover
-          description: 'Axis -> the chain-aware variant (e.g. rotate-y-handover) that runs the axis''s
-            stages after an episode''s first, tilted or not, in place of the primitive and of ''tilted'':
-            it trained from where chained stages leave the hand. An episode''s first stage stays on the
-            primitive.'
+          description: 'Axis -> the chain-aware variant (e.g. rotate-y-handover) that may run the axis''s
+            stages beside the primitive, where its stage table predicts it likelier: it trained from where
+            chained stages leave the hand.'
       type: object
       required:
       - models
@@ -1217,6 +1226,129 @@ components:
           - 1.0
           - 0.0
           sequence: zxz
+    RulesBody:
+      properties:
+        stage_hold_steps:
+          type: integer
+          maximum: 1000.0
+          minimum: 1.0
+          title: Stage Hold Steps
+          description: 'A converging stage towards an intermediate goal ends once that goal has held within
+            the success bar this many steps: long enough that a cube swinging through it does not count,
+            short enough to leave most of a quick stage''s budget to the next.'
+          default: 3
+        stall_min_steps:
+          type: integer
+          maximum: 1000.0
+          minimum: 1.0
+          title: Stall Min Steps
+          description: 'A converging stage that has run ``stall_min_steps`` ends once ``stall_window``
+            steps passed without bringing the cube ``stall_gain`` rad closer to its goal than before:
+            a primitive that stops short stays stopped (rotate-z halves that ended 0.12 rad off sat within
+            0.01 of it from about step 15 to 100), and the budget it held is the next stage''s.'
+          default: 30
+        stall_window:
+          type: integer
+          maximum: 1000.0
+          minimum: 1.0
+          title: Stall Window
+          description: 'A converging stage that has run ``stall_min_steps`` ends once ``stall_window``
+            steps passed without bringing the cube ``stall_gain`` rad closer to its goal than before:
+            a primitive that stops short stays stopped (rotate-z halves that ended 0.12 rad off sat within
+            0.01 of it from about step 15 to 100), and the budget it held is the next stage''s.'
+          default: 20
+        stall_gain:
+          type: number
+          maximum: 1.0
+          minimum: 0.0
+          title: Stall Gain
+          description: 'A converging stage that has run ``stall_min_steps`` ends once ``stall_window``
+            steps passed without bringing the cube ``stall_gain`` rad closer to its goal than before:
+            a primitive that stops short stays stopped (rotate-z halves that ended 0.12 rad off sat within
+            0.01 of it from about step 15 to 100), and the budget it held is the next stage''s.'
+          default: 0.01
+        min_stage_angle:
+          type: number
+          maximum: 0.5
+          minimum: 0.0
+          title: Min Stage Angle
+          description: 'Re-planned stages under this (rad), half the success bar, are not run: the palm''s
+            own settling tilt would otherwise ask for turns the goal does not need.'
+          default: 0.05
+        prior_strength:
+          type: number
+          maximum: 1000.0
+          minimum: 0.0
+          title: Prior Strength
+          description: 'How many stages'' worth of its coarser cell''s estimate a stage-table cell is
+            shrunk towards (``stage_table.StageTable.success``): a cell of 3 stages says little on its
+            own, one of 50 speaks for itself.'
+          default: 4.0
+        route_margin:
+          type: number
+          maximum: 1.0
+          minimum: 0.0
+          title: Route Margin
+          description: 'How much likelier (predicted success) another plan must be before a ``converge``
+            re-plan leaves the route it is on: a gap under the tables'' own noise is no evidence, and
+            a switch costs a hand-over the prediction does not see.'
+          default: 0.05
+        move_margin:
+          type: number
+          maximum: 1.0
+          minimum: 0.0
+          title: Move Margin
+          description: 'How much likelier (predicted success) another way of running a stage must be than
+            running it whole before the planner takes it: about two standard errors of a table cell of
+            100 stages near 0.98, and a longer way costs steps the prediction does not see (on the dev
+            set, a +1.28 rad z correction went the other way round, as two turns of -2.5, on a 0.01 gap).'
+          default: 0.03
+        retry_failed:
+          type: boolean
+          title: Retry Failed
+          description: Whether a ``converge`` re-plan may retry at once a move in the (axis, model, signed
+            angle bin) cell a move just failed in.
+          default: false
+        out_and_back:
+          type: number
+          maximum: 1.5707963267948966
+          minimum: 0.0
+          title: Out And Back
+          description: How far past its goal (rad) an ``out_and_back`` move turns before it turns back.
+          default: 0.5
+        unmeasured_success:
+          type: number
+          maximum: 1.0
+          minimum: 0.0
+          title: Unmeasured Success
+          description: 'A stage''s predicted success on a model without a stage table for these weights:
+            an even chance, so an unmeasured model is never preferred to a measured one that is likely
+            to make the turn, and plans of unmeasured models rank by their stage count alone.'
+          default: 0.5
+        moves:
+          items:
+            type: string
+            enum:
+            - whole
+            - halves
+            - other_way
+            - out_and_back
+          type: array
+          maxItems: 4
+          minItems: 1
+          title: Moves
+          description: The move kinds the planner may choose among (``MOVES``); "whole" is always one.
+          default:
+          - whole
+          - halves
+          - other_way
+          - out_and_back
+      additionalProperties: false
+      type: object
+      title: RulesBody
+      description: 'The chain''s policy where the models'' stage tables say nothing; an absent field keeps
+
+        its default (``trainer.chain.rules``, docs/chain.md).'
     StageOut:
       properties:
         axis:
@@ -1245,6 +1377,43 @@ components:
       - angle
       - goal
       title: StageOut
+    StageTableInfo:
+      properties:
+        digest:
+          type: string
+          title: Digest
+          description: 'sha256 of the table''s cells: part of every evaluation digest of an episode that
+            may run this model.'
+        stages:
+          type: integer
+          title: Stages
+          description: Stages measured.
+        success:
+          type: number
+          title: Success
+          description: Their pooled success (goal held, undropped).
+        dropped:
+          type: integer
+          title: Dropped
+        probes:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Probes
+          description: Two-stage probes the measurement ran.
+        seed_base:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Seed Base
+          description: Env seed of probe 0 (dev seeds).
+      type: object
+      required:
+      - digest
+      - stages
+      - success
+      - dropped
+      title: StageTableInfo
     Trajectory:
       properties:
         quaternion:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from trainer.chain.planner import select_handover, select_tilted
+from trainer.chain.stage_table import load_stage_table
 from trainer.hand.constants import PRIMITIVE_AXES
 from trainer.policy import MANIFEST, Policy
 
@@ -131,4 +132,19 @@ def model_info(name: str, policy: Policy) -> dict[str, Any]:
         "untrained": bool(manifest.get("untrained", False)),
         "sha256": policy.sha256,
         "versions": {str(k): str(v) for k, v in (manifest.get("versions") or {}).items()},
+        "stage_table": stage_table_info(policy),
     }
+
+
+def stage_table_info(policy: Policy) -> dict[str, Any] | None:
+    """The summary ``/models`` shows of a model's stage table (None: unmeasured)."""
+    table = load_stage_table(policy.path, policy.sha256)
+    if table is None:
+        return None
+    cells = table.cells.values()
+    n = sum(c.stages for c in cells)
+    measured = table.meta.get("measured") or {}
+    return {"digest": table.digest, "stages": n,
+            "success": sum(c.succeeded for c in cells) / n if n else 0.0,
+            "dropped": sum(c.dropped for c in cells), "probes": measured.get("probes"),
+            "seed_base": measured.get("seed_base")}

@@ -25,8 +25,10 @@ from pydantic.json_schema import SkipJsonSchema
 from pydantic_core import PydanticCustomError
 
 from service.rotation import PASS_THROUGH, Bounded, Rotation, Vec3, Vec4
-from trainer.chain.planner import TILTED_ABOVE
 from trainer.chain.request import AWARE_TILTED
+from trainer.chain.rules import BOUNDS as RULE_BOUNDS
+from trainer.chain.rules import DEFAULT_RULES, MOVES, field_help
+from trainer.chain.stage_table import TIPPED_EDGES
 from trainer.hand.constants import ACTION_DIM, GOAL_DIM, OBS_DIM
 from trainer.hand.perturbation import field_specs
 from trainer.rotation.validation import RequestError, davenport_axes
@@ -257,6 +259,42 @@ class PerturbationBody(Strict):
     kp_scale: float = _perturbation_field("kp_scale")
 
 
+_RULE_HELP = field_help()
+
+
+def _rule_field(name: str) -> Any:
+    """A ``RulesBody`` field with the trainer's default, bounds and help."""
+    _, lo, hi = RULE_BOUNDS[name]
+    return Field(getattr(DEFAULT_RULES, name), ge=lo, le=hi,
+                 description=_RULE_HELP.get(name, ""))
+
+
+MoveName = Literal[MOVES]  # type: ignore[valid-type]
+
+
+class RulesBody(Strict):
+    """The chain's policy where the models' stage tables say nothing; an absent field keeps
+    its default (``trainer.chain.rules``, docs/chain.md)."""
+
+    # the trainer's ``ChainRules`` fields, bounds and help (tests/test_service_api)
+
+    stage_hold_steps: int = _rule_field("stage_hold_steps")
+    stall_min_steps: int = _rule_field("stall_min_steps")
+    stall_window: int = _rule_field("stall_window")
+    stall_gain: float = _rule_field("stall_gain")
+    min_stage_angle: float = _rule_field("min_stage_angle")
+    prior_strength: float = _rule_field("prior_strength")
+    route_margin: float = _rule_field("route_margin")
+    move_margin: float = _rule_field("move_margin")
+    retry_failed: bool = Field(DEFAULT_RULES.retry_failed,
+                               description=_RULE_HELP.get("retry_failed", ""))
+    out_and_back: float = _rule_field("out_and_back")
+    unmeasured_success: float = _rule_field("unmeasured_success")
+    moves: list[MoveName] = Field(list(DEFAULT_RULES.moves), min_length=1,
+                                  max_length=len(MOVES),
+                                  description=_RULE_HELP.get("moves", ""))
+
+
 class EpisodeBody(Strict):
     # Exactly one of target and rotation, said in the schema too.
     model_config = ConfigDict(json_schema_extra={"oneOf": [{"required": ["target"]},
@@ -270,11 +308,11 @@ class EpisodeBody(Strict):
         None, description="Start orientation; default the RotateZ task's seeded random start.")
     sequence: SequenceName = Field(
         DEFAULT_EPISODE_SEQUENCE, description=(
-            "Extrinsic axis sequence of the first plan (converge re-plans add y or z to its "
-            "axes, never x), "
-            "'auto' (fewest stages over the loaded primitives), or 'davenport' with axes "
-            "(the default when axes are given). Default z-y-z: the best measured chain "
-            "(results/zyz-yz)."))
+            "Extrinsic axis sequence of the first plan (converge re-plans choose again among "
+            "every sequence of the loaded primitives), 'auto' (the plan the models' stage "
+            "tables predict likeliest, over every proper and Tait-Bryan sequence), or "
+            "'davenport' with axes (the default when axes are given). Default z-y-z: the "
+            "best measured chain (docs/chain.md)."))
     axes: AxesTriple | SkipJsonSchema[None] = None
     policy: str = Field("chained", min_length=1, max_length=200,
                         description="'chained' or the name of an end-to-end model.",
@@ -282,11 +320,10 @@ class EpisodeBody(Strict):
     mode: Literal["open_loop", "closed_loop", "converge"] = Field(
         "converge", description=(
             "converge (default): re-plan from the cube's pose after every stage until the "
-            "target holds, in two halves where a primitive is measured surer of them, a "
-            "small correction after a miss out and back, a large negative y turn the other "
-            "way round, a stalled stage cut short: the best measured (results/zyz-yz); "
-            "open_loop: the "
-            "paper's method; closed_loop: re-plan and retry every stage at once."))
+            "target holds, each stage run whole, in halves, the other way round or out and "
+            "back, whichever the models' stage tables predict likeliest, a stalled stage cut "
+            "short; open_loop: the paper's method; closed_loop: re-plan and retry every "
+            "stage at once."))
     split_large: bool = False
     steps_per_stage: int = Field(100, ge=1, description="Capped by MAX_STEPS_PER_STAGE.")
     budget: Annotated[int, Field(ge=1)] | SkipJsonSchema[None] = Field(
@@ -296,21 +333,24 @@ class EpisodeBody(Strict):
     tilted_stages: str = Field(
         AWARE_TILTED, min_length=1, max_length=200,
         examples=["aware", "auto", "plain", "rotate-xyz"],
-        description=("Who runs a chained stage that starts off its primitive's training "
-                     "start: after the episode's first stage (where the last one left the "
-                     "hand), or tilted, its cube's own z axis over 0.3 rad from upright "
-                     "(every primitive trained upright). 'aware' (default: the axis's "
-                     "chain-aware variant when loaded, /models 'handover' and 'tilted', "
-                     "never an end-to-end model; measured surer than 'auto', "
-                     "results/zyz-all-aware), 'auto' (as 'aware', else rotate-xyz for a "
-                     "tilted stage when loaded), 'plain' (the primitive, as in the "
-                     "paper) or an end-to-end model's name (it then runs every axis's tilted "
-                     "stages; the others stay on the primitives)."))
+        description=("Which models may run a chained stage beside its axis's primitive; of "
+                     "those, the one its stage table predicts likeliest from the stage's "
+                     "start runs it. 'aware' (default): the axis's chain-aware variants "
+                     "(/models 'handover' and 'tilted'), never an end-to-end model; 'auto': "
+                     "also rotate-xyz where its table measured the axis; 'plain': the "
+                     "primitive only, as in the paper; or an end-to-end model's name: it "
+                     f"runs every stage that starts tilted (the cube's own z axis "
+                     f"{TIPPED_EDGES[0]} rad or more from upright), the others stay on the "
+                     "primitives."))
     perturbation: PerturbationBody | SkipJsonSchema[None] = Field(
         None, description=("Stress-test the served controller: action latency, observation "
                            "and action noise, the cube's friction and mass, the hand's damping "
                            "and gains off nominal (docs/robustness.md). Noises are seeded by "
                            "the episode's seed. Default: the nominal simulator."))
+    rules: RulesBody | SkipJsonSchema[None] = Field(
+        None, description=("The chain's policy where the models' stage tables say nothing: "
+                           "hold steps, the stall cut, how sparse table cells are read, the "
+                           "moves a stage may run as. Default: the trainer's DEFAULT_RULES."))
 
     @field_validator("axes")
     @classmethod
@@ -378,6 +418,16 @@ class EpisodeResponse(BaseModel):
 
 
 # --------------------------------------------------------------------------- /models, health
+class StageTableInfo(BaseModel):
+    digest: str = Field(description="sha256 of the table's cells: part of every evaluation "
+                                    "digest of an episode that may run this model.")
+    stages: int = Field(description="Stages measured.")
+    success: float = Field(description="Their pooled success (goal held, undropped).")
+    dropped: int
+    probes: int | None = Field(None, description="Two-stage probes the measurement ran.")
+    seed_base: int | None = Field(None, description="Env seed of probe 0 (dev seeds).")
+
+
 class ModelInfo(BaseModel):
     name: str
     task: str
@@ -392,6 +442,10 @@ class ModelInfo(BaseModel):
     untrained: bool
     sha256: str
     versions: dict[str, str]
+    stage_table: StageTableInfo | None = Field(
+        None, description="The measured stage table the planner scores this model's stages "
+                          "from (trainer stage-table); null: unmeasured, its stages are "
+                          "predicted at the rules' unmeasured_success.")
 
 
 class ModelsResponse(BaseModel):
@@ -403,18 +457,16 @@ class ModelsResponse(BaseModel):
                     "neither); chained episodes that need it are refused.")
     tilted: dict[str, str] = Field(
         default_factory=dict,
-        description=f"Axis -> the chain-aware variant (e.g. rotate-z-tilted) that runs the "
-                    f"axis's stages whose cube's z axis starts over {TILTED_ABOVE} rad from "
-                    f"upright, in place "
-                    f"of the primitive; the other stages stay on the primitive. An "
-                    f"end-to-end model here runs them only under tilted_stages 'auto'. Each "
-                    f"stage's record in /episode names the model that ran it.")
+        description="Axis -> the chain-aware variant (e.g. rotate-z-tilted) that may run the "
+                    "axis's stages beside the primitive, where its stage table predicts it "
+                    "likelier. An end-to-end model here may run them only under "
+                    "tilted_stages 'auto'. Each stage's record in /episode names the model "
+                    "that ran it.")
     handover: dict[str, str] = Field(
         default_factory=dict,
-        description="Axis -> the chain-aware variant (e.g. rotate-y-handover) that runs the "
-                    "axis's stages after an episode's first, tilted or not, in place of the "
-                    "primitive and of 'tilted': it trained from where chained stages leave "
-                    "the hand. An episode's first stage stays on the primitive.")
+        description="Axis -> the chain-aware variant (e.g. rotate-y-handover) that may run "
+                    "the axis's stages beside the primitive, where its stage table predicts "
+                    "it likelier: it trained from where chained stages leave the hand.")
 
 
 class Health(BaseModel):

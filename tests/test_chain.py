@@ -3,31 +3,26 @@ lockstep driver; no MuJoCo, no torch (policies here are stand-ins with the same 
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
+from stage_tables import flat, table
 
 from trainer.chain.driver import drive
 from trainer.chain.planner import (
-    MIN_STAGE_ANGLE,
-    OUT_AND_BACK,
-    OUT_AND_BACK_BELOW,
-    THE_OTHER_WAY,
-    UNMEASURED_SUCCESS,
-    LikeliestRule,
     Planner,
-    halves_pay,
     kept,
     select_handover,
     select_primitives,
     select_tilted,
-    success_by_angle,
 )
 from trainer.chain.request import EpisodeRecord, EpisodeRequest
-from trainer.rotation.decompose import PROPER_SEQUENCES, decompose
+from trainer.chain.rules import DEFAULT_RULES
+from trainer.rotation.decompose import SEQUENCES, decompose
 from trainer.rotation.quaternion import quat_from_axis_angle, quat_mul
 from trainer.rotation.validation import RequestError
 
@@ -46,6 +41,8 @@ class Stub:
     sha256: str = "0" * 64
     manifest: dict = field(default_factory=dict)
     calls: list[int] = field(default_factory=list)
+    path: object = None
+    """A folder holding its ``stage_table.json`` (``measured``), or None: unmeasured."""
 
     def act(self, observation: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
         self.calls.append(len(observation))
@@ -84,13 +81,13 @@ def test_primitives_are_found_by_task_and_a_choice_is_honoured():
 def test_candidates_are_the_sequences_every_axis_of_which_has_a_primitive():
     assert planner("z").candidates == ()
     assert planner("x", "z").candidates == ("zxz", "xzx")
-    assert planner("x", "y", "z").candidates == ("zxz", "zyz", "xyx", "xzx", "yxy", "yzy")
+    assert planner("x", "y", "z").candidates == SEQUENCES  # proper and Tait-Bryan
 
 
 def test_with_one_primitive_auto_takes_a_sequence_this_goal_needs_nothing_else_for():
     only_z = planner("z")
     req = EpisodeRequest(target=YAW)
-    assert only_z.covered(YAW, IDENTITY, False) == ("zxz", "zyz", "xzx", "yzy")  # z alone
+    assert only_z.covered(YAW, IDENTITY, False) == tuple(s for s in SEQUENCES if "z" in s)
     sequence, stages = only_z.plan(YAW, IDENTITY, req)
     assert sequence == "zxz" and [s.axis for s in stages] == ["z"]
     assert stages[0].angle == pytest.approx(0.6)
@@ -99,30 +96,13 @@ def test_with_one_primitive_auto_takes_a_sequence_this_goal_needs_nothing_else_f
 
 @pytest.mark.parametrize(("sequence", "field", "words"), [
     ("zxz", "sequence", "sequence: this target needs a stage about x"),
-    ("auto", "sequence", "sequence: no proper sequence reaches this target"),
+    ("auto", "sequence", "sequence: no sequence reaches this target"),
 ])
 def test_a_plan_that_needs_a_missing_primitive_is_refused_naming_the_field(sequence, field, words):
     with pytest.raises(RequestError, match=words) as info:
         planner("z").plan(quat_mul(YAW, TILT), IDENTITY, EpisodeRequest(target=YAW,
                                                                          sequence=sequence))
     assert info.value.field == field and "z (rotate-z)" in str(info.value)
-
-
-def test_on_axes_keeps_auto_to_the_sequences_about_those_axes():
-    x_turn = quat_from_axis_angle("x", 1.2)
-    req = EpisodeRequest(target=x_turn)
-    every = planner("x", "y", "z")
-    sequence, stages = every.plan(x_turn, IDENTITY, req)
-    assert [s.axis for s in stages] == ["x"]  # one stage: fewest wins when every axis may run
-    sequence, stages = every.plan(x_turn, IDENTITY, req, on_axes=frozenset("yz"))
-    assert sequence in ("zyz", "yzy") and {s.axis for s in stages} <= {"y", "z"}
-    assert len(stages) == 3  # the same turn by way of y and z
-    # with too few primitives loaded, what covers the goal is kept to the axes too
-    only_z = planner("z")
-    assert only_z.plan(YAW, IDENTITY, req, on_axes=frozenset("yz"))[0] == "zyz"
-    with pytest.raises(RequestError, match="no proper sequence about y, z reaches") as info:
-        planner("x", "z").plan(x_turn, IDENTITY, req, on_axes=frozenset("yz"))
-    assert info.value.field == "sequence"
 
 
 def test_check_refuses_only_what_no_start_pose_could_run():
@@ -144,15 +124,15 @@ def test_a_re_plan_drops_small_stages_before_it_asks_for_primitives():
     req = EpisodeRequest(target=target, mode="closed_loop")
     with pytest.raises(RequestError):
         only_z.plan(target, current, req)  # every stage counts: the tilt needs x
-    _, stages = only_z.plan(target, current, req, MIN_STAGE_ANGLE)
+    _, stages = only_z.plan(target, current, req, DEFAULT_RULES.min_stage_angle)
     assert [s.axis for s in stages] == ["z"] and abs(stages[0].angle) > 0.5
 
 
 def test_kept_keeps_the_largest_stage_when_every_one_is_small():
     stages = planner("x", "y", "z").plan(quat_from_axis_angle("y", 0.03), IDENTITY,
                                          EpisodeRequest(target=YAW, sequence="zyz"))[1]
-    assert [s.axis for s in kept(stages, MIN_STAGE_ANGLE)] == ["y"]
-    assert kept([], MIN_STAGE_ANGLE) == []
+    assert [s.axis for s in kept(stages, DEFAULT_RULES.min_stage_angle)] == ["y"]
+    assert kept([], DEFAULT_RULES.min_stage_angle) == []
 
 
 def _episode(policy: Stub, steps: int, tag: float):
@@ -173,229 +153,239 @@ def test_the_driver_batches_each_step_by_policy_and_keeps_the_order():
     assert a.calls == [2, 2, 1] and b.calls == [1]  # one call per policy and step
 
 
-def _measured(axis: str, rates: tuple[float, float, float, float], sha: str = "0" * 64) -> Stub:
-    """A primitive whose manifest holds a binned held-out evaluation of its own weights."""
-    edges = np.linspace(0.0, np.pi, 5).round(4)
-    bins = [{"goal_angle": [float(lo), float(hi)], "episodes": 50, "success_rate": r}
-            for lo, hi, r in zip(edges[:-1], edges[1:], rates, strict=True)]
-    task = f"rotate-{axis}"
-    return Stub(task, task, axis, manifest={"evaluations": {task: {"sha256": sha, "bins": bins}}})
+# ------------------------------------------------------------ measured tables
+def _measured(tmp_path, name: str, task: str, axis: str | None, rate, table_axis=None,
+              sha: str = "0" * 64) -> Stub:
+    """A model whose folder holds a stage table of ``rate`` for its weights."""
+    from trainer.chain.stage_table import write_stage_table
+
+    folder = tmp_path / name
+    folder.mkdir()
+    write_stage_table(folder, table(table_axis or axis, rate, sha, name))
+    return Stub(name, task, axis, path=folder)
 
 
-def test_success_by_angle_reads_only_an_evaluation_of_these_weights():
-    stub = _measured("x", (0.9, 0.8, 0.7, 0.6))
-    assert [r for *_, r in success_by_angle(stub)] == [0.9, 0.8, 0.7, 0.6]
-    stale = _measured("x", (0.9, 0.8, 0.7, 0.6), sha="1" * 64)
-    assert success_by_angle(stale) == []
+def test_a_stage_table_round_trips_and_is_read_only_for_its_own_weights(tmp_path):
+    from trainer.chain.stage_table import StageTableError, load_stage_table, tally
+
+    rows = [{"axis": "z", "context": "first", "tipped": 0.1, "angle": a, "success": ok,
+             "dropped": not ok, "angle_error": 0.05} for a, ok in
+            [(0.6, True), (0.7, True), (0.65, False), (-2.8, False), (2.8, True)]]
+    measured = tally(rows, "rotate-z", "a" * 64)
+    from trainer.chain.stage_table import write_stage_table
+
+    write_stage_table(tmp_path, measured)
+    back = load_stage_table(tmp_path, "a" * 64)
+    assert back is not None and back.digest == measured.digest
+    assert back.cells == measured.cells
+    assert load_stage_table(tmp_path, "b" * 64) is None  # a table of other weights
+    assert load_stage_table(tmp_path / "none", "a" * 64) is None
+    # the sparse cells read through their coarser ones, a dense one as itself
+    k = DEFAULT_RULES.prior_strength
+    p = back.success("z", "first", 0.1, 0.6, k)
+    assert 0.5 < p < 1.0 and back.success("x", "first", 0.1, 0.6, k) is None
+    assert back.success("z", "first", 0.1, -2.8, k) < back.success("z", "first", 0.1, 2.8, k)
+    dense = table("z", lambda c, t, a: 0.3 if a < 0 else 0.9)
+    assert dense.success("z", "handover", 1.5, -1.0, k) == pytest.approx(0.3, abs=1e-3)
+    doc = json.loads((tmp_path / "stage_table.json").read_text())
+    doc["edges"]["angle"] = [0.5, 1.0]
+    (tmp_path / "stage_table.json").write_text(json.dumps(doc))
+    with pytest.raises(StageTableError, match="other bin edges"):
+        load_stage_table(tmp_path, "a" * 64)
 
 
-def test_the_likeliest_rule_picks_the_plan_with_the_best_product_of_measured_success():
-    # x is reliable only over small angles, z over all: the rule must weigh each stage's
-    # own angle, which fewest-stages never looks at.
-    prims = {"x": _measured("x", (0.95, 0.6, 0.2, 0.05)), "z": _measured("z", (0.9,) * 4)}
-    rule = LikeliestRule(prims)
-    rates = {"x": (0.95, 0.6, 0.2, 0.05), "z": (0.9,) * 4}
+def test_the_likeliest_model_runs_a_stage_and_plain_wins_ties(tmp_path):
+    upright_only = lambda ctx, tip, a: 0.95 if tip == 0 else 0.4  # noqa: E731
+    tilted_sure = lambda ctx, tip, a: 0.6 if tip == 0 else 0.9  # noqa: E731
+    models = {"rotate-z": _measured(tmp_path, "rotate-z", "rotate-z", "z", upright_only),
+              "rotate-z-tilted": _measured(tmp_path, "rotate-z-tilted", "rotate-z-tilted", "z",
+                                           tilted_sure),
+              "rotate-x": Stub("rotate-x", "rotate-x", "x")}
+    p = Planner(select_primitives(models), tilted=select_tilted(models))
+    z_stage = decompose(quat_mul(YAW, IDENTITY), IDENTITY, "zxz").stages[0]
+    assert p.primitive(z_stage).name == "rotate-z"  # no pose given: the plain one
+    assert p.primitive(z_stage, IDENTITY).name == "rotate-z"  # upright: plain is surer
+    assert p.primitive(z_stage, TILT).name == "rotate-z-tilted"  # tipped 0.8: the variant
+    assert p.primitive(z_stage, TILT, "plain").name == "rotate-z"
+    policy, prob = p.choose("z", 0.6, TILT, "first")
+    assert policy.name == "rotate-z-tilted" and prob == pytest.approx(0.9, abs=1e-3)
+    # unmeasured: rules.unmeasured_success, and the plain primitive wins the tie
+    x_stage = decompose(quat_from_axis_angle("x", 0.6), IDENTITY, "xzx").stages[0]
+    assert p.choose("x", 0.6, TILT, "first")[1] == DEFAULT_RULES.unmeasured_success
+    assert p.primitive(x_stage, TILT).name == "rotate-x"
+    # a model of other weights is unmeasured too
+    stale = {"rotate-z": _measured(tmp_path, "stale", "rotate-z", "z", upright_only,
+                                   sha="1" * 64)}
+    assert Planner(select_primitives(stale)).table(stale["rotate-z"]) is None
 
-    def score(seq: str, target: np.ndarray) -> float:
-        out = 1.0
-        for st in decompose(target, IDENTITY, seq).stages:
-            a = abs(st.angle)
-            if a >= MIN_STAGE_ANGLE:
-                out *= rates[st.axis][min(3, int(a // (np.pi / 4)))]
-        return out
 
+def test_aware_never_runs_an_end_to_end_model_and_auto_only_a_measured_one(tmp_path):
+    models = {f"rotate-{a}": _measured(tmp_path, f"rotate-{a}", f"rotate-{a}", a, flat(0.7))
+              for a in "xz"}
+    models["rotate-xyz"] = _measured(tmp_path, "rotate-xyz", "rotate-xyz", None, flat(0.9),
+                                     table_axis="x")
+    p = Planner(select_primitives(models), tilted=select_tilted(models))
+    x_stage = decompose(quat_from_axis_angle("x", 0.6), IDENTITY, "xzx").stages[0]
+    route = {mode: p.primitive(x_stage, TILT, mode).name for mode in ("auto", "aware", "plain")}
+    assert route == {"auto": "rotate-xyz", "aware": "rotate-x", "plain": "rotate-x"}
+    # measured about x only: for z stages the end-to-end model is no candidate
+    assert [m.name for m in p.candidates_for("z", "auto")] == ["rotate-z"]
+    unmeasured = dict(models, **{"rotate-xyz": Stub("rotate-xyz", "rotate-xyz")})
+    q = Planner(select_primitives(unmeasured), tilted=select_tilted(unmeasured))
+    assert [m.name for m in q.candidates_for("x", "auto")] == ["rotate-x"]
+    # a named end-to-end model runs the tilted stages, whatever the tables say
+    assert p.primitive(x_stage, TILT, unmeasured["rotate-xyz"]).name == "rotate-xyz"
+    assert p.primitive(x_stage, IDENTITY, unmeasured["rotate-xyz"]).name == "rotate-x"
+
+
+def test_a_stage_after_the_first_reads_the_hand_over_cells(tmp_path):
+    models = {"rotate-y": _measured(tmp_path, "rotate-y", "rotate-y", "y",
+                                    lambda c, t, a: 0.95 if c == "first" else 0.7),
+              "rotate-y-handover": _measured(tmp_path, "rotate-y-handover",
+                                             "rotate-y-handover", "y", flat(0.85)),
+              "rotate-z": Stub("rotate-z", "rotate-z", "z")}
+    p = Planner(select_primitives(models), handover=select_handover(models))
+    assert p.primitives["y"].name == "rotate-y"  # the variant never chains y itself
+    y_stage = decompose(quat_from_axis_angle("y", 1.0), IDENTITY, "yzy").stages[0]
+    assert p.primitive(y_stage, IDENTITY, "aware", handover=False).name == "rotate-y"
+    assert p.primitive(y_stage, IDENTITY, "aware", handover=True).name == "rotate-y-handover"
+    assert p.primitive(y_stage, IDENTITY, "plain", handover=True).name == "rotate-y"
+    alone = Planner(select_primitives({"rotate-z": models["rotate-z"]}),
+                    handover=select_handover(models))
+    assert alone.handover == {}  # a variant stands in beside a plain primitive only
+
+
+def _turn(axis: str, angle: float, start=IDENTITY):
+    seq = {"x": "xzx", "y": "yzy", "z": "zxz"}[axis]
+    stages = decompose(quat_mul(quat_from_axis_angle(axis, angle), start), start, seq).stages
+    assert [s.axis for s in stages] == [axis] and stages[0].angle == pytest.approx(angle)
+    return stages[0]
+
+
+def test_a_turn_is_halved_where_the_table_makes_two_halves_likelier(tmp_path):
+    # the plain rotate-z's shape: sure up to a quarter turn, 80% beyond 1.8 rad
+    z = _measured(tmp_path, "rotate-z", "rotate-z", "z",
+                  lambda c, t, a: 0.99 if abs(a) < 1.7 else 0.8)
+    p = Planner({"z": z})
+    start = quat_from_axis_angle("x", 0.05)  # settled slightly off flat
+    turn = _turn("z", 2.8, start)
+    first, second = p.moves(turn, start)
+    assert first.axis == second.axis == "z"
+    assert first.angle == pytest.approx(1.4) and second.angle == pytest.approx(1.4)
+    assert np.allclose(first.goal, quat_mul(quat_from_axis_angle("z", 1.4), start))
+    assert second.goal == turn.goal  # wherever the first half ended
+    assert p.moves(first, start) == (first,)  # 1.4 rad: one turn is the likeliest already
+    even = Planner({"z": _measured(tmp_path, "even", "rotate-z", "z", flat(0.95))})
+    assert even.moves(turn, start) == (turn,)  # a flat table never halves
+
+
+def test_a_turn_one_sign_of_which_is_unsure_runs_the_other_way_round(tmp_path):
+    y = _measured(tmp_path, "rotate-y", "rotate-y", "y",
+                  lambda c, t, a: 0.6 if a < -1.0 else 0.98)
+    p = Planner({"y": y})
+    turn = _turn("y", -3.0, YAW)
+    first, second = p.moves(turn, YAW)
+    assert first.axis == second.axis == "y"
+    assert first.angle == pytest.approx(np.pi - 1.5) and second.angle == first.angle
+    assert np.allclose(first.goal, quat_mul(quat_from_axis_angle("y", np.pi - 1.5), YAW))
+    assert second.goal == turn.goal  # the same goal, reached the other way round
+    for angle in (3.0, -0.5):  # the sure sign, and a small turn: as they are
+        assert p.moves(_turn("y", angle, YAW), YAW) == (_turn("y", angle, YAW),)
+
+
+def test_a_small_correction_a_model_stops_short_of_runs_out_and_back(tmp_path):
+    z = _measured(tmp_path, "rotate-z", "rotate-z", "z",
+                  lambda c, t, a: 0.4 if abs(a) < 0.25 else 0.97)
+    p = Planner({"z": z})
+    start = quat_mul(quat_from_axis_angle("z", 1.3), quat_from_axis_angle("x", 0.05))
+    stage = _turn("z", -0.12, start)
+    out, back = p.moves(stage, start, handover=True)
+    past = DEFAULT_RULES.out_and_back
+    assert out.axis == back.axis == "z"
+    assert out.angle == pytest.approx(-0.12 - past) and back.angle == past
+    assert np.allclose(out.goal, quat_mul(quat_from_axis_angle("z", -0.12 - past), start))
+    assert back.goal == stage.goal  # back to where the correction aimed, wherever out ended
+    only_whole = DEFAULT_RULES.__class__(moves=("whole",))
+    assert p.moves(stage, start, handover=True, rules=only_whole) == (stage,)
+
+
+def test_auto_takes_the_sequence_whose_plan_the_tables_predict_likeliest(tmp_path):
+    # x is sure only over small angles, z over all: the rule must weigh each stage's
+    # own angle, which fewest-stages never looks at
+    x_rate = lambda c, t, a: 0.95 if abs(a) < 0.8 else 0.6 if abs(a) < 1.8 else 0.1  # noqa: E731
+    prims = {"x": _measured(tmp_path, "rotate-x", "rotate-x", "x", x_rate),
+             "z": _measured(tmp_path, "rotate-z", "rotate-z", "z", flat(0.9))}
+    p = Planner(prims)
+    rule = p.measured_rule()
     rng = np.random.default_rng(4)
     candidates = ("zxz", "xzx")
     for _ in range(20):
         q = rng.normal(size=4)
         target = q / np.linalg.norm(q)
-        chosen = rule(target, IDENTITY, candidates)
-        assert score(chosen, target) == pytest.approx(max(score(s, target) for s in candidates))
+        scores = {s: p.score(decompose(target, IDENTITY, s).stages, IDENTITY, False)
+                  for s in candidates}
+        assert scores[rule(target, IDENTITY, candidates)] == max(scores.values())
 
 
-def test_the_likeliest_rule_takes_no_detour_through_better_measured_primitives():
-    """What is left after a stage is often one x turn plus a small correction. Scored by
-    measured success alone, a z-y-z detour (two extra quarter turns through a y and z that
-    measure better than x) would win and overrun the budget: the count of stages over the
-    success bar comes first, small corrections do not count."""
-    prims = {"x": _measured("x", (0.9,) * 4), "y": _measured("y", (1.0,) * 4),
-             "z": _measured("z", (1.0,) * 4)}
-    rule = LikeliestRule(prims)
-    for residual in (0.0, 0.07):
-        target = quat_mul(quat_from_axis_angle("x", 1.0), quat_from_axis_angle("z", residual))
-        chosen = rule(target, IDENTITY, PROPER_SEQUENCES)
-        large = [s for s in decompose(target, IDENTITY, chosen).stages if abs(s.angle) >= 0.1]
-        assert [s.axis for s in large] == ["x"], (residual, chosen)
+def test_a_plan_is_scored_from_the_start_each_stage_will_meet(tmp_path):
+    """After a quarter turn about x the cube lies on its side: a z stage then reads the
+    table's on-a-side hand-over cells, not the upright first-stage ones."""
+    z = _measured(tmp_path, "rotate-z", "rotate-z", "z",
+                  lambda c, t, a: 0.95 if t == 0 else 0.5)
+    x = _measured(tmp_path, "rotate-x", "rotate-x", "x", flat(0.9))
+    p = Planner({"x": x, "z": z})
+    target = quat_mul(quat_from_axis_angle("z", 1.0), quat_from_axis_angle("x", np.pi / 2))
+    stages = decompose(target, IDENTITY, "xzx").stages
+    assert [s.axis for s in stages] == ["x", "z"] or len(stages) == 3
+    score = p.score(stages, IDENTITY, False)
+    lone_z = p.score(stages[1:], np.asarray(stages[0].goal), True)
+    assert lone_z == pytest.approx(0.5 ** (len(stages) - 1), rel=0.01)
+    assert score == pytest.approx(0.9 * lone_z, rel=0.01)
 
 
-def test_a_re_plan_keeps_its_route_unless_another_is_clearly_likelier():
+def test_a_re_plan_keeps_its_route_unless_another_is_clearly_likelier(tmp_path):
     target = quat_mul(quat_from_axis_angle("z", 0.7),
                       quat_mul(quat_from_axis_angle("y", 1.2), quat_from_axis_angle("z", -0.9)))
-    for seq in ("zyz", "zxz"):  # three large stages either way: the score decides
-        assert len([s for s in decompose(target, IDENTITY, seq).stages if abs(s.angle) >= 0.1]
-                   ) == 3
-    close = LikeliestRule({"x": _measured("x", (0.96,) * 4), "y": _measured("y", (0.94,) * 4),
-                            "z": _measured("z", (1.0,) * 4)})
-    assert close(target, IDENTITY, ("zyz", "zxz")) == "zxz"  # x measures 0.02 better
-    assert close.keeping("zyz")(target, IDENTITY, ("zyz", "zxz")) == "zyz"  # within the noise
-    assert close.keeping("zxz")(target, IDENTITY, ("zyz", "zxz")) == "zxz"
-    clear = LikeliestRule({"x": _measured("x", (0.96,) * 4), "y": _measured("y", (0.85,) * 4),
-                            "z": _measured("z", (1.0,) * 4)})
-    assert clear.keeping("zyz")(target, IDENTITY, ("zyz", "zxz")) == "zxz"  # 0.11 better
-    # fewer large stages win whatever the route: a pure x turn leaves z-y-z
-    x_turn = quat_from_axis_angle("x", 1.2)
-    assert close.keeping("zyz")(x_turn, IDENTITY, ("zyz", "zxz")) == "zxz"
+
+    def planner_with(x_rate, y_rate):
+        folder = tmp_path / f"{x_rate}-{y_rate}"
+        folder.mkdir()
+        return Planner({"x": _measured(folder, "rotate-x", "rotate-x", "x", flat(x_rate)),
+                        "y": _measured(folder, "rotate-y", "rotate-y", "y", flat(y_rate)),
+                        "z": _measured(folder, "rotate-z", "rotate-z", "z", flat(1.0))})
+
+    close = planner_with(0.96, 0.94)
+    pair = ("zyz", "zxz")
+    assert close.measured_rule()(target, IDENTITY, pair) == "zxz"  # x measures 0.02 better
+    assert close.measured_rule(incumbent="zyz")(target, IDENTITY, pair) == "zyz"  # noise
+    clear = planner_with(0.96, 0.80)
+    assert clear.measured_rule(incumbent="zyz")(target, IDENTITY, pair) == "zxz"
 
 
-def test_unmeasured_primitives_make_the_likeliest_rule_prefer_fewer_stages():
-    prims = {a: Stub(f"rotate-{a}", f"rotate-{a}", a) for a in "xyz"}
-    rule = LikeliestRule(prims)
+def test_unmeasured_models_make_auto_prefer_fewer_stages():
+    p = planner("x", "y", "z")
     target = quat_mul(quat_from_axis_angle("x", 0.7), quat_from_axis_angle("z", 0.9))
-    chosen = rule(target, IDENTITY, PROPER_SEQUENCES)
-    n = len([s for s in decompose(target, IDENTITY, chosen).stages if abs(s.angle) >= 0.05])
-    assert n == 2 and UNMEASURED_SUCCESS < 1.0  # x-z-x does it in two, a-b-a others in three
+    chosen = p.measured_rule()(target, IDENTITY, p.candidates)
+    n = len([s for s in decompose(target, IDENTITY, chosen).stages
+             if abs(s.angle) >= DEFAULT_RULES.min_stage_angle])
+    assert n == 2 and DEFAULT_RULES.unmeasured_success < 1.0
 
 
-def test_a_turn_is_halved_only_where_two_half_turns_are_measured_likelier():
-    # the plain rotate-z's shape: sure up to a quarter turn, 91% beyond
-    z = _measured("z", (1.0, 1.0, 0.91, 0.91))
-    assert [a for a in (0.6, 1.2, 1.5, 1.7, 2.4, 2.9, -2.9, np.pi) if halves_pay(z, a)] == [
-        1.7, 2.4, 2.9, -2.9, np.pi]
-    # rotate-y's shape: 0.98 squared is no surer than 0.94 by more than the bins' noise
-    assert not any(halves_pay(_measured("y", (0.98, 0.98, 0.95, 0.94)), a)
-                   for a in np.linspace(0.1, np.pi, 12))
-    stale = _measured("z", (1.0, 1.0, 0.91, 0.91), sha="1" * 64)  # of other weights
-    e2e = Stub("rotate-xyz", "rotate-xyz", None, manifest=z.manifest)  # bins of any goal
-    assert not halves_pay(stale, 2.9) and not halves_pay(e2e, 2.9)
-    assert not halves_pay(Stub("rotate-z", "rotate-z", "z"), 2.9)  # unmeasured
+def test_rules_are_checked_and_set_per_request():
+    from trainer.chain.rules import ChainRules
 
-
-def test_a_halved_stage_is_two_moves_the_second_to_the_stage_s_own_goal():
-    prims = {"z": _measured("z", (1.0, 1.0, 0.91, 0.91)), "x": _measured("x", (0.9,) * 4)}
-    p = Planner(prims)
-    start = quat_from_axis_angle("x", 0.05)  # settled slightly off flat
-    z_turn = decompose(quat_mul(quat_from_axis_angle("z", 2.8), start), start, "zxz").stages
-    assert [s.axis for s in z_turn] == ["z"]
-    first, second = p.moves(z_turn[0], start)
-    assert first.axis == second.axis == "z"
-    assert first.angle == pytest.approx(1.4) and second.angle == pytest.approx(1.4)
-    assert np.allclose(first.goal, quat_mul(quat_from_axis_angle("z", 1.4), start))
-    assert second.goal == z_turn[0].goal  # wherever the first half ended
-    assert p.moves(first, start) == (first,)  # 1.4 rad: one turn is sure already
-    x_turn = decompose(quat_mul(quat_from_axis_angle("x", 2.8), start), start, "xzx").stages
-    assert p.moves(x_turn[0], start) == (x_turn[0],)  # a flat table never halves
-
-
-def test_a_small_correction_after_a_miss_runs_out_and_back_to_the_stage_s_own_goal():
-    p = Planner({"z": _measured("z", (1.0, 1.0, 0.91, 0.91))})
-    start = quat_mul(quat_from_axis_angle("z", 1.3), quat_from_axis_angle("x", 0.05))
-    stage = decompose(quat_mul(quat_from_axis_angle("z", -0.12), start), start, "zxz").stages[0]
-    assert stage.axis == "z" and stage.angle == pytest.approx(-0.12)
-    assert p.moves(stage, start) == (stage,)  # no miss before it: the turn itself
-    out, back = p.moves(stage, start, missed=True)
-    assert out.axis == back.axis == "z"
-    assert out.angle == pytest.approx(-0.12 - OUT_AND_BACK) and back.angle == OUT_AND_BACK
-    assert np.allclose(out.goal, quat_mul(quat_from_axis_angle("z", -0.12 - OUT_AND_BACK), start))
-    assert back.goal == stage.goal  # back to where the correction aimed, wherever out ended
-    # only small corrections: a larger turn is one the primitive makes
-    for angle in (0.05, OUT_AND_BACK_BELOW + 0.01, 1.0):
-        turn = decompose(quat_mul(quat_from_axis_angle("z", angle), start), start, "zxz").stages
-        assert p.moves(turn[0], start, missed=True) == (turn[0],)
-
-
-def test_a_large_negative_y_turn_runs_the_other_way_round_in_two_positive_turns():
-    p = Planner({"y": _measured("y", (0.98, 0.98, 0.95, 0.94)),
-                 "z": _measured("z", (1.0, 1.0, 0.91, 0.91))})
-    start = quat_mul(quat_from_axis_angle("z", 0.9), quat_from_axis_angle("x", 0.05))
-    beyond = THE_OTHER_WAY["y"]
-
-    def y_turn(angle):
-        stages = decompose(quat_mul(quat_from_axis_angle("y", angle), start), start,
-                           "yzy").stages
-        assert [s.axis for s in stages] == ["y"] and stages[0].angle == pytest.approx(angle)
-        return stages[0]
-
-    turn = y_turn(-3.0)
-    first, second = p.moves(turn, start)
-    assert first.axis == second.axis == "y"
-    assert first.angle == pytest.approx(np.pi - 1.5) and second.angle == first.angle
-    assert np.allclose(first.goal, quat_mul(quat_from_axis_angle("y", np.pi - 1.5), start))
-    assert second.goal == turn.goal  # the same goal, reached the other way round
-    # only negative turns beyond the bound, and only about the axes it names
-    for angle in (3.0, -(beyond - 0.05), -1.5):
-        assert p.moves(y_turn(angle), start) == (y_turn(angle),)
-    z_turn = decompose(quat_mul(quat_from_axis_angle("z", -2.4), start), start,
-                       "zxz").stages[0]
-    assert "z" not in THE_OTHER_WAY and p.moves(z_turn, start)[0].angle == pytest.approx(-1.2)
-
-
-def test_a_stage_that_starts_tilted_goes_to_the_chain_aware_variant():
-    models = {"rotate-x": Stub("rotate-x", "rotate-x", "x"),
-              "rotate-z": Stub("rotate-z", "rotate-z", "z"),
-              "rotate-z-tilted": Stub("rotate-z-tilted", "rotate-z-tilted", "z"),
-              "spare": Stub("spare", "rotate-z-tilted", "z")}
-    p = Planner(select_primitives(models), tilted=select_tilted(models))
-    assert set(p.primitives) == {"x", "z"} and p.primitives["z"].name == "rotate-z"
-    _, stages = p.plan(quat_mul(YAW, TILT), IDENTITY, EpisodeRequest(target=(1, 0, 0, 0),
-                                                                       sequence="zxz"))
-    z_stage = next(s for s in stages if s.axis == "z")
-    assert p.primitive(z_stage).name == "rotate-z"  # no pose given: the plain one
-    assert p.primitive(z_stage, IDENTITY).name == "rotate-z"
-    assert p.primitive(z_stage, quat_from_axis_angle("x", 0.2)).name == "rotate-z"
-    assert p.primitive(z_stage, TILT).name == "rotate-z-tilted"  # 0.8 rad on an edge
-    x_stage = next(s for s in stages if s.axis == "x")
-    assert p.primitive(x_stage, TILT).name == "rotate-x"  # no x variant loaded
-    # a variant alone does not make an axis chainable
-    alone = Planner(select_primitives({"rotate-x": models["rotate-x"]}),
-                    tilted=select_tilted(models))
-    assert alone.tilted == {} and alone.candidates == ()
-
-
-def test_aware_routes_tilted_stages_to_chain_aware_variants_only_never_the_fallback():
-    models = {f"rotate-{a}": Stub(f"rotate-{a}", f"rotate-{a}", a) for a in "xyz"}
-    models["rotate-z-tilted"] = Stub("rotate-z-tilted", "rotate-z-tilted", "z")
-    models["rotate-xyz"] = Stub("rotate-xyz", "rotate-xyz")
-    p = Planner(select_primitives(models), tilted=select_tilted(models))
-    _, stages = p.plan(quat_mul(YAW, TILT), IDENTITY, EpisodeRequest(target=(1, 0, 0, 0),
-                                                                       sequence="zxz"))
-    z_stage = next(s for s in stages if s.axis == "z")
-    x_stage = next(s for s in stages if s.axis == "x")
-    route = {mode: (p.primitive(z_stage, TILT, mode).name, p.primitive(x_stage, TILT, mode).name)
-             for mode in ("auto", "aware", "plain")}
-    assert route == {"auto": ("rotate-z-tilted", "rotate-xyz"),
-                     "aware": ("rotate-z-tilted", "rotate-x"),
-                     "plain": ("rotate-z", "rotate-x")}
-    assert p.primitive(z_stage, IDENTITY, "aware").name == "rotate-z"  # upright: plain
-
-
-def test_a_stage_after_the_first_goes_to_the_hand_over_variant_tilted_or_not():
-    models = {f"rotate-{a}": Stub(f"rotate-{a}", f"rotate-{a}", a) for a in "yz"}
-    models["rotate-y-handover"] = Stub("rotate-y-handover", "rotate-y-handover", "y")
-    models["spare"] = Stub("spare", "rotate-y-handover", "y")  # not under its task's name
-    models["rotate-xyz"] = Stub("rotate-xyz", "rotate-xyz")
-    assert {a: m.name for a, m in select_handover(models).items()} == {"y": "rotate-y-handover"}
-    p = Planner(select_primitives(models), tilted=select_tilted(models),
-                handover=select_handover(models))
-    assert p.primitives["y"].name == "rotate-y"  # the variant never chains y itself
-    _, stages = p.plan(quat_mul(quat_from_axis_angle("y", 1.0), YAW), IDENTITY,
-                       EpisodeRequest(target=(1, 0, 0, 0), sequence="zyz"))
-    y_stage = next(s for s in stages if s.axis == "y")
-    z_stage = next(s for s in stages if s.axis == "z")
-
-    def route(current, mode, handover):
-        return p.primitive(y_stage, current, mode, handover).name
-
-    assert [route(IDENTITY, m, False) for m in ("auto", "aware", "plain")] == ["rotate-y"] * 3
-    assert [route(IDENTITY, m, True) for m in ("auto", "aware", "plain")] == [
-        "rotate-y-handover", "rotate-y-handover", "rotate-y"]
-    # a tilted y stage: the first goes where tilted stages go, a later one to the variant
-    assert route(TILT, "auto", False) == "rotate-xyz" and route(TILT, "auto", True) == (
-        "rotate-y-handover")
-    assert route(TILT, "aware", False) == "rotate-y"
-    # an end-to-end model a request names runs tilted stages only; the rest stay plain
-    assert route(IDENTITY, models["rotate-xyz"], True) == "rotate-y"
-    assert route(TILT, models["rotate-xyz"], True) == "rotate-xyz"
-    assert p.primitive(z_stage, IDENTITY, "auto", True).name == "rotate-z"  # no z variant
-    alone = Planner(select_primitives({"rotate-z": models["rotate-z"]}),
-                    handover=select_handover(models))
-    assert alone.handover == {}  # a variant stands in beside a plain primitive only
+    assert ChainRules.coerce(None) is DEFAULT_RULES
+    mine = ChainRules.coerce({"stage_hold_steps": 5, "moves": ["whole", "halves"]})
+    assert mine.stage_hold_steps == 5 and mine.moves == ("whole", "halves")
+    assert mine.route_margin == DEFAULT_RULES.route_margin
+    for bad, field_name in [({"stage_hold_steps": 0}, "rules.stage_hold_steps"),
+                            ({"stall_gain": float("nan")}, "rules.stall_gain"),
+                            ({"moves": ["halves"]}, "rules.moves"),
+                            ({"hold": 3}, "rules.hold"),
+                            ({"stage_hold_steps": True}, "rules.stage_hold_steps")]:
+        with pytest.raises(RequestError) as info:
+            EpisodeRequest(target=YAW, rules=bad).validate()
+        assert info.value.field == field_name
+    req = EpisodeRequest(target=YAW, rules={"stall_window": 7})
+    req.validate()
+    assert req.chain_rules.stall_window == 7

@@ -7,19 +7,12 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from stage_tables import TILTED_SURE, flat, measure_as
 
-from trainer.chain.episodes import (
-    MAX_ATTEMPTS,
-    STAGE_HOLD_STEPS,
-    STALL_GAIN,
-    STALL_MIN_STEPS,
-    STALL_WINDOW,
-    Run,
-    Trace,
-)
+from trainer.chain.episodes import MAX_ATTEMPTS, Run, Trace
 from trainer.chain.executor import Executor
-from trainer.chain.planner import MIN_STAGE_ANGLE, RE_PLAN_ADDS
 from trainer.chain.request import EpisodeRecord, EpisodeRequest
+from trainer.chain.rules import DEFAULT_RULES
 from trainer.hand.constants import ACTION_DIM
 from trainer.hand.env import make_env
 from trainer.policy import Policy, read_manifest, save_policy, save_untrained
@@ -60,6 +53,7 @@ def models(tiny_models, tmp_path_factory):
     out = {d.name: Policy.load(d) for d in sorted(tiny_models.iterdir())}
     root = tmp_path_factory.mktemp("e2e")
     save_untrained(root / "rotate-xyz", "rotate-xyz", hidden=32, seed=7)
+    measure_as(root / "rotate-xyz", "xyz", TILTED_SURE)  # "auto" runs tilted stages on it
     out["rotate-xyz"] = Policy.load(root / "rotate-xyz")
     return out
 
@@ -216,7 +210,7 @@ def test_closed_loop_re_decomposes_from_the_actual_pose(executor):
     for prev, stage in zip(rec.stages, rec.stages[1:], strict=False):
         t += prev.steps
         plan = [s for s in decompose(rec.target, quat[t], "zxz").stages
-                if abs(s.angle) > MIN_STAGE_ANGLE]
+                if abs(s.angle) > DEFAULT_RULES.min_stage_angle]
         assert stage.goal == plan[0].goal and stage.axis == plan[0].axis
     open_loop = executor.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS,
                                             seed=3))
@@ -232,8 +226,10 @@ def test_closed_loop_re_decomposes_from_the_actual_pose(executor):
 
 
 def test_converge_re_plans_with_the_likeliest_sequence_and_spends_the_budget(executor):
+    # retries allowed, so each re-plan follows from the pose alone (test below for the rest)
     req = EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS, seed=3,
-                         mode="converge")
+                         mode="converge", rules={"retry_failed": True})
+    rules = req.chain_rules
     rec = executor.run(req)
     assert rec.sequence == "zxz"  # the first plan is the request's
     assert rec.stages[0].goal == decompose(rec.target, rec.initial, "zxz").stages[0].goal
@@ -242,37 +238,59 @@ def test_converge_re_plans_with_the_likeliest_sequence_and_spends_the_budget(exe
     if not (rec.success or rec.dropped):
         assert rec.steps == 3 * SPS  # no passes: it runs until the budget is spent
     quat = rec.trajectory["quaternion"]
-    rule = executor.planner.likeliest_rule
-    on_its_axes = [c for c in executor.candidates if set(c) <= set("zxz") | RE_PLAN_ADDS]
-    t, route = 0, rec.sequence
-    for k, (prev, stage) in enumerate(zip(rec.stages, rec.stages[1:], strict=False)):
+    planner = executor.planner
+    t, route, k, checked = 0, rec.sequence, 0, 0
+    moves = list(rec.stages)
+    while len(moves) > 1:
+        # each stage runs as its likeliest moves; the re-plan comes after all of them
+        prev = moves.pop(0)
         t += prev.steps
-        seq = route = rule.keeping(route)(rec.target, quat[t], on_its_axes)
+        if moves[0].attempt == prev.attempt:
+            continue  # the second move of the same stage
+        k += 1
+        assert moves[0].attempt == k
+        if angle_between(quat[t], rec.target) < SUCCESS_THRESHOLD:
+            assert moves[0].goal == rec.target  # within the bar: hold the target
+            continue
+        rule = planner.measured_rule(handover=True, rules=rules, incumbent=route)
+        seq = route = rule(rec.target, quat[t], planner.candidates)
         plan = [s for s in decompose(rec.target, quat[t], seq).stages
-                if abs(s.angle) >= MIN_STAGE_ANGLE]
+                if abs(s.angle) >= DEFAULT_RULES.min_stage_angle]
+        if not plan:
+            assert moves[0].goal == rec.target
+            continue
         while len(plan) > 1 and abs(plan[0].angle) < SUCCESS_THRESHOLD:
             plan.pop(0)  # small leading corrections wait for the large stage
-        assert stage.goal == plan[0].goal and stage.axis == plan[0].axis
-        assert stage.attempt == k + 1
+        expected = planner.moves(plan[0], quat[t], handover=True, rules=rules)
+        last = len(plan) == 1 and len(expected) == 1  # the plan's last move aims at the target
+        assert moves[0].goal == (rec.target if last else expected[0].goal)
+        assert moves[0].axis == expected[0].axis
+        checked += 1
+    assert checked >= 1
     again = executor.run(req)
     assert _same(rec, again)
 
 
-def test_a_converge_re_plan_brings_in_no_x_the_request_did_not_ask_for(executor):
-    """A pure x turn asked for as z-y-z: its re-plans, were rotate-x allowed, would take the
-    one x stage that fewer large stages make the likeliest rule's first choice."""
-    assert "x" not in RE_PLAN_ADDS
-    x_turn = quat_from_axis_angle("x", 1.2)
-    req = EpisodeRequest(rotation=x_turn, sequence="zyz", steps_per_stage=SPS, seed=3,
-                         mode="converge", budget=5 * SPS)
-    rec = executor.run(req)
-    assert len(rec.stages) >= 2 and not rec.success  # untrained: it re-planned
-    assert {s.axis for s in rec.stages} <= {"y", "z"}
-    assert "rotate-x" not in rec.models
-    t = rec.stages[0].steps
-    quat = rec.trajectory["quaternion"]
-    assert executor.planner.likeliest_rule(rec.target, quat[t], executor.candidates) \
-        in ("zxz", "xyx", "xzx", "yxy")  # the rule alone would have left y and z
+def test_converge_re_plans_leave_the_request_s_axes_where_the_tables_say_so(
+        models, tiny_models, tmp_path):
+    """A pure x turn asked for as z-y-z: its re-plans may take any loaded axis, and take x
+    when its table makes the one x stage likelier than the y-z detour, and not when it
+    does not."""
+    import shutil
+
+    def with_x(rate):
+        folder = tmp_path / f"x-{rate}"
+        shutil.copytree(tiny_models / "rotate-x", folder)
+        measure_as(folder, "x", flat(rate))
+        return Executor({**models, "rotate-x": Policy.load(folder)})
+
+    for rate, uses_x in ((0.9, True), (0.01, False)):
+        ex = with_x(rate)
+        rec = ex.run(EpisodeRequest(rotation=quat_from_axis_angle("x", 1.2), sequence="zyz",
+                                    steps_per_stage=SPS, seed=3, mode="converge",
+                                    budget=5 * SPS))
+        assert len(rec.stages) >= 2 and not rec.success  # untrained: it re-planned
+        assert ("rotate-x" in rec.models) is uses_x, rate
 
 
 def test_a_stage_with_hold_ends_once_its_goal_has_held(models):
@@ -293,18 +311,20 @@ def test_a_stage_with_hold_ends_once_its_goal_has_held(models):
             return done.value[:2]
 
     # already at its goal: it ends after three steps held
-    held = drive(run.stage(policy, here, 50, obs, hold=STAGE_HOLD_STEPS))
-    assert held == (STAGE_HOLD_STEPS, False)
+    held = drive(run.stage(policy, here, 50, obs, hold=DEFAULT_RULES.stage_hold_steps))
+    assert held == (DEFAULT_RULES.stage_hold_steps, False)
     far = quat_mul(quat_from_axis_angle("z", 2.5), here)
     obs = env.observation()["observation"]
     # an untrained policy never holds a goal 2.5 rad away: every step is spent
-    assert drive(run.stage(policy, far, 20, obs, hold=STAGE_HOLD_STEPS)) == (20, False)
+    hold = DEFAULT_RULES.stage_hold_steps
+    assert drive(run.stage(policy, far, 20, obs, hold=hold)) == (20, False)
     env.close()
 
 
 def test_a_converging_stage_that_stalls_ends_and_leaves_its_steps(models):
-    """A hand that holds still brings the cube no closer: the stage ends STALL_WINDOW steps
-    after its last best (at least STALL_MIN_STEPS in), where a stage without ``hold`` runs on."""
+    """A hand that holds still brings the cube no closer: the stage ends the rules'
+    ``stall_window`` steps after its last best (at least ``stall_min_steps`` in), where a
+    stage without ``hold`` runs on."""
     env = make_env("rotate-z")
     policy = models["rotate-z"]
 
@@ -322,10 +342,11 @@ def test_a_converging_stage_that_stalls_ends_and_leaves_its_steps(models):
             finally:  # the step just taken, the last one too
                 errors.append(float(angle_between(env.cube_pose()[3:], goal)))
 
-    (used, dropped), errors = still(STAGE_HOLD_STEPS)
-    assert not dropped and STALL_MIN_STEPS <= used < 100 and len(errors) == used
-    best_before = min(errors[:used - STALL_WINDOW])
-    assert min(errors[used - STALL_WINDOW:]) > best_before - STALL_GAIN  # no progress at the end
+    (used, dropped), errors = still(DEFAULT_RULES.stage_hold_steps)
+    assert not dropped and DEFAULT_RULES.stall_min_steps <= used < 100 and len(errors) == used
+    best_before = min(errors[:used - DEFAULT_RULES.stall_window])
+    late = min(errors[used - DEFAULT_RULES.stall_window:])
+    assert late > best_before - DEFAULT_RULES.stall_gain  # no progress at the end
     assert min(errors) > SUCCESS_THRESHOLD  # it never held the goal either
     assert still(None)[0] == (100, False)  # open and closed loop spend the stage's steps
     env.close()
@@ -335,6 +356,7 @@ def test_stages_that_start_tilted_run_on_the_chain_aware_variant(models, tmp_pat
     from trainer.chain.planner import starts_tilted
 
     save_untrained(tmp_path / "rotate-z-tilted", "rotate-z-tilted", hidden=32, seed=9)
+    measure_as(tmp_path / "rotate-z-tilted", "z", TILTED_SURE)
     variant = Policy.load(tmp_path / "rotate-z-tilted")
     with_variant = Executor({**models, "rotate-z-tilted": variant})
     on_edge = quat_from_axis_angle("x", 0.8)  # placed on an edge: the first z stage is tilted
@@ -363,6 +385,8 @@ def test_stages_that_start_tilted_run_on_the_chain_aware_variant(models, tmp_pat
 
 def test_stages_after_the_first_run_on_the_hand_over_variant(models, tmp_path):
     save_untrained(tmp_path / "rotate-y-handover", "rotate-y-handover", hidden=32, seed=11)
+    measure_as(tmp_path / "rotate-y-handover", "y",
+               lambda ctx, tip, angle: 0.9 if ctx == "handover" else 0.3)
     ex = Executor({**models, "rotate-y-handover": Policy.load(tmp_path / "rotate-y-handover")})
     zyz = quat_mul(quat_from_axis_angle("z", 0.7),
                    quat_mul(quat_from_axis_angle("y", 1.2), quat_from_axis_angle("z", -0.5)))
@@ -394,6 +418,7 @@ def test_tilted_stages_a_request_hands_to_an_end_to_end_model_or_to_no_one(model
     from trainer.chain.planner import starts_tilted
 
     save_untrained(tmp_path / "rotate-z-tilted", "rotate-z-tilted", hidden=32, seed=9)
+    measure_as(tmp_path / "rotate-z-tilted", "z", TILTED_SURE)
     ex = Executor({**models, "rotate-z-tilted": Policy.load(tmp_path / "rotate-z-tilted")})
     on_edge = tuple(quat_from_axis_angle("x", 0.8))
 
@@ -476,7 +501,7 @@ def test_missing_primitive_is_refused_before_running(models):
     only_z = Executor({"rotate-z": models["rotate-z"]})
     with pytest.raises(ValueError, match="sequence: this target needs a stage about x"):
         only_z.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS))
-    with pytest.raises(ValueError, match="sequence: no proper sequence reaches"):
+    with pytest.raises(ValueError, match="sequence: no sequence reaches"):
         only_z.run(EpisodeRequest(rotation=ZXZ, steps_per_stage=SPS))
     with pytest.raises(ValueError, match="sequence: no primitive for any of its axes"):
         only_z.check(EpisodeRequest(rotation=ZXZ, sequence="xyx"))
@@ -541,7 +566,7 @@ def test_re_plan_drops_small_stages_before_asking_for_primitives(z_only):
     target = np.asarray(quat_mul(YAW_06, quat_from_axis_angle("x", 0.3)))
     current = np.asarray(quat_mul(quat_from_axis_angle("x", 0.32), [1.0, 0.0, 0.0, 0.0]))
     req = EpisodeRequest(target=target.tolist(), mode="closed_loop")
-    _, stages = z_only.planner.plan(target, current, req, MIN_STAGE_ANGLE)
+    _, stages = z_only.planner.plan(target, current, req, DEFAULT_RULES.min_stage_angle)
     assert [s.axis for s in stages] == ["z"] and abs(stages[0].angle) > 0.5
 
 
@@ -563,12 +588,12 @@ def test_closed_loop_with_missing_primitives_ends_as_a_failure_with_a_reason(z_o
 
 
 def test_converge_halves_a_turn_its_primitive_is_measured_to_make_better_in_halves(
-        models, tiny_models):
-    z = Policy.load(tiny_models / "rotate-z")  # its own manifest: the fixtures' stay clean
-    edges = np.linspace(0.0, np.pi, 5)
-    z.manifest["evaluations"] = {"rotate-z": {"sha256": z.sha256, "bins": [
-        {"goal_angle": [lo, hi], "episodes": 50, "success_rate": r}
-        for lo, hi, r in zip(edges[:-1], edges[1:], (1.0, 1.0, 0.91, 0.91), strict=True)]}}
+        models, tiny_models, tmp_path):
+    import shutil
+
+    shutil.copytree(tiny_models / "rotate-z", tmp_path / "rotate-z")  # the fixtures stay clean
+    measure_as(tmp_path / "rotate-z", "z", lambda c, t, a: 1.0 if abs(a) < 1.7 else 0.91)
+    z = Policy.load(tmp_path / "rotate-z")
     measured = Executor({**models, "rotate-z": z})
     turn = quat_from_axis_angle("z", 2.8)
     req = EpisodeRequest(rotation=turn, sequence="zxz", steps_per_stage=SPS, seed=3,
@@ -585,3 +610,23 @@ def test_converge_halves_a_turn_its_primitive_is_measured_to_make_better_in_halv
     # open loop is the paper's chain: it never halves; unmeasured primitives never do
     assert measured.run(replace(req, mode="open_loop")).stages[0].angle == whole.angle
     assert Executor(models).run(req).stages[0].angle == pytest.approx(whole.angle)
+
+
+def test_converge_keeps_off_the_cell_a_move_just_failed_in(models):
+    """An untrained model fails every turn: with retries kept off, the move after the first
+    failed one is in another (axis, model, angle bin) cell; allowed, it retries that cell."""
+    from trainer.chain.stage_table import angle_bin
+
+    ex = Executor(models)
+    body = dict(rotation=quat_from_axis_angle("z", 0.7), sequence="zxz", steps_per_stage=SPS,
+                seed=3, mode="converge", budget=4 * SPS, tilted_stages="plain")
+
+    def first_two(rules):
+        rec = ex.run(EpisodeRequest(**body, rules=rules))
+        assert not rec.stages[0].success and rec.stages[1].attempt == 1  # a re-plan
+        return [(s.axis, s.model, angle_bin(s.angle)) for s in rec.stages[:2]]
+
+    failed, after = first_two(None)
+    assert failed != after
+    failed, after = first_two({"retry_failed": True})
+    assert failed == after

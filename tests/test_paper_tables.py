@@ -246,13 +246,29 @@ def test_a_retrained_model_reruns_the_rows_that_use_it_only(models_dir):
     assert {j.variant.name: j.request.tilted_stages for j in jobs} == {
         "open": "plain", "converge+e2e": "rotate-xyz", "e2e-3": "auto"}
 
-    def changed(name: str) -> set[str]:
-        retrained = {**models, name: {**models[name], "sha256": "0" * 64}}
+    def changed(name: str, key: str = "0" * 64) -> set[str]:
+        retrained = {**models, name: {**models[name], "sha256": key, "digest_key": key}}
         again, _ = build_jobs(cases, variants, retrained, SPS)
         return {j.variant.name for j, k in zip(jobs, again, strict=True) if j.digest != k.digest}
 
     assert changed("rotate-y") == {"open", "converge+e2e"}
     assert changed("rotate-xyz") == {"converge+e2e", "e2e-3"}
+    # the planner reads each model's stage table: a re-measured one re-runs its rows too
+    sha = models["rotate-y"]["sha256"]
+    assert changed("rotate-y", f"{sha}+table:{'1' * 64}") == {"open", "converge+e2e"}
+
+
+def test_a_model_s_digest_key_names_its_stage_table(models_dir, tmp_path):
+    from stage_tables import flat, measure_as
+
+    copy = tmp_path / "models"
+    shutil.copytree(models_dir, copy)
+    before = available_models(copy)["rotate-y"]
+    assert before["digest_key"] == before["sha256"]  # unmeasured: its weights alone
+    measure_as(copy / "rotate-y", "y", flat(0.9))
+    after = available_models(copy)["rotate-y"]
+    assert after["sha256"] == before["sha256"]
+    assert after["digest_key"].startswith(before["sha256"] + "+table:")
 
 
 def test_chain_aware_rows_name_the_variant_and_loading_it_reruns_no_other_row(models_dir):
@@ -282,8 +298,8 @@ def test_chain_aware_rows_name_the_variant_and_loading_it_reruns_no_other_row(mo
 
     def changed(name: str) -> set[str]:
         both = {**models, "rotate-z-tilted": aware}
-        again, _ = build_jobs(cases, variants, {**both, name: {**both[name], "sha256": "0" * 64}},
-                              SPS)
+        retrained = {**both[name], "sha256": "0" * 64, "digest_key": "0" * 64}
+        again, _ = build_jobs(cases, variants, {**both, name: retrained}, SPS)
         return {j.variant.name for j, k in zip(more, again, strict=True) if j.digest != k.digest}
 
     # the service's default (auto) runs rotate-xyz where no variant is loaded: it counts

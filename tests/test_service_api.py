@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
+from stage_tables import TILTED_SURE, measure_as
 
 from service.app import create_app
 from service.config import Settings
@@ -36,6 +37,7 @@ def models_dir(tmp_path_factory):
     sha = read_manifest(root / "rotate-x")["sha256"]
     record_evaluation(root / "rotate-x", {"task": "rotate-x", "success_rate": 0.25,
                                           "episodes": 4, "sha256": sha})
+    measure_as(root / "rotate-xyz", "xyz", TILTED_SURE)  # "auto" may run tilted stages on it
     return root
 
 
@@ -295,14 +297,14 @@ def test_episode_matches_in_process_executor(client, models_dir):
 
 
 def test_episode_defaults_to_the_best_measured_chain(client):
-    """No sequence, no tilted_stages: z-y-z on the y and z primitives, its re-plans kept to
-    them and its tilted stages off the end-to-end model, though rotate-x and rotate-xyz are
-    loaded; each default still yields to a request that names another."""
+    """No sequence, no tilted_stages: z-y-z, its tilted stages off the end-to-end model
+    though rotate-xyz is loaded and measured surer of them; each default still yields to a
+    request that names another."""
     on_edge = {"rotvec": [0.8, 0.0, 0.0]}  # a tilted start: "auto" hands it to rotate-xyz
     body = episode_body(initial=on_edge, budget=12 * STEPS, record="summary")
     served = client.post("/episode", json=body).json()
     assert served["sequence"] == "zyz" and len(served["stages"]) > 3
-    assert "rotate-z" in served["models"] and set(served["models"]) <= {"rotate-y", "rotate-z"}
+    assert "rotate-z" in served["models"] and "rotate-xyz" not in served["models"]
     assert client.get("/models").json()["tilted"].get("z") == "rotate-xyz"
     auto = client.post("/episode", json={**body, "tilted_stages": "auto"}).json()
     assert auto["stages"][0]["model"] == "rotate-xyz"
@@ -453,3 +455,34 @@ def test_unexpected_error_is_a_bare_500_and_the_service_lives_on(models_dir, mon
         assert e["code"] == "internal_error" and "secret" not in r.text
         monkeypatch.undo()
         assert c.post("/episode", json=episode_body()).status_code == 200
+
+
+def test_episode_rules_are_set_per_request_and_a_bad_one_is_a_422(client):
+    body = episode_body(record="summary")
+    # the stall cut and hold asked for change the episode; the defaults spelled out do not
+    default = client.post("/episode", json=body).json()
+    spelled = client.post("/episode", json={**body, "rules": {"stage_hold_steps": 3}}).json()
+    assert {**spelled, "elapsed_s": 0} == {**default, "elapsed_s": 0}
+    quick = client.post("/episode", json={**body, "rules": {"stall_min_steps": 1,
+                                                            "stall_window": 1}}).json()
+    assert quick["stages"] != default["stages"]
+    for rules, field in [({"stage_hold_steps": 0}, "rules.stage_hold_steps"),
+                         ({"moves": ["halves"]}, "rules.moves"),
+                         ({"moves": ["whole", "sideways"]}, "rules.moves[1]"),
+                         ({"hold": 3}, "rules.hold"),
+                         ({"route_margin": "x"}, "rules.route_margin")]:
+        r = client.post("/episode", json={**body, "rules": rules})
+        assert r.status_code == 422, (rules, r.text)
+        assert r.json()["error"]["field"] == field, (rules, r.json())
+
+
+def test_models_show_each_model_s_stage_table(client, models_dir):
+    from trainer.chain.stage_table import load_stage_table
+
+    models = {m["name"]: m for m in client.get("/models").json()["models"]}
+    table = load_stage_table(models_dir / "rotate-xyz", models["rotate-xyz"]["sha256"])
+    assert table is not None
+    shown = models["rotate-xyz"]["stage_table"]
+    assert shown["digest"] == table.digest and shown["stages"] > 0
+    assert 0.0 < shown["success"] < 1.0
+    assert models["rotate-z"]["stage_table"] is None  # unmeasured

@@ -50,6 +50,7 @@ def to_request(body: EpisodeBody, state: ServiceState, record: str | None = None
         steps_per_stage=body.steps_per_stage, seed=body.seed,
         record=record or body.record, budget=body.budget, tilted_stages=body.tilted_stages,
         perturbation=None if body.perturbation is None else body.perturbation.model_dump(),
+        rules=None if body.rules is None else body.rules.model_dump(exclude_unset=True),
     )
     try:  # the executor's check: among others, a one-axis model is no end-to-end ``policy``
         state.jobs.check(request)

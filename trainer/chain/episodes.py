@@ -47,7 +47,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from trainer.chain.driver import EpisodeGen, StepRequest
-from trainer.chain.planner import MIN_STAGE_ANGLE, RE_PLAN_ADDS, Planner
+from trainer.chain.planner import Planner
 from trainer.chain.request import (
     AUTO_TILTED,
     CHAINED,
@@ -58,6 +58,8 @@ from trainer.chain.request import (
     StageRecord,
     unit_quaternion,
 )
+from trainer.chain.rules import DEFAULT_RULES, ChainRules
+from trainer.chain.stage_table import angle_bin
 from trainer.hand.constants import ACTION_DIM
 from trainer.readout import READOUT, HoldCounter
 from trainer.rotation.decompose import Stage
@@ -69,19 +71,8 @@ if TYPE_CHECKING:
 
 MAX_ATTEMPTS = 3
 """Closed-loop passes at most; the budget usually ends an episode first."""
-STAGE_HOLD_STEPS = 3
-"""A converging stage towards an intermediate goal ends once that goal has held within the
-success bar this many steps: long enough that a cube swinging through it does not count,
-short enough to leave most of a quick stage's budget to the next. A stage aimed at the
-final target instead runs until the target has held ``trainer.readout.HOLD_STEPS``, the
-episode's own read-out. (It is not the read-out: an episode is never scored on it.)"""
 AT_TARGET = 1e-6
 """A stage goal this close (rad) to the final target is aimed at the target itself."""
-STALL_MIN_STEPS, STALL_WINDOW, STALL_GAIN = 30, 20, 0.01
-"""A converging stage that has run 30 steps ends once 20 have passed without bringing the
-cube 0.01 rad closer to its goal than before. A primitive that stops short stays stopped:
-rotate-z halves that ended 0.12 rad off sat within 0.01 of it from about step 15 to 100,
-and the budget they held was the one the out-and-back correction and the y turn needed."""
 
 Outcome = tuple[str, bool, "str | None"]
 """How an episode kind ended: (sequence, dropped, reason)."""
@@ -137,14 +128,26 @@ class Run:
     used: dict[str, str] = field(default_factory=dict)
     tilted: Policy | str = AUTO_TILTED
     """The request's ``tilted_stages``, resolved: "auto", "plain" or the model to run them."""
+    rules: ChainRules = DEFAULT_RULES
+    """The request's ``rules``, resolved: hold steps, the stall cut, how tables are read."""
+    failed: set[tuple[str, str, int]] = field(default_factory=set)
+    """(axis, model, signed-angle bin) of the moves that failed since the last success: a
+    ``converge`` episode's next plan keeps off them unless the rules' ``retry_failed``
+    says otherwise."""
+    keeps_off_failed: bool = False
+    """Whether this mode's plans keep off ``failed`` (``converge``; the paper's open loop
+    and closed loop run their plans as they come)."""
 
     @property
     def done(self) -> bool:
         """The target has held long enough and this mode stops there."""
         return self.stop_when_held and self.hold.held
 
+    stage_held: bool = False
+    """Whether the last ``stage`` with ``hold`` ended because its goal held."""
+
     def stage(self, policy: Policy, goal: np.ndarray, steps: int, obs: np.ndarray,
-              hold: int | None = None
+              hold: int | None = None, final: bool | None = None
               ) -> Generator[StepRequest, np.ndarray, tuple[int, bool, np.ndarray]]:
         """Up to ``steps`` env steps towards ``goal``; returns (steps used, dropped, obs).
 
@@ -152,13 +155,17 @@ class Run:
         and with it the episode, ends once that has held where the mode stops there
         (``done``). With ``hold`` (``converge``), a stage towards an intermediate goal also
         ends once the cube has been within the success bar of ``goal`` for ``hold``
-        consecutive steps; any converging stage ends once it has stalled: run
-        ``STALL_MIN_STEPS`` steps and not come ``STALL_GAIN`` closer than its best in the
-        last ``STALL_WINDOW``. The rest of its steps go to later stages.
+        consecutive steps; any converging stage ends once it has stalled: run the rules'
+        ``stall_min_steps`` and not come ``stall_gain`` closer than its best in the last
+        ``stall_window``. The rest of its steps go to later stages. ``final`` says whether
+        ``goal`` is the final target (None: it is when it is within ``AT_TARGET`` of it).
         """
         env = self.env
         env.set_goal(goal)
-        at_target = float(angle_between(goal, self.target)) < AT_TARGET
+        at_target = (float(angle_between(goal, self.target)) < AT_TARGET if final is None
+                     else final)
+        self.stage_held = False
+        rules = self.rules
         held, best, best_at = 0, np.inf, 0
         for t in range(steps):
             action = yield policy, obs, env.goal.copy()
@@ -175,10 +182,11 @@ class Run:
                 err = float(angle_between(current, goal))
                 held = held + 1 if err < SUCCESS_THRESHOLD else 0
                 if held >= hold and not at_target:
+                    self.stage_held = True
                     return t + 1, False, obs
-                if err < best - STALL_GAIN:
+                if err < best - rules.stall_gain:
                     best, best_at = err, t
-                if t + 1 >= STALL_MIN_STEPS and t - best_at >= STALL_WINDOW:
+                if t + 1 >= rules.stall_min_steps and t - best_at >= rules.stall_window:
                     return t + 1, False, obs
         return steps, False, obs
 
@@ -188,11 +196,23 @@ class Run:
         """One planned stage on the primitive the planner picks for the cube's pose and for
         whether a stage ran before it (a hand-over), recorded."""
         policy = planner.primitive(stage, self.env.cube_pose()[3:], self.tilted,
-                                   handover=bool(self.records))
+                                   handover=bool(self.records), rules=self.rules,
+                                   failed=self.avoid)
         goal = np.asarray(stage.goal, np.float64)
         used, dropped, obs = yield from self.stage(policy, goal, steps, obs, hold)
         self.finish(policy, stage.axis, stage.angle, goal, used, attempt)
+        if self.records[-1].success:
+            self.failed.clear()
+        else:
+            self.failed.add((stage.axis, policy.name, angle_bin(stage.angle)))
         return used, dropped, obs
+
+    @property
+    def avoid(self) -> frozenset[tuple[str, str, int]]:
+        """The cells the next plan keeps off (none where the rules allow a retry)."""
+        if self.rules.retry_failed or not self.keeps_off_failed:
+            return frozenset()
+        return frozenset(self.failed)
 
     def finish(self, policy: Policy, axis: str | None, angle: float, goal: np.ndarray,
                steps: int, attempt: int) -> None:
@@ -214,7 +234,7 @@ def end_to_end(run: Run, policy: Policy, target: np.ndarray, start: np.ndarray,
 def open_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray,
               start: np.ndarray, obs: np.ndarray) -> Steps:
     """The plan from the settled start, every stage its whole ``steps_per_stage``."""
-    sequence, stages = planner.plan(target, start, req)
+    sequence, stages = planner.plan(target, start, req, tilted=run.tilted)
     for stage in stages:
         _, dropped, obs = yield from run.planned_stage(planner, stage, req.steps_per_stage, obs, 0)
         if dropped:
@@ -230,7 +250,8 @@ def closed_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndar
     cannot be run ends the episode as a failure with a ``reason``: the steps are spent,
     and the other episodes of a batch go on.
     """
-    sequence, plan = planner.plan(target, start, req, MIN_STAGE_ANGLE)
+    skip = run.rules.min_stage_angle
+    sequence, plan = planner.plan(target, start, req, skip, tilted=run.tilted)
     budget = req.total_budget
     attempt, in_pass, pass_len = 0, 0, len(plan)
     while plan and budget > 0:
@@ -244,7 +265,8 @@ def closed_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndar
         current = run.env.cube_pose()[3:]
         in_pass += 1
         try:
-            _, plan = planner.plan(target, current, req, MIN_STAGE_ANGLE)
+            _, plan = planner.plan(target, current, req, skip, tilted=run.tilted,
+                                   handover=True)
         except ValueError as exc:
             return sequence, False, f"re-plan after stage {len(run.records)}: {exc}"
         if in_pass >= pass_len:
@@ -257,41 +279,40 @@ def closed_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndar
 
 def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray,
              start: np.ndarray, obs: np.ndarray) -> Steps:
-    """Closed loop that spends its budget where it pays, until the target holds.
+    """Closed loop that spends its budget where the measurements say it pays, until the
+    target holds.
 
     The first plan is the request's (its sequence, so table rows stay per sequence);
     then, unlike ``closed_loop``:
 
-    - a stage ends as soon as its goal has held for ``STAGE_HOLD_STEPS`` steps, or once it has
-      stalled (``STALL_WINDOW``), so what a quick or a stuck stage leaves of its
-      ``steps_per_stage`` goes to later stages;
-    - a stage whose policy is measured likelier to make it as two half turns runs as
-      those two (``planner.moves``: the plain rotate-z beyond a quarter turn), each with
-      its own ``steps_per_stage``, and the re-plan comes after both;
-    - a small correction about the axis whose last stage missed its goal runs out and back
-      (``planner.out_and_back``): past the goal and back, two moves the primitive makes
-      surer than the small turn it just stopped short of;
-    - after every stage the rest is re-planned with the sequence the loaded primitives
-      most likely complete (``planner.likeliest_rule``: their measured success by
-      angle), not the request's, though the route it is on stays unless another is
-      clearly likelier (``planner.ROUTE_MARGIN``), and only among the sequences about
-      the first plan's axes and ``planner.RE_PLAN_ADDS``: a z-y-z episode re-plans with y
-      and z, a z-x-z one with all three (x only where the request's sequence has it).
-      A re-plan's leading stages under the success bar wait while a larger one follows
-      (the large stage moves the cube more than they would correct it; open loop, which
-      never corrects, beat closed loop's immediate corrections), so small residuals are
-      corrected at the end, in short stages (under ``MIN_STAGE_ANGLE`` dropped, as in
-      closed loop);
+    - a stage ends as soon as its goal has held for the rules' ``stage_hold_steps``, or
+      once it has stalled (``stall_window``), so what a quick or a stuck stage leaves of
+      its ``steps_per_stage`` goes to later stages;
+    - every stage runs as the likeliest of its moves (``planner.moves``: whole, in halves,
+      the other way round, or out and back, scored from the models' stage tables), each
+      move with its own ``steps_per_stage``, and the re-plan comes after all of them;
+    - after every stage the rest is re-planned with the sequence the tables predict
+      likeliest from where the cube is (``planner.measured_rule``, over every sequence of
+      the loaded primitives), though the route it is on stays unless another is likelier
+      by the rules' ``route_margin``. A re-plan's leading stages under the success bar
+      wait while a larger one follows (the large stage moves the cube more than they
+      would correct it; open loop, which never corrects, beat closed loop's immediate
+      corrections), so small residuals are corrected at the end, in short stages (under
+      ``min_stage_angle`` dropped, as in closed loop);
     - there are no passes: stages run while budget is left, and the episode ends once
-      the target has held for the read-out's ``HOLD_STEPS``. A stage aimed at the target
-      runs on until then; a stage that ends with the cube within the success bar of the
-      target (or a re-plan with nothing left above ``MIN_STAGE_ANGLE``) is followed by
-      its primitive holding the target, not by corrections: one that drifts out of the
-      bar while holding is re-planned as before.
+      the target has held for the read-out's ``HOLD_STEPS``. A plan's last move is aimed
+      at the target itself (a correction's own goal is off it by the stages too small to
+      run, and within the bar of that goal a correction "succeeded" over and over while
+      the target stayed 0.1-0.2 rad away: dev set, 2026-12-22) and runs on until then;
+      a stage that ends with the cube within the success bar of the target (or a re-plan
+      with nothing left above ``min_stage_angle``) is followed by
+      its model holding the target, not by corrections: one that drifts out of the bar
+      while holding is re-planned as before.
     """
-    sequence, plan = planner.plan(target, start, req, MIN_STAGE_ANGLE)
+    rules = run.rules
+    run.keeps_off_failed = True
+    sequence, plan = planner.plan(target, start, req, rules.min_stage_angle, tilted=run.tilted)
     replan = req if req.axes is not None else replace(req, sequence="auto")
-    on_axes = frozenset(sequence) | RE_PLAN_ADDS if req.axes is None else None
     route = sequence  # the sequence being followed: a re-plan keeps it unless clearly worse
     budget = req.total_budget
     attempt = 0
@@ -301,23 +322,27 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
         if not plan:
             if last_move is None:
                 break  # nothing to turn and nothing ran: the start is the target
-            hold = True  # within MIN_STAGE_ANGLE of the target, not yet held: hold it
+            hold = True  # within min_stage_angle of the target, not yet held: hold it
         if hold:
-            # the last stage's primitive, aimed at the target itself, until the target has
+            # the last stage's model, aimed at the target itself, until the target has
             # held (the episode ends), the stage stalls or its steps are spent
             if last_move is None:
                 break
             moves: Sequence[Stage] = [replace(last_move, angle=0.0, goal=as_tuple(target))]
         else:
-            last = run.records[-1] if run.records else None
-            missed = last is not None and not last.success and last.axis == plan[0].axis
             moves = planner.moves(plan[0], run.env.cube_pose()[3:], run.tilted,
-                                  handover=bool(run.records), missed=missed)
-        for move in moves:
+                                  handover=bool(run.records), rules=rules, failed=run.avoid)
+        for i, move in enumerate(moves):
             if budget <= 0:
                 break
+            if not hold and len(plan) == 1 and i == len(moves) - 1:
+                # the plan's last move: aimed at the target itself, it runs until the target
+                # has held (or it stalls), not 3 steps within the bar of a goal that is
+                # itself off the target by the stages too small to run
+                move = replace(move, goal=as_tuple(target))
             steps, dropped, obs = yield from run.planned_stage(
-                planner, move, min(req.steps_per_stage, budget), obs, attempt, STAGE_HOLD_STEPS)
+                planner, move, min(req.steps_per_stage, budget), obs, attempt,
+                rules.stage_hold_steps)
             budget -= steps
             last_move = move
             if dropped:
@@ -329,10 +354,11 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
         hold = bool(angle_between(current, target) < SUCCESS_THRESHOLD)
         if hold:
             continue  # within the bar at a stage's end: hold there rather than correct
+        rule = planner.measured_rule(run.tilted, True, rules, incumbent=route,
+                                     split=req.split_large, failed=run.avoid)
         try:
-            route, plan = planner.plan(target, current, replan, MIN_STAGE_ANGLE,
-                                       rule=planner.likeliest_rule.keeping(route),
-                                       on_axes=on_axes)
+            route, plan = planner.plan(target, current, replan, rules.min_stage_angle,
+                                       rule=rule, tilted=run.tilted, handover=True)
         except ValueError as exc:
             return sequence, False, f"re-plan after stage {len(run.records)}: {exc}"
         while len(plan) > 1 and abs(plan[0].angle) < SUCCESS_THRESHOLD:
@@ -379,7 +405,8 @@ def episode(env: HandRotateEnv, req: EpisodeRequest, planner: Planner,
         stops = STOPS_WHEN_HELD[req.mode]
     else:
         stops = True
-    run = Run(env, Trace(req.record), target, stop_when_held=stops, tilted=tilted)
+    run = Run(env, Trace(req.record), target, stop_when_held=stops, tilted=tilted,
+              rules=req.chain_rules)
     run.trace.observe(env, obs)
     if req.policy != CHAINED:
         if model is None:

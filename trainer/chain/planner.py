@@ -1,18 +1,36 @@
-"""Which stages an episode runs, and with which primitive: the plan and its re-plans.
+"""Which stages an episode runs, how, and on which model: plans scored from measurements.
 
-The planner holds one primitive per axis. A goal is decomposed from the cube's
-settled pose; whether a plan can run is known only then (a goal about z alone runs
-under zxz with just the z primitive), so ``check`` refuses before any step only what
-can never run, and ``plan`` refuses a plan whose stage has no primitive. With only
-some primitives loaded, "auto" chooses among the proper sequences that need no other
-(``candidates``), and when none covers all three axes, among those whose plan for this
-very goal does (``covered``). Closed loop re-plans drop stages under ``skip_below``
-before asking for primitives: the palm's own settling tilt would otherwise ask for an
-axis the goal does not need.
+The planner holds one plain primitive per axis, and beside it the chain-aware variants
+and end-to-end models a request may let run an axis's stages. Every choice it makes is
+read from the models' measured stage tables (``trainer.chain.stage_table``: success by
+start context, tilt and signed angle, measured on dev seeds by ``trainer stage-table``),
+never from a rule written for one set of weights:
+
+- **which model** runs a stage: of the candidates the request allows for its axis
+  (``tilted_stages``), the one its table predicts likeliest to make this turn from this
+  start (``Planner.choose``);
+- **how** a stage runs: as one turn, as two halves, the other way round (two turns of 2 pi
+  less its angle, of the other sign) or out past its goal and back, whichever the tables
+  predict likeliest (``Planner.moves``);
+- **which sequence** "auto" and every ``converge`` re-plan take: of every proper and
+  Tait-Bryan sequence over the loaded primitives, the plan whose stages' predicted
+  successes multiply highest, each stage scored from the start the one before hands it
+  (``Planner.score``, ``Planner.measured_rule``).
+
+Where a table says nothing (a model without one for these weights), a stage is predicted
+``rules.unmeasured_success``, so unmeasured plans rank by their stage count alone. What no
+table can decide (hold steps, the stall cut, how sparse cells are read) is the frozen
+``trainer.chain.rules.ChainRules``, set per request.
+
+A goal is decomposed from the cube's settled pose, so whether a plan can run is known
+only then (a goal about z alone runs under zxz with just the z primitive): ``check``
+refuses before any step only what can never run, and ``plan`` refuses a plan whose stage
+has no primitive.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from typing import TYPE_CHECKING
@@ -20,6 +38,17 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from trainer.chain.request import AUTO_TILTED, AWARE_TILTED, PLAIN_TILTED, EpisodeRequest
+from trainer.chain.rules import DEFAULT_RULES, ChainRules
+from trainer.chain.stage_table import (
+    CONTEXTS,
+    FIRST,
+    HANDOVER,
+    TIPPED_EDGES,
+    StageTable,
+    angle_bin,
+    load_stage_table,
+    tipped_bin,
+)
 from trainer.hand.constants import (
     HANDOVER_START,
     PRIMITIVE_AXES,
@@ -29,23 +58,20 @@ from trainer.hand.constants import (
     is_chain_aware,
 )
 from trainer.rotation.decompose import (
-    ANGLE_TOL,
-    PROPER_SEQUENCES,
+    SEQUENCES,
     SequenceRule,
     Stage,
     axis_name,
     decompose,
-    first_half,
+    relative_rotation,
+    stage_turns,
     turn_about,
 )
-from trainer.rotation.quaternion import SUCCESS_THRESHOLD, tipped
+from trainer.rotation.quaternion import canonical, tipped
 from trainer.rotation.validation import RequestError
 
 if TYPE_CHECKING:
     from trainer.policy import Policy
-
-MIN_STAGE_ANGLE = 0.05
-"""Closed loop skips re-planned stages smaller than this (rad), half the success bar."""
 
 
 def kept(stages: Sequence[Stage], skip_below: float) -> list[Stage]:
@@ -88,25 +114,20 @@ def select_primitives(models: Mapping[str, Policy], chosen: Mapping[str, str] | 
     return out
 
 
-TILTED_ABOVE = 0.3
-"""Angle (rad) of the cube's own z axis from upright over which a stage starts "tilted" and
-a chain-aware variant, when one is loaded, runs it: every plain primitive trained from
-upright starts (under ~0.25 rad, p90, ``results/start_poses``)."""
-
-
 def starts_tilted(current: np.ndarray) -> bool:
-    """Whether a stage from orientation ``current`` is off its plain primitive's training
-    start. Measured by ``tipped`` (own z axis from upright), not ``tilt`` (nearest face from
-    flat): after a quarter turn about x or y the cube lies flat on a side face, which ``tilt``
-    calls flat and the plain primitives fail (Parallel y-z-y, two rotations, open loop: all
-    22 failures at the z stage, ``results/paper_tables.md``)."""
-    return tipped(current) > TILTED_ABOVE
+    """Whether a stage from orientation ``current`` starts off the upright bin of the stage
+    tables (``stage_table.TIPPED_EDGES``): where a request's named ``tilted_stages`` model
+    takes over. Measured by ``tipped`` (own z axis from upright), not ``tilt`` (nearest face
+    from flat): after a quarter turn about x or y the cube lies flat on a side face, which
+    ``tilt`` calls flat and the plain primitives fail (Parallel y-z-y, two rotations, open
+    loop: all 22 failures at the z stage, ``results/paper_tables.md``)."""
+    return tipped(current) >= TIPPED_EDGES[0]
 
 
 TILTED_FALLBACK = "rotate-xyz"
-"""The end-to-end task whose model runs an axis's tilted stages when no chain-aware variant
-of that axis is loaded: it learned goals in every orientation, so it has met tilted cubes
-(``results/paper_tables.md``: 63.8% -> 90.0% on three rotations, six-sequence mean)."""
+"""The end-to-end task whose model "auto" may run an axis's stages on when no chain-aware
+variant of that axis is loaded: it learned goals in every orientation. Only a candidate:
+its stage table decides whether it runs a stage (unmeasured, it never does)."""
 
 
 def select_variants(models: Mapping[str, Policy], start: str) -> dict[str, Policy]:
@@ -143,182 +164,106 @@ def select_handover(models: Mapping[str, Policy]) -> dict[str, Policy]:
     return select_variants(models, HANDOVER_START)
 
 
-UNMEASURED_SUCCESS = 0.5
-"""A primitive's assumed success at any angle when its manifest has no held-out evaluation."""
+# ------------------------------------------------------------------ moves
+TIE = 1e-9
+"""Predicted successes this close are equal: float noise decides nothing."""
+CHOSEN_CACHE = 4096
+"""Remembered model choices per planner at most (``Planner._choose``)."""
+Failed = frozenset[tuple[str, str, int]]
+"""(axis, model name, signed-angle bin) cells a ``converge`` episode's moves just failed in:
+the next plan's first stage keeps off them (``ChainRules.retry_failed``)."""
+NONE_FAILED: Failed = frozenset()
 
 
-def success_by_angle(policy: Policy) -> list[tuple[float, float, float]]:
-    """(lo, hi, success) per |goal angle| bin of the policy's held-out evaluation on its task.
-
-    ``trainer ship`` and ``evaluate --record`` store them in the manifest; only an
-    evaluation of these very weights (same sha256) counts.
-    """
-    record = policy.manifest.get("evaluations", {}).get(policy.task, {})
-    if record.get("sha256") != policy.sha256:
-        return []
-    return [(float(b["goal_angle"][0]), float(b["goal_angle"][1]), float(b["success_rate"]))
-            for b in record.get("bins", []) if b.get("episodes")]
+def halves(stage: Stage, current: np.ndarray) -> tuple[Stage, Stage]:
+    """``stage`` as two half turns, the second to the stage's own goal."""
+    half = turn_about(stage, current, stage.angle / 2)
+    return half, replace(half, angle=stage.angle - half.angle, goal=stage.goal)
 
 
-def rate_at(table: Sequence[tuple[float, float, float]], angle: float) -> float | None:
-    """The measured success at |angle| from ``success_by_angle``'s bins (None: no bin has it).
-
-    The top bin ends at pi, so a turn a float's width over it still counts as in it."""
-    a = abs(angle)
-    for lo, hi, rate in table:
-        if lo <= a < hi or (a >= hi and hi >= np.pi - ANGLE_TOL):
-            return rate
-    return None
-
-
-HALVING_GAIN = 0.05
-"""How much likelier (absolute success) two half turns must be measured than one whole
-before ``converge`` halves a stage: over the bins' own noise (about 0.04 for a 0.92 rate
-on 50 episodes), so a flat table (rotate-x, rotate-y) never halves on a coin's toss."""
-
-
-def halves_pay(policy: Policy, angle: float) -> bool:
-    """Whether ``policy`` is measured likelier to make two turns of angle/2 than one of angle.
-
-    The plain rotate-z succeeds at every held-out goal up to a quarter turn and at 91-92%
-    beyond (its manifest), so a turn of 2.9 rad is better made as two of 1.45. Only one-axis
-    models: their bins measure turns about that axis, an end-to-end model's do not.
-    """
-    if policy.axis is None:
-        return False
-    table = success_by_angle(policy)
-    whole, half = rate_at(table, angle), rate_at(table, angle / 2)
-    return whole is not None and half is not None and half * half >= whole + HALVING_GAIN
-
-
-OUT_AND_BACK = 0.5
-"""How far past its goal (rad) ``converge`` turns a small correction that a primitive has
-just stopped short of, before turning back to the goal."""
-OUT_AND_BACK_FROM, OUT_AND_BACK_BELOW = SUCCESS_THRESHOLD, 0.25
-"""The corrections (|angle|, rad) that run out and back once their axis's last stage missed."""
-
-
-def out_and_back(stage: Stage, current: np.ndarray) -> tuple[Stage, Stage]:
-    """``stage`` as a turn ``OUT_AND_BACK`` past its goal and one back to the goal itself.
-
-    After a stage that missed, the plain primitives often stop short of the small correction
-    the re-plan asks next, and again on every retry: a rotate-z that ended 0.12 rad off
-    turned 0.11 rad three times without closing it, and the budget ran out before the turn
-    the goal needed (Parallel two rotations, ``results/zyz-yz``). They are measured surer at
-    half-radian turns, so the correction runs as two of those. On the test set's z-y-z
-    episodes where the shipped code re-planned such a correction (144 of 9,800, y and z
-    only), out and back by 0.5 rad won 46 and lost 7; by 0.2, 0.3 and 0.8 rad it netted 34,
-    33 and 27. On the second test set, not used to choose, 0.5 rad won 33 and lost 15.
-    """
-    sign = float(np.sign(stage.angle))
-    out = turn_about(stage, current, stage.angle + sign * OUT_AND_BACK)
-    return out, replace(out, angle=-sign * OUT_AND_BACK, goal=stage.goal)
-
-
-RE_PLAN_ADDS = frozenset("yz")
-"""The axes a ``converge`` re-plan may bring in beside its first plan's: y and z, never x.
-Measured on the whole test set, every model loaded, ``converge`` + aware, paired by case:
-a z-y-z episode whose re-plans could take x lost 120 cases and won 97 against re-plans
-kept to y and z (2026-12-21, ``results/zyz-all-aware`` against ``results/zyz-yz``); a
-z-x-z episode whose re-plans could take y won 441 and lost 194 against re-plans kept to
-x and z (2026-12-22, ``results/zxz`` against ``results/zxz-xz``). rotate-x's chained
-stages are its weak ones: the manifests' flat-start success (x 96.5%, y 96.5%) cannot
-tell, so the rule is kept here, by axis (as ``THE_OTHER_WAY`` is)."""
-
-
-THE_OTHER_WAY = {"y": 2.2}
-"""Axis -> |angle| (rad) beyond which ``converge`` runs a turn the plan labels negative the
-other way round, as two positive turns to the same goal."""
-
-
-def the_other_way(stage: Stage, current: np.ndarray) -> tuple[Stage, Stage]:
-    """``stage`` turned the other way round: two equal turns of the opposite sign, summing to
-    2 pi less its |angle|, the second to the stage's own goal.
-
-    The shipped rotate-y turns the cube one way far surer than the other. Over the test
-    set's z-y-z episodes (``results/zyz-yz`` as of commit 60e8f31), its chained y stages of
-    2.9 rad or more succeeded 85% of the time labelled negative against 96% positive, and of
-    2.0-2.5 rad 95% against 98%. A negative half turn is the worst of it: the policy sets
-    off, stalls half a radian or so in, and often drops the cube (Parallel's two rotations:
-    15 of its 32 failures fail a y stage of -2.2 rad or more). One stage cannot steer the
-    direction, since a goal about a half turn away is the same goal either way round, so
-    the turn runs as two that each take the policy's sure way. Paired on the Parallel two-rotation
-    episodes with such a turn, by the code before the change: beyond 2.9 rad it won 8 of
-    46 and lost none (as two negative halves instead: won 7, lost 2); at 2.2-2.9 rad it
-    won 13 of 92 and lost 2. Positive turns beyond 2.9 rad halved lost more than they won.
-    """
-    sign = float(np.sign(stage.angle))
+def other_way(stage: Stage, current: np.ndarray) -> tuple[Stage, Stage]:
+    """``stage`` turned the other way round: two equal turns of the opposite sign, summing
+    to 2 pi less its |angle|, the second to the stage's own goal. A goal about a half turn
+    away is the same goal either way round, so a model that turns one way surer than the
+    other (its table's signed bins show it) can take its sure way."""
+    sign = float(np.sign(stage.angle)) or 1.0
     half = (stage.angle - sign * 2 * np.pi) / 2
     first = turn_about(stage, current, half)
     return first, replace(first, angle=half, goal=stage.goal)
 
 
-def turns_the_other_way(stage: Stage) -> bool:
-    """Whether ``converge`` runs ``stage`` as ``the_other_way``."""
-    beyond = THE_OTHER_WAY.get(stage.axis)
-    return beyond is not None and stage.angle < -beyond
+def out_and_back(stage: Stage, current: np.ndarray, past: float) -> tuple[Stage, Stage]:
+    """``stage`` as a turn ``past`` rad beyond its goal and one back to the goal itself: a
+    small correction a model stops short of can be two turns it makes surer."""
+    sign = float(np.sign(stage.angle)) or 1.0
+    out = turn_about(stage, current, stage.angle + sign * past)
+    return out, replace(out, angle=-sign * past, goal=stage.goal)
 
 
-ROUTE_MARGIN = 0.05
-"""How much likelier (measured) another sequence's plan must be before a re-plan leaves the
-route it is on: score gaps under the bins' noise are no evidence. On the whole z-y-z test set,
-before route keeping (``results/zyz-full/halving-only``, 1M rotate-z-tilted), the re-plans that
-left z-y-z for a large x turn scored x's flat 0.96 against y's 0.94 and then failed more
-often (80.4% against 93.9% on Parallel's three rotations, 72 of 521 dropped)."""
+def move_angles(angle: float, rules: ChainRules) -> list[tuple[str, tuple[float, ...]]]:
+    """Every way ``rules.moves`` allows of turning ``angle``: (kind, the moves' angles)."""
+    sign = math.copysign(1.0, angle) if angle else 1.0
+    out: list[tuple[str, tuple[float, ...]]] = [("whole", (angle,))]
+    if "halves" in rules.moves:
+        out.append(("halves", (angle / 2, angle - angle / 2)))
+    if "other_way" in rules.moves and angle:
+        half = (angle - sign * 2 * math.pi) / 2
+        out.append(("other_way", (half, half)))
+    if "out_and_back" in rules.moves and abs(angle) + rules.out_and_back <= math.pi:
+        out.append(("out_and_back", (angle + sign * rules.out_and_back,
+                                     -sign * rules.out_and_back)))
+    return out
 
 
-class LikeliestRule:
-    """An "auto" rule: among the plans with the fewest stages of at least the success bar,
-    the one the loaded primitives most likely complete.
-
-    A plan's score is the product over its stages of the stage's primitive's measured
-    success at that |angle| (its manifest's binned held-out evaluation); stages under
-    ``MIN_STAGE_ANGLE`` count as done. The stage count comes first because the scores are
-    measured from flat, settled starts: ranked by score alone, a re-plan whose rest is one
-    x stage took a z-y-z detour through the better-measured y and z (two extra quarter
-    turns, each stage starting from where the last one left the cube) and the budget ran
-    out. On 60 two-rotation z-x-z goals, the same primitives, ``converge`` succeeded 46.7%
-    of the time ranking by score alone and 70.0% with a stage count first. Stages under the
-    bar are corrections, not counted. Ties keep the earlier candidate; ``keeping`` gives
-    the route an episode is on the benefit of ``ROUTE_MARGIN``.
-    """
-
-    def __init__(self, primitives: Mapping[str, Policy]) -> None:
-        self.tables = {axis: success_by_angle(p) for axis, p in primitives.items()}
-
-    def p_stage(self, axis: str, angle: float) -> float:
-        if abs(angle) < MIN_STAGE_ANGLE:
-            return 1.0
-        rate = rate_at(self.tables.get(axis, []), angle)
-        return (UNMEASURED_SUCCESS if axis in self.tables else 0.0) if rate is None else rate
-
-    def key(self, target: object, initial: object, name: str) -> tuple[bool, int, float]:
-        """Smaller is better: runnable at all, then fewer large stages, then likelier."""
-        stages = decompose(target, initial, name).stages
-        score = float(np.prod([self.p_stage(s.axis, s.angle) for s in stages]))
-        n_large = sum(abs(s.angle) >= SUCCESS_THRESHOLD for s in stages)
-        return score <= 0.0, n_large, -round(score, 12)
-
-    def __call__(self, target: object, initial: object, candidates: Sequence[str],
-                 incumbent: str | None = None) -> str:
-        keys = {name: self.key(target, initial, name) for name in candidates}
-        best = min(candidates, key=keys.__getitem__)  # first of ties
-        if incumbent in keys and incumbent != best:
-            mine, theirs = keys[incumbent], keys[best]
-            if mine[:2] == theirs[:2] and -mine[2] >= -theirs[2] - ROUTE_MARGIN:
-                return incumbent
-        return best
-
-    def keeping(self, incumbent: str) -> SequenceRule:
-        """This rule, but ``incumbent`` stays chosen unless another plan has fewer large
-        stages or is measured likelier by more than ``ROUTE_MARGIN``."""
-        return lambda target, initial, candidates: self(target, initial, candidates, incumbent)
+def move_options(stage: Stage, current: np.ndarray, rules: ChainRules
+                 ) -> list[tuple[str, tuple[Stage, ...]]]:
+    """Every way ``rules.moves`` allows of running ``stage`` from ``current``, as stages."""
+    return [(kind, as_moves(kind, stage, current, rules))
+            for kind, _ in move_angles(stage.angle, rules)]
 
 
+def as_moves(kind: str, stage: Stage, current: np.ndarray, rules: ChainRules
+             ) -> tuple[Stage, ...]:
+    """``stage`` run as the move ``kind`` (one of ``rules.moves``) from ``current``."""
+    if kind == "halves":
+        return halves(stage, current)
+    if kind == "other_way":
+        return other_way(stage, current)
+    if kind == "out_and_back":
+        return out_and_back(stage, current, rules.out_and_back)
+    return (stage,)
+
+
+Q = tuple[float, float, float, float]
+
+
+def _turned(axis: tuple[float, float, float], angle: float, q: Q) -> Q:
+    """R_axis(angle) q, in plain floats: the scorer's inner loop (numpy's per-call cost on
+    4-vectors is most of a re-plan otherwise)."""
+    h = angle / 2
+    c, s = math.cos(h), math.sin(h)
+    a, b, d = s * axis[0], s * axis[1], s * axis[2]
+    w, x, y, z = q
+    return (c * w - a * x - b * y - d * z, c * x + a * w + b * z - d * y,
+            c * y - a * z + b * w + d * x, c * z + a * y - b * x + d * w)
+
+
+def _tipped(q: Q) -> float:
+    """``quaternion.tipped`` in plain floats."""
+    w, x, y, z = q
+    n = w * w + x * x + y * y + z * z
+    return math.acos(min(1.0, max(-1.0, 1.0 - 2.0 * (x * x + y * y) / n)))
+
+
+# ---------------------------------------------------------------- the planner
 class Planner:
-    """Plans chained episodes with the primitives it holds (axis -> policy).
+    """Plans chained episodes with the models it holds, scored from their stage tables.
 
-    ``rule`` is the "auto" sequence rule (``decompose.DEFAULT_RULE`` when None).
+    ``primitives`` (axis -> plain primitive) are what every axis chains with; ``tilted``
+    and ``handover`` (axis -> model) are the other candidates a request's ``tilted_stages``
+    lets run that axis's stages ("aware": chain-aware variants; "auto": also the
+    ``TILTED_FALLBACK`` end-to-end model). ``rule``, when given, replaces the measured
+    "auto" rule (``measured_rule``).
     """
 
     def __init__(self, primitives: Mapping[str, Policy], rule: SequenceRule | None = None,
@@ -326,26 +271,210 @@ class Planner:
                  handover: Mapping[str, Policy] | None = None) -> None:
         self.primitives = dict(primitives)
         self.tilted = {a: p for a, p in (tilted or {}).items() if a in self.primitives}
-        """axis -> chain-aware variant for stages that start tilted (only beside a plain one)."""
+        """axis -> a variant (or end-to-end model) for its stages (only beside a plain one)."""
         self.handover = {a: p for a, p in (handover or {}).items() if a in self.primitives}
-        """axis -> chain-aware variant for stages after an episode's first (beside a plain one)."""
+        """axis -> the hand-over variant for its stages (only beside a plain one)."""
         self.rule = rule
-        self.likeliest_rule = LikeliestRule(self.primitives)
-        """The rule ``converge`` re-plans with: the loaded primitives' measured success."""
+        self._tables: dict[int, StageTable | None] = {}
+        self._chosen: dict[tuple[object, ...], tuple[Policy, float]] = {}
 
+    # ------------------------------------------------------------ tables
+    def table(self, policy: Policy) -> StageTable | None:
+        """``policy``'s stage table for its very weights (None: unmeasured), read once."""
+        key = id(policy)
+        if key not in self._tables:
+            self._tables[key] = load_stage_table(getattr(policy, "path", None), policy.sha256)
+        return self._tables[key]
+
+    def tables(self) -> dict[str, StageTable | None]:
+        """model name -> its table, for every model a plan may run."""
+        out: dict[str, StageTable | None] = {}
+        for group in (self.primitives, self.tilted, self.handover):
+            for p in group.values():
+                out[p.name] = self.table(p)
+        return out
+
+    def stage_success(self, policy: Policy, axis: str, context: str, start: np.ndarray,
+                      angle: float, rules: ChainRules) -> float:
+        """``policy``'s predicted success at turning ``angle`` about ``axis`` from ``start``
+        in ``context`` (its table's estimate, else ``rules.unmeasured_success``)."""
+        return self._success(policy, axis, CONTEXTS.index(context),
+                             tipped_bin(_tipped(tuple(map(float, start)))),  # type: ignore[arg-type]
+                             angle_bin(angle), rules)
+
+    def _success(self, policy: Policy, axis: str, ctx: int, tip: int, ang: int,
+                 rules: ChainRules) -> float:
+        table = self.table(policy)
+        est = None if table is None else table.estimates(axis, rules.prior_strength)
+        return rules.unmeasured_success if est is None else float(est[ctx, tip, ang])
+
+    def candidates_for(self, axis: str, tilted: Policy | str) -> list[Policy]:
+        """The models a stage about ``axis`` may run on under ``tilted_stages``, plain first."""
+        plain = self.primitives.get(axis)
+        if plain is None:
+            raise RequestError("axes", f"axes: no primitive for axis {axis}; "
+                                       f"loaded: {self.loaded()}")
+        out = [plain]
+        if tilted in (AUTO_TILTED, AWARE_TILTED):
+            for variant in (self.handover.get(axis), self.tilted.get(axis)):
+                if variant is None or any(v is variant for v in out):
+                    continue
+                table = self.table(variant)
+                if is_chain_aware(variant.task) or (tilted == AUTO_TILTED and table is not None
+                                                    and axis in table.axes):
+                    out.append(variant)
+        return out
+
+    def choose(self, axis: str, angle: float, start: np.ndarray, context: str,
+               tilted: Policy | str = AUTO_TILTED, rules: ChainRules = DEFAULT_RULES,
+               failed: Failed = NONE_FAILED) -> tuple[Policy, float]:
+        """The model that runs a stage about ``axis`` of ``angle`` from ``start``, and its
+        predicted success: a request's named ``tilted_stages`` model for a stage that
+        ``starts_tilted``, else the likeliest of ``candidates_for`` (ties: the earlier),
+        none in a cell of ``failed`` (then the plain primitive, predicted 0)."""
+        q: Q = tuple(float(v) for v in start)  # type: ignore[assignment]
+        return self._choose(axis, angle, CONTEXTS.index(context), _tipped(q), tilted, rules,
+                            failed)
+
+    def _choose(self, axis: str, angle: float, ctx: int, tipped_now: float,
+                tilted: Policy | str, rules: ChainRules, failed: Failed = NONE_FAILED
+                ) -> tuple[Policy, float]:
+        tip, ang = tipped_bin(tipped_now), angle_bin(angle)
+        if not isinstance(tilted, str) and tipped_now >= TIPPED_EDGES[0]:
+            p = self._success(tilted, axis, ctx, tip, ang, rules)
+            return tilted, 0.0 if (axis, tilted.name, ang) in failed else p
+        # A plan's score asks the same few cells again and again: remember each answer
+        # (bounded: the key holds only what a cell's answer depends on).
+        key = (axis, ctx, tip, ang, tilted if isinstance(tilted, str) else id(tilted),
+               rules.prior_strength, rules.unmeasured_success, failed)
+        hit = self._chosen.get(key)
+        if hit is not None:
+            return hit
+        best: tuple[Policy, float] | None = None
+        for policy in self.candidates_for(axis, tilted):
+            p = self._success(policy, axis, ctx, tip, ang, rules)
+            if (axis, policy.name, ang) in failed:
+                p = 0.0
+            if best is None or p > best[1]:
+                best = (policy, p)
+        assert best is not None  # candidates_for always holds the plain primitive
+        if len(self._chosen) >= CHOSEN_CACHE:
+            self._chosen.clear()
+        self._chosen[key] = best
+        return best
+
+    # ------------------------------------------------------------ scoring
+    def _best_option(self, axis: str, vector: tuple[float, float, float], angle: float,
+                     start: Q, handover: bool, tilted: Policy | str, rules: ChainRules,
+                     failed: Failed = NONE_FAILED) -> tuple[float, str]:
+        """The likeliest way to turn ``angle`` about ``axis`` from ``start``: (its predicted
+        success, its kind). Whole unless another way is likelier by ``rules.move_margin``;
+        of those, the likeliest, then the least turning (time and drops grow with it), then
+        the first listed (``move_angles``)."""
+        best: tuple[float, float, str] | None = None
+        whole = 0.0
+        first_ctx = CONTEXTS.index(HANDOVER if handover else FIRST)
+        later_ctx = CONTEXTS.index(HANDOVER)
+        start_tip = _tipped(start)
+        for kind, angles in move_angles(angle, rules):
+            p, q, tip = 1.0, start, start_tip
+            for k, a in enumerate(angles):
+                if k:
+                    tip = _tipped(q)
+                if abs(a) >= rules.min_stage_angle:
+                    p *= self._choose(axis, a, first_ctx if k == 0 else later_ctx, tip,
+                                      tilted, rules, failed)[1]
+                if k + 1 < len(angles):
+                    q = _turned(vector, a, q)
+            turning = sum(abs(a) for a in angles)
+            if kind == "whole":
+                whole = p
+            elif p <= whole + rules.move_margin:
+                continue
+            if best is None or best[2] == "whole" or p > best[0] + TIE \
+                    or (p >= best[0] - TIE and turning < best[1]):
+                best = (p, turning, kind)
+        assert best is not None
+        return best[0], best[2]
+
+    def best_moves(self, stage: Stage, current: np.ndarray, handover: bool,
+                   tilted: Policy | str, rules: ChainRules, failed: Failed = NONE_FAILED
+                   ) -> tuple[float, tuple[Stage, ...]]:
+        """The likeliest way to run ``stage`` from ``current`` (``_best_option``), as stages:
+        each move's goal from where the one before aims, the last one the stage's own."""
+        q: Q = tuple(float(v) for v in current)  # type: ignore[assignment]
+        p, kind = self._best_option(stage.axis, stage.axis_vector, stage.angle, q, handover,
+                                    tilted, rules, failed)
+        return p, as_moves(kind, stage, current, rules)
+
+    def score(self, stages: Sequence[Stage], current: np.ndarray, handover: bool,
+              tilted: Policy | str = AUTO_TILTED, rules: ChainRules = DEFAULT_RULES) -> float:
+        """A plan's predicted success: the product over its stages of their likeliest
+        moves' predicted success, each stage from the goal of the one before (stages under
+        ``rules.min_stage_angle`` count as done). 0 when a stage has no primitive."""
+        p = 1.0
+        start: Q = tuple(float(v) for v in current)  # type: ignore[assignment]
+        for k, stage in enumerate(stages):
+            if abs(stage.angle) >= rules.min_stage_angle:
+                if stage.axis not in self.primitives:
+                    return 0.0
+                p *= self._best_option(stage.axis, stage.axis_vector, stage.angle, start,
+                                       handover or k > 0, tilted, rules)[0]
+            start = stage.goal
+        return p
+
+    def score_turns(self, turns: Sequence[tuple[str, tuple[float, float, float], float]],
+                    current: Q, handover: bool, tilted: Policy | str, rules: ChainRules,
+                    failed: Failed = NONE_FAILED) -> float:
+        """``score`` of a plan given as (axis, axis vector, angle) turns from ``current``
+        (``decompose.stage_turns``), each stage's start turned in plain floats; its first
+        stage's moves keep off the cells that just ``failed``."""
+        p, start = 1.0, current
+        for k, (axis, vector, angle) in enumerate(turns):
+            if abs(angle) >= rules.min_stage_angle:
+                if axis not in self.primitives:
+                    return 0.0
+                p *= self._best_option(axis, vector, angle, start, handover or k > 0, tilted,
+                                       rules, failed if k == 0 else NONE_FAILED)[0]
+            if k + 1 < len(turns):
+                start = _turned(vector, angle, start)
+        return p
+
+    def measured_rule(self, tilted: Policy | str = AUTO_TILTED, handover: bool = False,
+                      rules: ChainRules = DEFAULT_RULES, incumbent: str | None = None,
+                      split: bool = False, failed: Failed = NONE_FAILED) -> SequenceRule:
+        """The "auto" rule: of the candidate sequences, the one whose plan ``score`` rates
+        likeliest (ties: the earlier). With ``incumbent`` (the route a ``converge`` episode
+        is on), that one stays unless another is likelier by ``rules.route_margin``; the
+        first stage keeps off the cells that just ``failed``."""
+        def rule(target: object, initial: object, candidates: Sequence[str]) -> str:
+            current = canonical(np.asarray(initial, np.float64))
+            relative = relative_rotation(canonical(np.asarray(target, np.float64)), current)
+            start: Q = tuple(float(v) for v in current)  # type: ignore[assignment]
+            scores = {name: self.score_turns(stage_turns(relative, name, split), start,
+                                             handover, tilted, rules, failed)
+                      for name in candidates}
+            best = max(candidates, key=lambda n: scores[n])  # first of ties
+            if incumbent in scores and scores[incumbent] >= scores[best] - rules.route_margin:
+                return incumbent
+            return best
+        return rule
+
+    # ------------------------------------------------------------ plans
     @property
     def candidates(self) -> tuple[str, ...]:
-        """The proper sequences "auto" prefers: those whose every axis has a primitive."""
-        return tuple(s for s in PROPER_SEQUENCES if set(s) <= set(self.primitives))
+        """The sequences "auto" chooses among: every proper and Tait-Bryan sequence whose
+        every axis has a primitive."""
+        return tuple(s for s in SEQUENCES if set(s) <= set(self.primitives))
 
     def loaded(self) -> str:
         return ", ".join(f"{a} ({p.name})" for a, p in sorted(self.primitives.items())) or "none"
 
     def covered(self, target: np.ndarray, current: np.ndarray, split: bool,
                 skip_below: float = 0.0) -> tuple[str, ...]:
-        """Proper sequences whose plan for this goal, stages under ``skip_below`` dropped,
-        needs only loaded primitives."""
-        return tuple(s for s in PROPER_SEQUENCES
+        """Sequences whose plan for this goal, stages under ``skip_below`` dropped, needs
+        only loaded primitives."""
+        return tuple(s for s in SEQUENCES
                      if all(st.axis in self.primitives for st in kept(
                          decompose(target, current, s, split_large=split).stages, skip_below)))
 
@@ -369,30 +498,27 @@ class Planner:
 
     def plan(self, target: np.ndarray, current: np.ndarray, req: EpisodeRequest,
              skip_below: float = 0.0, rule: SequenceRule | None = None,
-             on_axes: frozenset[str] | None = None) -> tuple[str, list[Stage]]:
+             tilted: Policy | str = AUTO_TILTED, handover: bool = False
+             ) -> tuple[str, list[Stage]]:
         """The stages from ``current`` to ``target`` and the sequence that gave them.
 
-        ``rule`` overrides the planner's own "auto" rule for this plan; ``on_axes`` keeps
-        "auto" to the sequences about those axes only (``converge``'s re-plans).
+        "auto" takes ``rule``, else the planner's own, else ``measured_rule`` for a stage
+        that starts as ``handover`` says, its models as ``tilted`` allows.
 
         Stages under ``skip_below`` are dropped first (all of them under it: the largest
         still runs, the target is not reached yet); then a stage without a primitive is a
         RequestError naming ``axes`` or ``sequence``.
         """
-        def allowed(names: tuple[str, ...]) -> tuple[str, ...]:
-            return names if on_axes is None else tuple(s for s in names if set(s) <= on_axes)
-
-        candidates = allowed(self.candidates)
+        candidates = self.candidates
         if req.resolved_sequence == "auto" and not candidates:
-            candidates = allowed(self.covered(target, current, req.split_large, skip_below))
+            candidates = self.covered(target, current, req.split_large, skip_below)
             if not candidates:
-                on = "" if on_axes is None else f" about {', '.join(sorted(on_axes))}"
-                raise RequestError("sequence", f"sequence: no proper sequence{on} reaches "
-                                               f"this target with the loaded primitives "
-                                               f"({self.loaded()})")
+                raise RequestError("sequence", f"sequence: no sequence reaches this target "
+                                               f"with the loaded primitives ({self.loaded()})")
+        chosen = rule or self.rule or self.measured_rule(
+            tilted, handover, req.chain_rules, split=req.split_large)
         dec = decompose(target, current, req.resolved_sequence, axes=req.axis_vectors(),
-                        split_large=req.split_large, candidates=candidates,
-                        rule=rule or self.rule)
+                        split_large=req.split_large, candidates=candidates, rule=chosen)
         # Small stages go first: a re-plan's stage under the tolerance is skipped anyway, so
         # it must not make the plan ask for a primitive (the palm's settling tilt does).
         stages = kept(dec.stages, skip_below)
@@ -405,52 +531,23 @@ class Planner:
         return dec.sequence, stages
 
     def moves(self, stage: Stage, current: np.ndarray, tilted: Policy | str = AUTO_TILTED,
-              handover: bool = False, missed: bool = False) -> tuple[Stage, ...]:
-        """``stage`` as ``converge`` runs it from ``current``: two half turns, the second to
-        the stage's own goal, when the policy that would run it makes them likelier than one
-        (``halves_pay``); a turn past the goal and back to it when it is a small correction
-        about the axis whose last stage just ``missed`` its goal (``out_and_back``); two turns
-        the other way round when the stage is a large turn its axis's primitive makes surer
-        that way (``the_other_way``); else the stage itself.
-
-        Both halves run before the next re-plan: re-planned half way, the likeliest rule
-        took another sequence's route from there (z-x-z's large x turn instead of the rest of
-        z-y-z's z), and four of five three-rotation goals lost that way dropped the cube.
-        """
-        if missed and OUT_AND_BACK_FROM <= abs(stage.angle) < OUT_AND_BACK_BELOW:
-            return out_and_back(stage, current)
-        if turns_the_other_way(stage):
-            return the_other_way(stage, current)
-        policy = self.primitive(stage, current, tilted, handover)
-        if not halves_pay(policy, stage.angle):
-            return (stage,)
-        half = first_half(stage, current)
-        return half, replace(half, angle=stage.angle - half.angle, goal=stage.goal)
+              handover: bool = False, rules: ChainRules = DEFAULT_RULES,
+              failed: Failed = NONE_FAILED) -> tuple[Stage, ...]:
+        """``stage`` as ``converge`` runs it from ``current``: the likeliest of its move
+        options (``best_moves``). All of a stage's moves run before the next re-plan:
+        re-planned half way, a route through another sequence took over and the cube was
+        dropped on four of five three-rotation goals lost that way."""
+        return self.best_moves(stage, current, handover, tilted, rules, failed)[1]
 
     def primitive(self, stage: Stage, current: np.ndarray | None = None,
-                  tilted: Policy | str = AUTO_TILTED, handover: bool = False) -> Policy:
-        """The policy that runs ``stage`` from the cube's ``current`` orientation.
+                  tilted: Policy | str = AUTO_TILTED, handover: bool = False,
+                  rules: ChainRules = DEFAULT_RULES, failed: Failed = NONE_FAILED) -> Policy:
+        """The model that runs ``stage`` from the cube's ``current`` orientation (``choose``;
+        without ``current``, the axis's plain primitive). ``handover`` says the stage is
+        not the episode's first: it starts where the last stage left the hand."""
+        if current is None:
+            return self.candidates_for(stage.axis, PLAIN_TILTED)[0]
+        context = HANDOVER if handover else FIRST
+        return self.choose(stage.axis, stage.angle, np.asarray(current, np.float64), context,
+                           tilted, rules, failed)[0]
 
-        ``handover`` says the stage is not the episode's first: it starts where the last
-        stage left the hand. With "auto" or "aware", such a stage goes to the axis's
-        hand-over variant when one is loaded, tilted or not (the y bank's starts are tipped
-        over ``TILTED_ABOVE`` a quarter of the time: it learned those too). Otherwise a stage
-        that ``starts_tilted`` goes to ``tilted`` when it is a policy (a request's
-        ``tilted_stages`` model), else, with "auto", to the axis's ``select_tilted`` model,
-        and with "aware" to it only when it is the axis's chain-aware variant (not the
-        end-to-end fallback). Every other stage, and every stage with "plain", goes to the
-        plain primitive (``plan`` has refused plans without one).
-        """
-        if handover and tilted in (AUTO_TILTED, AWARE_TILTED) and stage.axis in self.handover:
-            return self.handover[stage.axis]
-        if current is not None and tilted != PLAIN_TILTED and starts_tilted(current):
-            if not isinstance(tilted, str):
-                return tilted
-            chosen = self.tilted.get(stage.axis)
-            if chosen is not None and (tilted != AWARE_TILTED or is_chain_aware(chosen.task)):
-                return chosen
-        policy = self.primitives.get(stage.axis)
-        if policy is None:
-            raise RequestError("axes", f"axes: no primitive for axis {stage.axis}; "
-                                       f"loaded: {self.loaded()}")
-        return policy

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from trainer.chain.rules import ChainRules
 from trainer.hand.perturbation import Perturbation, PerturbationError
 from trainer.rotation.decompose import SEQUENCES
 from trainer.rotation.quaternion import Quat
@@ -89,6 +90,10 @@ class EpisodeRequest:
     perturbation: Perturbation | Mapping[str, Any] | None = None
     """Latency, noise and physics off nominal for this episode (``trainer.hand.perturbation``:
     a spec or a mapping of its fields); None, the nominal simulator."""
+    rules: ChainRules | Mapping[str, Any] | None = None
+    """The chain's policy where the stage tables say nothing (``trainer.chain.rules``: hold
+    steps, the stall cut, how sparse table cells are read; a mapping overrides the defaults
+    field by field); None, ``DEFAULT_RULES``."""
 
     def validate(self) -> None:
         """Refuse anything that would be unbounded work or an ambiguous episode."""
@@ -127,6 +132,7 @@ class EpisodeRequest:
                                                 f"'{AWARE_TILTED}', '{PLAIN_TILTED}' or a "
                                                 f"model's name")
         self.perturbation_spec()
+        _ = self.chain_rules
 
     def perturbation_spec(self) -> Perturbation | None:
         """``perturbation`` as a checked spec (RequestError names the key at fault)."""
@@ -137,6 +143,11 @@ class EpisodeRequest:
             raise RequestError(name, f"perturbation: {exc.message}") from None
         except TypeError as exc:  # e.g. a mapping given as a list of pairs
             raise RequestError("perturbation", f"perturbation: {exc}") from None
+
+    @property
+    def chain_rules(self) -> ChainRules:
+        """``rules`` as checked rules (RequestError names the field at fault)."""
+        return ChainRules.coerce(self.rules)
 
     @property
     def total_budget(self) -> int:

@@ -129,6 +129,10 @@ class Variant:
     chain-aware variants, #12), "auto"
     (those, else ``rotate-xyz``: what ``/episode`` does by default) or ``BY_E2E`` (the
     suite's end-to-end model: a hybrid, charged its budget too)."""
+    plan: str | None = None
+    """The first plan's sequence in place of the case's: "auto" lets the planner choose it
+    (``planner.measured_rule``); the case's sequence then only names the cell its goal is
+    drawn for. None: the case's own sequence, as the paper's rows run."""
 
     def label(self, sequence: str, steps_per_stage: int) -> str:
         if self.policy != CHAINED:
@@ -139,7 +143,8 @@ class Variant:
                                   ("chain-aware on tilted stages",
                                    self.tilted == AWARE_TILTED),
                                   ("auto on tilted stages", self.tilted == AUTO_TILTED),
-                                  ("e2e on tilted stages", self.tilted == BY_E2E)) if on]
+                                  ("e2e on tilted stages", self.tilted == BY_E2E),
+                                  ("planner's sequence", self.plan == "auto")) if on]
         name = "-".join(sequence)
         return f"{name} ({', '.join(extras)})" if extras else name
 
@@ -153,13 +158,18 @@ CONVERGE_SPLIT = Variant("converge+split", mode="converge", split_large=True)
 OPEN_AWARE = Variant("open+aware", tilted=AWARE_TILTED)
 CONVERGE_AWARE = Variant("converge+aware", mode="converge", tilted=AWARE_TILTED)
 CONVERGE_AUTO = Variant("converge+auto", mode="converge", tilted=AUTO_TILTED)
-"""The service's default episode: chain-aware variants, and rotate-xyz where none is."""
+"""Chain-aware variants, and rotate-xyz where its stage table measured the axis."""
+CONVERGE_PLANNED = Variant("converge+aware+planned", mode="converge", tilted=AWARE_TILTED,
+                           plan="auto")
+"""``converge+aware`` with ``sequence: auto``: the planner's choice of the first plan's
+sequence against the case's fixed one."""
 OPEN_HYBRID = Variant("open+e2e", tilted=BY_E2E)
 CONVERGE_HYBRID = Variant("converge+e2e", mode="converge", tilted=BY_E2E)
 E2E_FULL = Variant("e2e-3", policy="e2e", stages=3)
 E2E_ONE = Variant("e2e-1", policy="e2e", stages=1)
 VARIANTS = {v.name: v for v in (OPEN, SPLIT, CLOSED, CLOSED_SPLIT, CONVERGE, CONVERGE_SPLIT,
-                                OPEN_AWARE, CONVERGE_AWARE, CONVERGE_AUTO, OPEN_HYBRID,
+                                OPEN_AWARE, CONVERGE_AWARE, CONVERGE_AUTO, CONVERGE_PLANNED,
+                                OPEN_HYBRID,
                                 CONVERGE_HYBRID, E2E_FULL, E2E_ONE)}
 """Every row family by name, for ``--rows``."""
 
@@ -223,17 +233,23 @@ def _e2e_model(models: dict[str, dict[str, Any]], suite: str) -> str | None:
     return task if task in names else (names[0] if names else None)
 
 
+def _key(model: dict[str, Any]) -> str:
+    """What a row's digest names a model by (``runners.available_models``' digest_key:
+    its weights and its stage table), its weights alone where the caller has no table."""
+    return str(model.get("digest_key", model["sha256"]))
+
+
 def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dict[str, Any]],
                steps_per_stage: int = 100) -> tuple[list[Job], list[str]]:
     """Every (variant, case) the loaded models can run, and notes on what they cannot."""
     axes = {PRIMITIVE_AXES[m["task"]] for m in models.values() if m["task"] in PRIMITIVE_AXES}
     # a row's digest names the models it can run: a plain chained row the primitives only,
     # so loading a chain-aware variant or an end-to-end model re-runs none of it
-    primitive_hashes = [m["sha256"] for m in models.values() if m["task"] in PRIMITIVE_AXES]
-    aware_hashes = [m["sha256"] for name, m in models.items()  # used when named after the task
+    primitive_hashes = [_key(m) for m in models.values() if m["task"] in PRIMITIVE_AXES]
+    aware_hashes = [_key(m) for name, m in models.items()  # used when named after the task
                     if is_chain_aware(m["task"]) and name == m["task"]]
     fallback = models.get(TILTED_FALLBACK)
-    auto_hashes = aware_hashes + ([fallback["sha256"]] if fallback is not None
+    auto_hashes = aware_hashes + ([_key(fallback)] if fallback is not None
                                   and fallback["task"] == TILTED_FALLBACK else [])
     jobs, notes = [], []
     for variant in variants:
@@ -259,7 +275,8 @@ def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dic
                         notes.append(note)
                     continue
                 request = EpisodeRequest(
-                    rotation=case.rotation, seed=case.seed, sequence=case.sequence,
+                    rotation=case.rotation, seed=case.seed,
+                    sequence=variant.plan or case.sequence,
                     policy=e2e or CHAINED, mode=variant.mode, split_large=variant.split_large,
                     steps_per_stage=steps_per_stage, record="summary",
                     budget=variant.stages * steps_per_stage if e2e else None,
@@ -267,10 +284,10 @@ def build_jobs(cases: list[Case], variants: list[Variant], models: dict[str, dic
                                    else variant.tilted if variant.policy == CHAINED
                                    else AUTO_TILTED))
                 request.validate()  # here, not in a worker halfway through the run
-                hashes = ([models[e2e]["sha256"]] if e2e else primitive_hashes
+                hashes = ([_key(models[e2e])] if e2e else primitive_hashes
                           + {AWARE_TILTED: aware_hashes, AUTO_TILTED: auto_hashes}.get(
                               variant.tilted, [])
-                          + ([models[suite_e2e]["sha256"]] if suite_e2e else []))
+                          + ([_key(models[suite_e2e])] if suite_e2e else []))
                 jobs.append(Job(variant, case, request,
                                 journal.job_digest(request, case.case_id, hashes)))
     return jobs, notes

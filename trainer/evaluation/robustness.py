@@ -39,6 +39,7 @@ from trainer.evaluation.journal import Journal, job_digest, read_rows, write_row
 from trainer.evaluation.runners import Runner, Stopped, available_models, run_requests
 from trainer.evaluation.stage_angles import wilson
 from trainer.hand.perturbation import IDENTITY, Perturbation
+from trainer.rotation.decompose import SEQUENCES
 from trainer.rotation.quaternion import canonical
 from trainer.stopping import EXIT_STOPPED, StopRequest
 
@@ -100,15 +101,18 @@ def episode_seed(seed: int, goal: int) -> int:
     return SEED_BASE + SEED_STRIDE * seed + goal
 
 
-def build_jobs(goals: np.ndarray, conditions: Sequence[str], seed: int) -> list[Job]:
+def build_jobs(goals: np.ndarray, conditions: Sequence[str], seed: int,
+               sequence: str | None = None) -> list[Job]:
     """Every condition on every goal: the goal as a rotation of the settled start, one
-    episode seed per goal shared by the conditions."""
+    episode seed per goal shared by the conditions; ``sequence`` in place of the served
+    chain's (e.g. "auto", to set the planner's own choice against it)."""
+    served = {**SERVED, **({"sequence": sequence} if sequence is not None else {})}
     jobs = []
     for name in conditions:
         spec = CONDITIONS[name]
         for i, q in enumerate(goals):
             req = EpisodeRequest(rotation=[float(v) for v in q], seed=episode_seed(seed, i),
-                                 record="summary", **SERVED,
+                                 record="summary", **served,
                                  perturbation=None if spec.is_identity else spec)
             req.validate()
             jobs.append(Job(name, i, req))
@@ -224,12 +228,12 @@ def check_out_dir(out: Path, force: bool) -> None:
 def run_robustness(models_dir: str | Path, runner: Runner, out_dir: str | Path, *,
                    goals: int, seed: int, conditions: Sequence[str], parallel: int = 1,
                    chunk: int = 8, progress: bool = True, command: str = "",
-                   stop: Any = None) -> dict[str, Any]:
+                   stop: Any = None, sequence: str | None = None) -> dict[str, Any]:
     """Run (or resume) the suite and write its outputs; the JSON document."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    models = {k: m["sha256"] for k, m in available_models(models_dir).items()}
-    jobs = build_jobs(uniform_goals(goals, seed), conditions, seed)
+    models = {k: m["digest_key"] for k, m in available_models(models_dir).items()}
+    jobs = build_jobs(uniform_goals(goals, seed), conditions, seed, sequence)
     digests = [job_digest(j.request, j.case, models.values()) for j in jobs]
     journal, done = Journal.open(out / JOURNAL, resume=True, extra=read_rows(out / ROWS))
     rows: dict[int, dict[str, Any]] = {}
@@ -259,7 +263,8 @@ def run_robustness(models_dir: str | Path, runner: Runner, out_dir: str | Path, 
     ordered = [rows[k] for k in sorted(rows)]
     summary = summarize(ordered, conditions)
     meta = {"goals": goals, "seed": seed, "models": models, "command": command,
-            "served": ", ".join(f"{k}={v}" for k, v in SERVED.items() if v is not None),
+            "served": ", ".join(f"{k}={v}" for k, v in {**SERVED, **(
+                {"sequence": sequence} if sequence else {})}.items() if v is not None),
             "conditions": {n: CONDITIONS[n].changed() for n in conditions},
             "episode_seeds": [episode_seed(seed, 0), episode_seed(seed, goals - 1)],
             "complete": stopped is None, "stopped": stopped}
@@ -295,7 +300,8 @@ def cmd_robustness(args: argparse.Namespace) -> int:
             make_runner("local", args.models, args.workers) as (runner, parallel):
         doc = run_robustness(args.models, runner, out, goals=args.goals, seed=args.seed,
                              conditions=conditions, parallel=parallel, chunk=args.chunk,
-                             progress=not args.no_progress, command=command, stop=stop)
+                             progress=not args.no_progress, command=command, stop=stop,
+                             sequence=args.sequence)
     print((out / MARKDOWN).read_text())
     print(f"wrote {out / JSON}, {out / MARKDOWN}"
           + (f", {out / PLOT}" if doc["plot"] else " (no delay condition ran: no plot)"))
@@ -311,6 +317,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="goal and episode seed stream (0)")
     p.add_argument("--conditions", default=None,
                    help=f"comma-separated, default all: {', '.join(CONDITIONS)}")
+    p.add_argument("--sequence", default=None, choices=["auto", *SEQUENCES],
+                   help="the first plan's sequence in place of the served chain's (zyz)")
     p.add_argument("--out", default=DEFAULT_OUT, help=f"output directory ({DEFAULT_OUT})")
     p.add_argument("--force", action="store_true",
                    help="replace output files that git tracks (a committed result)")

@@ -144,16 +144,25 @@ def model_dirs(models: ModelSet) -> dict[str, Path]:
 
 
 def available_models(models: ModelSet) -> dict[str, dict[str, Any]]:
-    """name -> {task, sha256, untrained, env_steps, run_id, own_env_steps, parent} from the
-    manifests only (no torch).
+    """name -> {task, sha256, digest_key, untrained, env_steps, run_id, own_env_steps,
+    parent} from the manifests only (no torch).
+
+    ``digest_key`` is what an evaluation digest names the model by: its weights' sha256 and,
+    when it has one, its stage table's digest, since the planner's choices read the table
+    (a re-measured table re-runs the rows that may use the model).
 
     ``env_steps`` is what the model's whole lineage trained (``budget_env_steps``); the
     rest place it on its run, so ``lineage.spent_env_steps`` counts a shared ancestor once.
     """
+    from trainer.chain.stage_table import load_stage_table
+
     out = {}
     for name, d in model_dirs(models).items():
         m = read_manifest(d)
+        table = load_stage_table(d, m["sha256"])
         out[name] = {"task": m["task"], "sha256": m["sha256"],
+                     "digest_key": m["sha256"] if table is None
+                     else f"{m['sha256']}+table:{table.digest}",
                      "untrained": bool(m.get("untrained", False)), **manifest_lineage(m)}
     return out
 

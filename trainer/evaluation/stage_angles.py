@@ -5,9 +5,10 @@ start: it cannot see a primitive that turns one way surer than the other, nor ho
 fares when it starts where the last stage left the cube. The chain's own records can:
 every stage of a ``paper-tables`` run is kept with its axis, signed angle and outcome
 (``paper_tables._row``). This tallies them per axis and signed-angle bin and plots them.
-It is how ``planner.THE_OTHER_WAY`` was found (the shipped rotate-y, chained, made turns of
-2.9 rad or more 85% of the time labelled negative and 96% positive), and how a new
-primitive should be checked before it inherits that rule.
+It is how the old hand-written "other way" rule was found (the shipped rotate-y, chained,
+made turns of 2.9 rad or more 85% of the time labelled negative and 96% positive), before
+the planner read such asymmetries from each model's measured stage table
+(``trainer stage-table``); it stays as a check of what a run's own stages did.
 
 ``python -m trainer stage-angles results/zyz-yz/paper_tables.cases.jsonl.gz --out DIR``
 """

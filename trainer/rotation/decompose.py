@@ -24,6 +24,8 @@ raises :class:`~trainer.rotation.validation.RequestError` naming it.
 
 from __future__ import annotations
 
+import functools
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any, Final
@@ -190,6 +192,22 @@ def _solve_xyx(q: Quaternion) -> tuple[float, float, float]:
     return _wrap(s - d), _wrap(b), _wrap(s + d)
 
 
+@functools.lru_cache(maxsize=256)
+def _frame(a1: tuple[float, ...], a2: tuple[float, ...], a3: tuple[float, ...]
+           ) -> tuple[np.ndarray, float, np.ndarray]:
+    """What an axis triple's reduction to x-y-x needs, computed once per triple: the unit
+    normal n of (a1, a2), ``lam`` (a3 = R_a2(lam) a1) and R_a2(-lam). The planner solves
+    every sequence after every stage; this is the part that never changes."""
+    v1, v2, v3 = np.array(a1), np.array(a2), np.array(a3)
+    n = np.cross(v1, v2)
+    n /= np.linalg.norm(n)
+    lam = float(np.arctan2(-np.dot(n, v3), np.dot(v1, v3)))
+    n.setflags(write=False)
+    turn = quat_from_axis_angle(v2, -lam)
+    turn.setflags(write=False)
+    return n, lam, turn
+
+
 def _angle_triples(
     relative: Quaternion, a1: np.ndarray, a2: np.ndarray, a3: np.ndarray
 ) -> list[tuple[float, float, float]]:
@@ -199,10 +217,9 @@ def _angle_triples(
     (a + pi, 2 lam - b, c + pi): for proper sequences (a+pi, -b, c+pi), for
     Tait-Bryan (a+pi, pi-b, c+pi), all mod 2 pi.
     """
-    n = np.cross(a1, a2)
-    n /= np.linalg.norm(n)
-    lam = float(np.arctan2(-np.dot(n, a3), np.dot(a1, a3)))
-    m = quat_mul(quat_from_axis_angle(a2, -lam), relative)
+    n, lam, turn = _frame(tuple(map(float, a1)), tuple(map(float, a2)),
+                          tuple(map(float, a3)))
+    m = quat_mul(turn, relative)
     core = np.array([m[0], a1 @ m[1:], a2 @ m[1:], n @ m[1:]])
     a, b, c = _solve_xyx(core / np.linalg.norm(core))
     first = (a, _wrap(b + lam), c)
@@ -229,12 +246,28 @@ def stage_goals(
     return goals
 
 
+_BASIS = {name: tuple(float(c) for c in v) for name, v in AXES.items()}
+
+
 def axis_name(v: np.ndarray) -> str:
     """'x'/'y'/'z' for a basis axis (so the executor can pick the primitive)."""
-    for name, basis in AXES.items():
-        if np.allclose(v, basis, rtol=0.0, atol=1e-12):
+    t = tuple(float(c) for c in v)
+    for name, basis in _BASIS.items():
+        if t == basis:  # the usual case, exactly a basis vector: no allclose
+            return name
+    for name, vector in AXES.items():
+        if np.allclose(v, vector, rtol=0.0, atol=1e-12):
             return name
     return "[" + ", ".join(repr(round(float(c), 6)) for c in v) + "]"
+
+
+def _parallel(u: np.ndarray, v: np.ndarray) -> bool:
+    """|u x v| < _PARALLEL, in plain floats (numpy's per-call cost on 3-vectors is most of
+    a decomposition)."""
+    ux, uy, uz = (float(c) for c in u)
+    vx, vy, vz = (float(c) for c in v)
+    cx, cy, cz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    return math.sqrt(cx * cx + cy * cy + cz * cz) < _PARALLEL
 
 
 def _merge_stages(axes: Sequence[np.ndarray], angles: Sequence[float]
@@ -249,7 +282,7 @@ def _merge_stages(axes: Sequence[np.ndarray], angles: Sequence[float]
     for axis, angle in zip(axes, angles, strict=True):
         if abs(angle) < ANGLE_TOL:
             continue
-        if plan and np.linalg.norm(np.cross(plan[-1][0], axis)) < _PARALLEL:
+        if plan and _parallel(plan[-1][0], axis):
             prev_axis, prev_angle = plan.pop()
             angle = _wrap(prev_angle + np.sign(np.dot(prev_axis, axis)) * angle)
             axis = prev_axis
@@ -318,13 +351,8 @@ def decompose(
     if sequence == "auto":
         sequence = choose_sequence(q_target, q_initial, candidates, rule)
     a1, a2, a3 = _resolve_axes(sequence, axes)
-    relative = canonical(quat_mul(q_target, q_initial * np.array([1.0, -1.0, -1.0, -1.0])))
-    triples = _angle_triples(relative, a1, a2, a3)
-    best_angles, best_plan = triples[0], _merge_stages((a1, a2, a3), triples[0])
-    for angles in triples[1:]:
-        plan = _merge_stages((a1, a2, a3), angles)
-        if _better(plan, best_plan):
-            best_angles, best_plan = angles, plan
+    relative = relative_rotation(q_target, q_initial)
+    best_angles, best_plan = _best_plan(relative, a1, a2, a3)
     stages = _stages(q_initial, best_plan)
     reached = np.asarray(stages[-1].goal) if stages else q_initial
     dec = Decomposition(
@@ -338,6 +366,45 @@ def decompose(
         recomposition_error=_error(reached, q_target),
     )
     return split_large_stages(dec) if split_large else dec
+
+
+def relative_rotation(q_target: np.ndarray, q_initial: np.ndarray) -> np.ndarray:
+    """R_rel = R_target R_initial^-1 of two checked unit quaternions, canonical."""
+    return canonical(quat_mul(q_target, q_initial * np.array([1.0, -1.0, -1.0, -1.0])))
+
+
+def _best_plan(relative: np.ndarray, a1: np.ndarray, a2: np.ndarray, a3: np.ndarray
+               ) -> tuple[tuple[float, float, float], list[tuple[np.ndarray, float]]]:
+    """Of the two angle triples, the one ``_better`` prefers, and its merged plan."""
+    triples = _angle_triples(relative, a1, a2, a3)
+    best_angles, best_plan = triples[0], _merge_stages((a1, a2, a3), triples[0])
+    for angles in triples[1:]:
+        plan = _merge_stages((a1, a2, a3), angles)
+        if _better(plan, best_plan):
+            best_angles, best_plan = angles, plan
+    return best_angles, best_plan
+
+
+def stage_turns(relative: np.ndarray, sequence: str, split_large: bool = False
+                ) -> list[tuple[str, Vec3, float]]:
+    """The (axis name, axis vector, angle) of each stage ``decompose`` gives for
+    ``relative`` (``relative_rotation``) under a named ``sequence``, without the stages'
+    goals: what a planner scoring every sequence after every stage needs, at a fraction of
+    the cost. The same angles as ``decompose(...).stages``, bit for bit."""
+    a1, a2, a3 = _resolve_axes(sequence, None)
+    plan = _best_plan(relative, a1, a2, a3)[1]
+    out: list[tuple[str, Vec3, float]] = []
+    for axis, angle in plan:
+        vec = as_vec3(axis)
+        name = axis_name(axis)
+        if split_large and abs(angle) > np.pi / 2:
+            quarter = float(np.copysign(np.pi / 2, angle))
+            out.append((name, vec, quarter))
+            if abs(angle - quarter) >= ANGLE_TOL:
+                out.append((name, vec, float(angle - quarter)))
+        else:
+            out.append((name, vec, float(angle)))
+    return out
 
 
 def split_large_stages(dec: Decomposition) -> Decomposition:
