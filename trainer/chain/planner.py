@@ -215,13 +215,6 @@ def move_angles(angle: float, rules: ChainRules) -> list[tuple[str, tuple[float,
     return out
 
 
-def move_options(stage: Stage, current: np.ndarray, rules: ChainRules
-                 ) -> list[tuple[str, tuple[Stage, ...]]]:
-    """Every way ``rules.moves`` allows of running ``stage`` from ``current``, as stages."""
-    return [(kind, as_moves(kind, stage, current, rules))
-            for kind, _ in move_angles(stage.angle, rules)]
-
-
 def as_moves(kind: str, stage: Stage, current: np.ndarray, rules: ChainRules
              ) -> tuple[Stage, ...]:
     """``stage`` run as the move ``kind`` (one of ``rules.moves``) from ``current``."""
