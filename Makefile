@@ -73,12 +73,13 @@ train-z: setup
 # SIGTERM to the running paper-tables keeps what ran and exits 75, which stops make; commit
 # the part's paper_tables.{md,json,png,cases.jsonl.gz} and `make full-tables` goes on from
 # there on any machine (a finished part costs a minute to re-read, and its files are left
-# as they are). z-y-z also has the converge row (#12); the other parts have #11's rows only.
+# as they are). z-y-z also has the converge row (#12); the other parts have #11's rows only,
+# less the closed-loop row, whose mode #36 removed (the committed parts keep it as history).
 WORKERS ?= 2
-FULL_ROWS := open,split,closed,e2e-3,e2e-1
+FULL_ROWS := open,split,e2e-3,e2e-1
 FULL_PARTS := zxz xyx xzx yxy yzy
 full-tables: setup
-	$(BIN)/python -m trainer paper-tables --sequences zyz --split-large --closed-loop --converge \
+	$(BIN)/python -m trainer paper-tables --sequences zyz --split-large --converge \
 	  --reuse results,results/zyz-e2e --workers $(WORKERS) --no-progress --out results/full/zyz
 	for s in $(FULL_PARTS); do \
 	  $(BIN)/python -m trainer paper-tables --sequences $$s --rows $(FULL_ROWS) --reuse results \

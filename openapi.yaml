@@ -663,13 +663,13 @@ components:
           type: string
           enum:
           - open_loop
-          - closed_loop
           - converge
           title: Mode
-          description: 'converge (default): re-plan from the cube''s pose after every stage until the
-            target holds, each stage run whole, in halves, the other way round or out and back, whichever
-            the models'' stage tables predict likeliest, a stalled stage cut short; open_loop: the paper''s
-            method; closed_loop: re-plan and retry every stage at once.'
+          description: 'converge (default), the closed loop: re-plan from the cube''s pose after every
+            stage until the target holds, each stage run whole, in halves, the other way round or out
+            and back, whichever the models'' stage tables predict likeliest, a stalled stage cut short;
+            open_loop: the paper''s method, every stage its whole steps_per_stage. (closed_loop, served
+            until #36, is refused: converge is the closed loop.)'
           default: converge
         split_large:
           type: boolean
@@ -685,7 +685,7 @@ components:
           type: integer
           minimum: 1.0
           title: Budget
-          description: Total steps for closed loop and end-to-end; default 3 stages.
+          description: Total steps for converge and end-to-end; default 3 stages.
         seed:
           type: integer
           maximum: 9.223372036854776e+18
@@ -801,7 +801,7 @@ components:
           - type: string
           - type: 'null'
           title: Reason
-          description: Why a closed-loop episode stopped early (a re-plan needed a stage no loaded primitive
+          description: Why a converge episode stopped early (a re-plan needed a stage no loaded primitive
             runs); null when it ran its course.
         elapsed_s:
           type: number
@@ -855,7 +855,8 @@ components:
         attempt:
           type: integer
           title: Attempt
-          description: Closed-loop pass (0 in open loop).
+          description: 'converge''s round this stage ran in (0: the first plan''s; each re-plan starts
+            the next); 0 in open loop and end to end.'
       type: object
       required:
       - axis

@@ -1,4 +1,4 @@
-"""Chained modes side by side on the same test cases: open loop, closed loop, converge.
+"""Chained modes side by side on the same test cases: open loop and converge.
 
 Every mode runs the first ``--limit`` cases of each (suite, sequence, n) cell of the
 test set, with the shipped models, in one process pool; episodes are deterministic, so

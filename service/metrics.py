@@ -228,7 +228,7 @@ class Metrics:
                                      "mode.", ("policy", "mode"), buckets=ANGLE_ERROR_BUCKETS,
                                      registry=r)
         self.stages = Counter("service_stages_total", "Chained stages run, by the primitive's "
-                              "axis (closed-loop retries included).", ("axis",), registry=r)
+                              "axis (converge's re-plans included).", ("axis",), registry=r)
         self.stage_successes = Counter("service_stage_successes_total", "Chained stages that "
                                        "reached their own goal, by axis.", ("axis",), registry=r)
         self.rejected = Counter("service_rejected_total", "Jobs refused with 503 (a queue or the "

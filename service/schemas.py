@@ -25,7 +25,7 @@ from pydantic.json_schema import SkipJsonSchema
 from pydantic_core import PydanticCustomError
 
 from service.rotation import PASS_THROUGH, Bounded, Rotation, Vec3, Vec4
-from trainer.chain.request import AWARE_TILTED
+from trainer.chain.request import AWARE_TILTED, MODES, REMOVED_MODES
 from trainer.chain.rules import BOUNDS as RULE_BOUNDS
 from trainer.chain.rules import DEFAULT_RULES, MOVES, field_help
 from trainer.chain.stage_table import TIPPED_EDGES
@@ -317,17 +317,18 @@ class EpisodeBody(Strict):
     policy: str = Field("chained", min_length=1, max_length=200,
                         description="'chained' or the name of an end-to-end model.",
                         examples=["chained", "rotate-xyz"])
-    mode: Literal["open_loop", "closed_loop", "converge"] = Field(
+    mode: Literal["open_loop", "converge"] = Field(
         "converge", description=(
-            "converge (default): re-plan from the cube's pose after every stage until the "
-            "target holds, each stage run whole, in halves, the other way round or out and "
-            "back, whichever the models' stage tables predict likeliest, a stalled stage cut "
-            "short; open_loop: the paper's method; closed_loop: re-plan and retry every "
-            "stage at once."))
+            "converge (default), the closed loop: re-plan from the cube's pose after every "
+            "stage until the target holds, each stage run whole, in halves, the other way "
+            "round or out and back, whichever the models' stage tables predict likeliest, a "
+            "stalled stage cut short; open_loop: the paper's method, every stage its whole "
+            "steps_per_stage. (closed_loop, served until #36, is refused: converge is the "
+            "closed loop.)"))
     split_large: bool = False
     steps_per_stage: int = Field(100, ge=1, description="Capped by MAX_STEPS_PER_STAGE.")
     budget: Annotated[int, Field(ge=1)] | SkipJsonSchema[None] = Field(
-        None, description="Total steps for closed loop and end-to-end; default 3 stages.")
+        None, description="Total steps for converge and end-to-end; default 3 stages.")
     seed: int = Field(0, ge=0, le=2**63 - 1)
     record: Literal["summary", "trajectory", "full"] = "trajectory"
     tilted_stages: str = Field(
@@ -357,6 +358,16 @@ class EpisodeBody(Strict):
     def _axes_orthogonal(cls, value: list[Any] | None) -> list[Any] | None:
         return _check_axes(value)
 
+    @field_validator("mode", mode="before")
+    @classmethod
+    def _mode_not_removed(cls, value: Any) -> Any:
+        """A mode served once and removed (``closed_loop``) is told what to ask for instead;
+        any other value is the Literal's to refuse."""
+        if isinstance(value, str) and value in REMOVED_MODES:
+            allowed = " or ".join(repr(m) for m in MODES)
+            raise ValueError(f"Input should be {allowed}: {value!r} was {REMOVED_MODES[value]}")
+        return value
+
     @model_validator(mode="after")
     def _one_goal(self) -> Self:
         if (self.target is None) == (self.rotation is None):
@@ -380,7 +391,9 @@ class EpisodeStage(BaseModel):
     steps: int
     success: bool
     angle_error: float
-    attempt: int = Field(description="Closed-loop pass (0 in open loop).")
+    attempt: int = Field(description="converge's round this stage ran in (0: the first "
+                                     "plan's; each re-plan starts the next); 0 in open loop "
+                                     "and end to end.")
 
 
 class Trajectory(BaseModel):
@@ -412,7 +425,7 @@ class EpisodeResponse(BaseModel):
     trajectory: Trajectory | None = Field(description="None when record='summary'.")
     models: dict[str, str] = Field(description="Model name -> sha256 of the weights used.")
     reason: str | None = Field(
-        None, description="Why a closed-loop episode stopped early (a re-plan needed a stage "
+        None, description="Why a converge episode stopped early (a re-plan needed a stage "
                           "no loaded primitive runs); null when it ran its course.")
     elapsed_s: float
 

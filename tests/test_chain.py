@@ -20,7 +20,7 @@ from trainer.chain.planner import (
     select_primitives,
     select_tilted,
 )
-from trainer.chain.request import EpisodeRecord, EpisodeRequest
+from trainer.chain.request import MODES, EpisodeRecord, EpisodeRequest
 from trainer.chain.rules import DEFAULT_RULES
 from trainer.rotation.decompose import SEQUENCES, decompose
 from trainer.rotation.quaternion import quat_from_axis_angle, quat_mul
@@ -121,11 +121,24 @@ def test_a_re_plan_drops_small_stages_before_it_asks_for_primitives():
     only_z = planner("z")
     target = quat_mul(YAW, TILT)
     current = quat_from_axis_angle("x", 0.82)  # 0.02 rad of tilt left, 0.6 of yaw
-    req = EpisodeRequest(target=target, mode="closed_loop")
+    req = EpisodeRequest(target=target, mode="converge")
     with pytest.raises(RequestError):
         only_z.plan(target, current, req)  # every stage counts: the tilt needs x
     _, stages = only_z.plan(target, current, req, DEFAULT_RULES.min_stage_angle)
     assert [s.axis for s in stages] == ["z"] and abs(stages[0].angle) > 0.5
+
+
+def test_the_removed_closed_loop_mode_is_refused_naming_the_modes():
+    """``closed_loop`` lost to both other modes in every cell and was removed (#36): a request
+    naming it is refused on ``mode``, with the modes there are and what became of it."""
+    assert MODES == ("open_loop", "converge")
+    with pytest.raises(RequestError) as info:
+        EpisodeRequest(rotation=YAW, mode="closed_loop").validate()
+    assert info.value.field == "mode"
+    assert str(info.value) == ("mode must be one of open_loop, converge, not 'closed_loop' "
+                               "(removed in #36; converge is the closed loop)")
+    for mode in MODES:
+        EpisodeRequest(rotation=YAW, mode=mode).validate()
 
 
 def test_kept_keeps_the_largest_stage_when_every_one_is_small():

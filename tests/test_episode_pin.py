@@ -1,9 +1,9 @@
 """Seeded ``/episode`` and ``/decompose`` answers, pinned by hash across refactors.
 
 Untrained checkpoints built here from fixed seeds (nothing read from ``models/``), a
-handful of episodes that between them take every path of the executor (open and closed
-loop, split, auto, an explicit Davenport triple, an absolute target from a set start,
-end-to-end, and a closed-loop re-plan that needs a primitive not loaded), each answer
+handful of episodes that between them take every path of the executor (open loop and
+``converge``, split, auto, an explicit Davenport triple, an absolute target from a set start,
+end-to-end, and a ``converge`` re-plan that needs a primitive not loaded), each answer
 with its ``elapsed_s`` left out, hashed as canonical JSON. The hash was recorded before
 ``trainer/`` was reorganised by concern (issue 10), so equality proves that the move
 changed no bit of any answer. One number is left out: ``/decompose``'s
@@ -18,6 +18,10 @@ Floating point is only reproducible on the build it was recorded with: torch pic
 CPU kernels by instruction set, and one rounding difference changes a trajectory. The
 test therefore runs where a recorded platform matches and says why it skips elsewhere;
 re-record ``PINNED`` (``print(_answers_hash(...))``) only for a deliberate change.
+
+#36 removed the ``closed_loop`` mode: the two episodes that ran it (the split episode and
+the z-only re-plan) run ``converge`` now, so ``PINNED`` is to be re-recorded for that
+change; until it is, the hash differs.
 """
 
 from __future__ import annotations
@@ -60,7 +64,7 @@ leave these answers alone: the trainer's requests are the ones they were."""
 EPISODES: list[dict[str, Any]] = [
     {"rotation": EULER, "sequence": "zxz", "steps_per_stage": 6, "seed": 7, "record": "full",
      "mode": "open_loop"},
-    {"rotation": {"rotvec": [0.3, -2.0, 0.5]}, "mode": "closed_loop", "split_large": True,
+    {"rotation": {"rotvec": [0.3, -2.0, 0.5]}, "mode": "converge", "split_large": True,
      "steps_per_stage": 5, "seed": 3},
     {"rotation": EULER, "axes": ["z", [0.0, 1.0, 0.0], "x"], "steps_per_stage": 4, "seed": 11,
      "record": "summary", "mode": "open_loop"},
@@ -72,7 +76,7 @@ EPISODES: list[dict[str, Any]] = [
 Z_ONLY_EPISODES: list[dict[str, Any]] = [
     # seed 0: the first re-plan needs an x stage, so the episode ends with a reason
     {"rotation": {"quaternion": [math.cos(0.3), 0.0, 0.0, math.sin(0.3)]},
-     "mode": "closed_loop", "steps_per_stage": 10, "seed": 0, "record": "summary"},
+     "mode": "converge", "steps_per_stage": 10, "seed": 0, "record": "summary"},
 ]
 DECOMPOSITIONS: list[dict[str, Any]] = [
     {"target": EULER, "sequence": "auto", "split_large": True},

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from stage_tables import TILTED_SURE, flat, measure_as
 
-from trainer.chain.episodes import MAX_ATTEMPTS, Run, Trace
+from trainer.chain.episodes import Run, Trace
 from trainer.chain.executor import Executor
 from trainer.chain.request import EpisodeRecord, EpisodeRequest
 from trainer.chain.rules import DEFAULT_RULES
@@ -121,7 +121,7 @@ def test_run_batch_equals_run_one_by_one(models, executor):
         EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS, seed=1),
         EpisodeRequest(rotation=ZXZ, sequence="yzy", steps_per_stage=SPS, seed=2, record="full"),
         EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS, seed=3,
-                       mode="closed_loop"),
+                       mode="converge"),
         EpisodeRequest(target=(0.0, 1.0, 0.0, 0.0), sequence="zyz", steps_per_stage=SPS, seed=4,
                        split_large=True, record="summary"),
         EpisodeRequest(rotation=ZXZ, policy="rotate-xyz", steps_per_stage=SPS, seed=5),
@@ -174,9 +174,10 @@ def test_drop_ends_the_episode_as_a_failure(models, tmp_path):
     assert rec.steps == rec.stages[0].steps < 100
     assert rec.trajectory["position"][-1, 2] < 0.1  # the cube's centre is off the palm
     assert rec.trajectory["quaternion"].shape == (rec.steps + 1, 4)
-    closed = executor.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=100,
-                                         seed=1, mode="closed_loop"))
-    assert closed.dropped and closed.steps == rec.steps and len(closed.stages) == 1
+    converged = executor.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=100,
+                                         seed=1, mode="converge"))
+    assert converged.dropped and not converged.success
+    assert converged.steps == rec.steps and len(converged.stages) == 1
 
 
 def test_end_to_end_runs_through_the_same_executor(executor):
@@ -195,34 +196,6 @@ def test_end_to_end_runs_through_the_same_executor(executor):
                                         seed=3, budget=SPS))
     assert short.steps == SPS
     assert np.array_equal(short.trajectory["quaternion"], rec.trajectory["quaternion"][:SPS + 1])
-
-
-def test_closed_loop_re_decomposes_from_the_actual_pose(executor):
-    req = EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS, seed=3,
-                         mode="closed_loop")
-    rec = executor.run(req)
-    quat = rec.trajectory["quaternion"]
-    assert rec.steps == sum(s.steps for s in rec.stages) <= 3 * SPS
-    if not rec.success:
-        assert rec.steps == 3 * SPS  # retries while budget is left
-    assert rec.stages[0].goal == decompose(rec.target, rec.initial, "zxz").stages[0].goal
-    t = 0
-    for prev, stage in zip(rec.stages, rec.stages[1:], strict=False):
-        t += prev.steps
-        plan = [s for s in decompose(rec.target, quat[t], "zxz").stages
-                if abs(s.angle) > DEFAULT_RULES.min_stage_angle]
-        assert stage.goal == plan[0].goal and stage.axis == plan[0].axis
-    open_loop = executor.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=SPS,
-                                            seed=3))
-    assert [s.goal for s in rec.stages[1:]] != [s.goal for s in open_loop.stages[1:]]
-    attempts = [s.attempt for s in rec.stages]
-    assert attempts == sorted(attempts) and attempts[-1] < MAX_ATTEMPTS
-    # a budget of nine stages makes the pass counter advance
-    long = executor.run(EpisodeRequest(rotation=ZXZ, sequence="zxz", steps_per_stage=4, seed=3,
-                                       mode="closed_loop", budget=36))
-    if not (long.success or long.dropped):
-        assert long.stages[-1].attempt >= 1
-        assert long.steps == 36 or long.stages[-1].attempt == MAX_ATTEMPTS - 1
 
 
 def test_converge_re_plans_with_the_likeliest_sequence_and_spends_the_budget(executor):
@@ -348,7 +321,7 @@ def test_a_converging_stage_that_stalls_ends_and_leaves_its_steps(models):
     late = min(errors[used - DEFAULT_RULES.stall_window:])
     assert late > best_before - DEFAULT_RULES.stall_gain  # no progress at the end
     assert min(errors) > SUCCESS_THRESHOLD  # it never held the goal either
-    assert still(None)[0] == (100, False)  # open and closed loop spend the stage's steps
+    assert still(None)[0] == (100, False)  # open loop spends the stage's steps
     env.close()
 
 
@@ -565,17 +538,17 @@ def test_re_plan_drops_small_stages_before_asking_for_primitives(z_only):
     """A 0.6 rad yaw left, with a 0.02 rad tilt (the palm's settling does that): z runs."""
     target = np.asarray(quat_mul(YAW_06, quat_from_axis_angle("x", 0.3)))
     current = np.asarray(quat_mul(quat_from_axis_angle("x", 0.32), [1.0, 0.0, 0.0, 0.0]))
-    req = EpisodeRequest(target=target.tolist(), mode="closed_loop")
+    req = EpisodeRequest(target=target.tolist(), mode="converge")
     _, stages = z_only.planner.plan(target, current, req, DEFAULT_RULES.min_stage_angle)
     assert [s.axis for s in stages] == ["z"] and abs(stages[0].angle) > 0.5
 
 
-def test_closed_loop_with_missing_primitives_ends_as_a_failure_with_a_reason(z_only):
+def test_converge_with_missing_primitives_ends_as_a_failure_with_a_reason(z_only):
     # Measured with the tiny rotate-z: seed 0's first re-plan needs an x stage over the
     # tolerance; seed 1's re-plans only ever need small ones (the old code raised for both).
-    stopped = EpisodeRequest(rotation=YAW_06, mode="closed_loop", steps_per_stage=10, seed=0,
+    stopped = EpisodeRequest(rotation=YAW_06, mode="converge", steps_per_stage=10, seed=0,
                              record="summary")
-    runs_on = EpisodeRequest(rotation=YAW_06, mode="closed_loop", steps_per_stage=10, seed=1,
+    runs_on = EpisodeRequest(rotation=YAW_06, mode="converge", steps_per_stage=10, seed=1,
                              record="summary")
     open_loop = EpisodeRequest(rotation=YAW_06, steps_per_stage=10, seed=2, record="summary")
     a, b, c = z_only.run_batch([stopped, runs_on, open_loop])  # one batch: nothing aborts it

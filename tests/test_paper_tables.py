@@ -12,7 +12,7 @@ from trainer.evaluation import paper_tables
 from trainer.evaluation.journal import read_rows
 from trainer.evaluation.paper_tables import (
     CASES,
-    CLOSED,
+    CONVERGE,
     E2E_FULL,
     JOURNAL,
     OPEN,
@@ -79,7 +79,7 @@ def test_cli_writes_markdown_json_and_png(models_dir, tmp_path):
 @pytest.mark.slow
 def test_results_do_not_depend_on_workers(models_dir, tmp_path):
     models = available_models(models_dir)
-    kwargs = {"limit": 1, "variants": [OPEN, CLOSED, E2E_FULL], "steps_per_stage": SPS,
+    kwargs = {"limit": 1, "variants": [OPEN, CONVERGE, E2E_FULL], "steps_per_stage": SPS,
               "progress": False}
     one = run_paper_tables(models, InProcessRunner(models_dir), tmp_path / "one", **kwargs)
     runner = ProcessRunner(models_dir, 2)
@@ -93,19 +93,23 @@ def test_results_do_not_depend_on_workers(models_dir, tmp_path):
 
 
 def test_flags_choose_the_row_families_and_converge_rows_say_so():
-    from trainer.evaluation.paper_tables import CONVERGE, choose_variants
+    from trainer.evaluation.paper_tables import VARIANTS, choose_variants, parse_rows
 
     names = lambda **kw: [v.name for v in choose_variants(**kw)]  # noqa: E731
     assert names() == ["open", "e2e-3", "e2e-1"]
     assert names(converge=True) == ["open", "converge", "e2e-3", "e2e-1"]
-    assert names(all_variants=True) == ["open", "split", "closed", "closed+split", "converge",
-                                        "converge+split", "open+aware", "converge+aware",
-                                        "converge+auto", "open+e2e", "converge+e2e", "e2e-3",
-                                        "e2e-1"]
+    assert names(all_variants=True) == ["open", "split", "converge", "converge+split",
+                                        "open+aware", "converge+aware", "converge+auto",
+                                        "open+e2e", "converge+e2e", "e2e-3", "e2e-1"]
     assert names(hybrid=True) == ["open", "open+e2e", "converge+e2e", "e2e-3", "e2e-1"]
     assert names(aware=True) == ["open", "open+aware", "converge+aware", "converge+auto",
                                  "e2e-3", "e2e-1"]
     assert CONVERGE.label("zyz", 100) == "z-y-z (converging)"
+    # the closed_loop mode is gone (#36): no row runs it, and --rows refuses its old names
+    assert all(v.mode in ("open_loop", "converge") for v in VARIANTS.values())
+    for old in ("closed", "closed+split"):
+        with pytest.raises(ValueError, match="--rows takes some of"):
+            parse_rows(old)
 
 
 def test_run_requests_keeps_the_order_whatever_finishes_first_and_checks_counts():

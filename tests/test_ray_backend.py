@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from trainer.evaluation.paper_tables import CLOSED, E2E_FULL, OPEN, run_paper_tables
+from trainer.evaluation.paper_tables import CONVERGE, E2E_FULL, OPEN, run_paper_tables
 from trainer.evaluation.runners import InProcessRunner, available_models, make_runner
 from trainer.policy import save_untrained
 
@@ -21,7 +21,7 @@ def test_ray_actors_match_the_local_backend(tmp_path):
     for i, task in enumerate(("rotate-x", "rotate-y", "rotate-z", "rotate-xyz")):
         save_untrained(models_dir / task, task, hidden=32, seed=i)
     models = available_models(models_dir)
-    kwargs = {"limit": 1, "variants": [OPEN, CLOSED, E2E_FULL], "steps_per_stage": 10,
+    kwargs = {"limit": 1, "variants": [OPEN, CONVERGE, E2E_FULL], "steps_per_stage": 10,
               "progress": False, "chunk": 8}
     local = run_paper_tables(models, InProcessRunner(models_dir), tmp_path / "local", **kwargs)
     with make_runner("ray", models_dir, workers=2) as (runner, parallel):

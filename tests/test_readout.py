@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from trainer.chain.episodes import CHAIN_MODES, episode
+from trainer.chain.episodes import CHAIN_MODES, STOPS_WHEN_HELD, episode
 from trainer.chain.planner import Planner
 from trainer.chain.request import MODES, EpisodeRequest
 from trainer.hand.constants import ACTION_DIM
@@ -97,7 +97,7 @@ def _still_from(gen):
 
 
 def test_every_chain_mode_has_its_generator():
-    assert set(CHAIN_MODES) == set(MODES)
+    assert set(CHAIN_MODES) == set(STOPS_WHEN_HELD) == set(MODES)
 
 
 class _AtGoal:

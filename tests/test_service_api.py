@@ -321,8 +321,8 @@ def test_episode_records_and_policies(client):
     e2e = client.post("/episode", json=episode_body(policy="rotate-xyz", budget=6)).json()
     assert e2e["sequence"] == "end-to-end" and e2e["steps"] <= 6
     assert [s["model"] for s in e2e["stages"]] == ["rotate-xyz"]
-    closed = client.post("/episode", json=episode_body(mode="closed_loop")).json()
-    assert closed["steps"] <= 3 * STEPS
+    converged = client.post("/episode", json=episode_body(mode="converge")).json()
+    assert converged["steps"] <= 3 * STEPS
     absolute = client.post("/episode", json={"target": ROT, "steps_per_stage": STEPS,
                                              "initial": {"quaternion": [1, 0, 0, 0]}}).json()
     assert absolute["stages"] and absolute["sequence"] in ("zxz", "zyz", "xyx", "xzx", "yxy",
@@ -366,6 +366,18 @@ def test_episode_bad_input(client, body, field, words):
     assert r.status_code == 422, r.text
     e = err(r)
     assert e["field"] == field and words.lower() in e["message"].lower(), e
+
+
+def test_the_removed_closed_loop_mode_is_refused_naming_the_modes(client):
+    """An old client's ``mode: closed_loop`` (removed in #36) gets a 422 that names the field,
+    the modes served and what became of it, before any work."""
+    for path in ("/episode", "/episode/video"):
+        r = client.post(path, json=episode_body(mode="closed_loop"))
+        assert r.status_code == 422, r.text
+        e = err(r)
+        assert e["field"] == "mode" and e["code"] == "invalid_field", e
+        assert e["message"] == ("mode: Input should be 'open_loop' or 'converge': "
+                                "'closed_loop' was removed in #36; converge is the closed loop")
 
 
 # --------------------------------------------------------------------------- /episode/video

@@ -426,12 +426,12 @@ def test_models_names_the_hand_over_variant_and_later_stages_use_it(tmp_path):
         assert c.get("/models").json()["handover"] == {}
 
 
-# --------------------------------------------------------------------------- 11: closed loop
-def test_closed_loop_with_one_primitive_fails_with_a_reason_not_a_422(tmp_path):
+# --------------------------------------------------------------------------- 11: the closed loop
+def test_converge_with_one_primitive_fails_with_a_reason_not_a_422(tmp_path):
     save_untrained(tmp_path / "rotate-z", "rotate-z", hidden=16, seed=0)
     with TestClient(create_app(Settings(models_dir=tmp_path))) as c:
         # seed 0: after the first stage the re-plan needs an x stage over the tolerance
-        r = c.post("/episode", json={"rotation": YAW, "mode": "closed_loop",
+        r = c.post("/episode", json={"rotation": YAW, "mode": "converge",
                                      "steps_per_stage": 10, "seed": 0, "record": "summary"})
     assert r.status_code == 200, r.text
     record = r.json()

@@ -256,7 +256,7 @@ def test_episode_series_by_policy_mode_axis_and_angle_error(inproc_models):
     with TestClient(app_for(inproc_models)) as c:
         records = []
         for body in ({"rotation": ROT, "steps_per_stage": 4, "seed": 1},
-                     {"rotation": ROT, "steps_per_stage": 4, "seed": 2, "mode": "closed_loop"},
+                     {"rotation": ROT, "steps_per_stage": 4, "seed": 2, "mode": "open_loop"},
                      {"rotation": ROT, "steps_per_stage": 4, "seed": 3, "policy": "rotate-xyz"}):
             r = c.post("/episode", json={**body, "record": "summary"})
             assert r.status_code == 200, r.text

@@ -316,7 +316,7 @@ class Client:
     def episode(self, target: RotationLike | None = None, *, rotation: RotationLike | None = None,
                 initial: RotationLike | None = None, sequence: str | None = None,
                 axes: Sequence[Any] | None = None, policy: str = "chained",
-                mode: Literal["open_loop", "closed_loop", "converge"] | None = None,
+                mode: Literal["open_loop", "converge"] | None = None,
                 split_large: bool = False, steps_per_stage: int = 100, budget: int | None = None,
                 seed: int = 0, record: Literal["summary", "trajectory", "full"] = "trajectory",
                 tilted_stages: str | None = None, timeout: float | None = None

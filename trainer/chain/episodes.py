@@ -1,4 +1,4 @@
-"""One episode of each kind, as a generator the driver steps: end-to-end, open loop, closed loop.
+"""One episode of each kind, as a generator the driver steps: end-to-end, open loop, converge.
 
 An episode is reset with its request's seed, so a request names its episode completely
 and the same request gives the same record bit for bit. Its start pose is the *settled*
@@ -9,22 +9,16 @@ the requested pose instead would bake that error into every stage goal.
 - ``open_loop`` is the paper's method: every stage gets its whole budget
   (``steps_per_stage``) and success is read at its end, the cube carried over and the
   goal switched with ``env.set_goal``.
-- ``closed_loop`` is the paper's future work ("iteratively decompose"): after every
-  stage the *remaining* rotation, from the cube's actual orientation to the final
-  target, is planned again and the first stage of that plan runs next (see
-  ``trainer.chain.planner`` for what a re-plan drops and refuses). The episode stops
-  once the target is reached at a stage's end. A pass (``attempt``) ends after as many
-  stages as its plan had; an unsuccessful pass starts another while budget is left, at
-  most ``MAX_ATTEMPTS`` passes. With ``sequence="auto"`` every re-plan chooses again
-  (the record names the first). A re-plan that needs a primitive that is not loaded
-  ends the episode as a failure with a ``reason``: its steps are spent, never an error
-  after work.
-- ``converge`` closes the loop to convergence: stages end once their goal holds,
-  re-plans pick the sequence the primitives do best, and the budget goes to
-  corrections until the target holds (see ``converge``).
+- ``converge`` is the closed loop (the paper's future work, "iteratively decompose"):
+  after every stage the *remaining* rotation, from the cube's actual orientation to the
+  final target, is planned again (see ``trainer.chain.planner`` for what a re-plan
+  drops and refuses); stages end once their goal holds, re-plans pick the sequence the
+  primitives do best, and the budget goes to corrections until the target holds (see
+  ``converge``). A re-plan that needs a primitive that is not loaded ends the episode
+  as a failure with a ``reason``: its steps are spent, never an error after work.
 - ``end_to_end``: a multi-axis model runs as one stage aimed at the final target.
 
-Closed loop and end-to-end get ``total_budget`` steps (``CHAIN_LENGTH`` stage budgets,
+``converge`` and end-to-end get ``total_budget`` steps (``CHAIN_LENGTH`` stage budgets,
 a full chain's, unless the request says otherwise), so the comparison with the open
 loop chain is fair. A drop (``env.cube_dropped()``) ends the episode as a failure and
 is recorded: upstream never checks, so a cube on the floor at the right orientation
@@ -32,7 +26,7 @@ would otherwise count as a success.
 
 Every mode is read the one way ``trainer.readout`` says: success is the cube within the
 bar of the final target, not dropped, for each of the episode's last ``HOLD_STEPS``
-steps. ``converge``, ``closed_loop`` and end-to-end stop as soon as the target has held
+steps. ``converge`` and end-to-end stop as soon as the target has held
 that long (``Run.stop_when_held``); open loop runs its fixed stages and is read at their
 end. The record also keeps the paper's read-out (``paper_success``: the angle alone at
 the last step), labelled as such.
@@ -69,8 +63,6 @@ if TYPE_CHECKING:
     from trainer.hand.env import HandRotateEnv
     from trainer.policy import Policy
 
-MAX_ATTEMPTS = 3
-"""Closed-loop passes at most; the budget usually ends an episode first."""
 AT_TARGET = 1e-6
 """A stage goal this close (rad) to the final target is aimed at the target itself."""
 
@@ -136,7 +128,7 @@ class Run:
     says otherwise."""
     keeps_off_failed: bool = False
     """Whether this mode's plans keep off ``failed`` (``converge``; the paper's open loop
-    and closed loop run their plans as they come)."""
+    runs its plan as it comes)."""
 
     @property
     def done(self) -> bool:
@@ -242,48 +234,13 @@ def open_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarra
     return sequence, False, None
 
 
-def closed_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray,
-                start: np.ndarray, obs: np.ndarray) -> Steps:
-    """Re-plan from the actual orientation after every stage; retry passes on budget.
-
-    The first plan's refusal is a RequestError (nothing has run yet); a re-plan that
-    cannot be run ends the episode as a failure with a ``reason``: the steps are spent,
-    and the other episodes of a batch go on.
-    """
-    skip = run.rules.min_stage_angle
-    sequence, plan = planner.plan(target, start, req, skip, tilted=run.tilted)
-    budget = req.total_budget
-    attempt, in_pass, pass_len = 0, 0, len(plan)
-    while plan and budget > 0:
-        steps, dropped, obs = yield from run.planned_stage(
-            planner, plan[0], min(req.steps_per_stage, budget), obs, attempt)
-        budget -= steps
-        if dropped:
-            return sequence, True, None
-        if run.done:
-            break
-        current = run.env.cube_pose()[3:]
-        in_pass += 1
-        try:
-            _, plan = planner.plan(target, current, req, skip, tilted=run.tilted,
-                                   handover=True)
-        except ValueError as exc:
-            return sequence, False, f"re-plan after stage {len(run.records)}: {exc}"
-        if in_pass >= pass_len:
-            attempt += 1
-            if attempt >= MAX_ATTEMPTS:
-                break
-            in_pass, pass_len = 0, len(plan)
-    return sequence, False, None
-
-
 def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray,
              start: np.ndarray, obs: np.ndarray) -> Steps:
-    """Closed loop that spends its budget where the measurements say it pays, until the
-    target holds.
+    """The closed loop: re-plan from the actual orientation after every stage, spending the
+    budget where the measurements say it pays, until the target holds.
 
-    The first plan is the request's (its sequence, so table rows stay per sequence);
-    then, unlike ``closed_loop``:
+    The first plan is the request's (its sequence, so table rows stay per sequence; its
+    refusal is a RequestError, as nothing has run yet); then:
 
     - a stage ends as soon as its goal has held for the rules' ``stage_hold_steps``, or
       once it has stalled (``stall_window``), so what a quick or a stuck stage leaves of
@@ -296,9 +253,9 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
       the loaded primitives), though the route it is on stays unless another is likelier
       by the rules' ``route_margin``. A re-plan's leading stages under the success bar
       wait while a larger one follows (the large stage moves the cube more than they
-      would correct it; open loop, which never corrects, beat closed loop's immediate
-      corrections), so small residuals are corrected at the end, in short stages (under
-      ``min_stage_angle`` dropped, as in closed loop);
+      would correct it; open loop, which never corrects, beat a loop that corrected at
+      once), so small residuals are corrected at the end, in short stages (under
+      ``min_stage_angle`` dropped);
     - there are no passes: stages run while budget is left, and the episode ends once
       the target has held for the read-out's ``HOLD_STEPS``. A plan's last move is aimed
       at the target itself (a correction's own goal is off it by the stages too small to
@@ -369,7 +326,6 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
 ChainMode = Callable[["Run", Planner, EpisodeRequest, np.ndarray, np.ndarray, np.ndarray], Steps]
 CHAIN_MODES: dict[str, ChainMode] = {
     "open_loop": open_loop,
-    "closed_loop": closed_loop,
     "converge": converge,
 }
 """The chained episode of each ``mode``: the one registry the request's ``MODES`` must
@@ -378,7 +334,7 @@ fall through to another mode's."""
 if set(CHAIN_MODES) != set(MODES):
     raise ImportError(f"trainer.chain.request.MODES {sorted(MODES)} and the episode "
                       f"generators {sorted(CHAIN_MODES)} differ")
-STOPS_WHEN_HELD = {"open_loop": False, "closed_loop": True, "converge": True}
+STOPS_WHEN_HELD = {"open_loop": False, "converge": True}
 """Whether a mode ends its episode once the target has held (open loop runs its fixed
 stages, the paper's method, and is read at their end); end to end always does."""
 

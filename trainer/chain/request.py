@@ -27,7 +27,13 @@ AWARE_TILTED = "aware"
 """``tilted_stages``: a stage after the first, or a tilted one, runs on its axis's
 chain-aware variant for it when one is loaded, else on the plain primitive; never on an
 end-to-end model, so a row of chain-aware primitives is charged their budget only (#12)."""
-MODES = ("open_loop", "closed_loop", "converge")
+MODES = ("open_loop", "converge")
+"""Chained modes: the paper's open loop and ``converge``, the closed loop. A mode named
+``closed_loop`` (re-plan after every stage, retry in passes) was served until #36, where
+it lost to both in every cell (43 / 20 / 3% on fresh z-y-z goals with ``split_large``);
+it is refused now."""
+REMOVED_MODES = {"closed_loop": "removed in #36; converge is the closed loop"}
+"""Modes once served, and what a request naming one is told."""
 RECORDS = ("summary", "trajectory", "full")
 CHAINED = "chained"
 DAVENPORT = "davenport"
@@ -35,7 +41,7 @@ END_TO_END = "end-to-end"
 """``EpisodeRecord.sequence`` of an episode run by an end-to-end model."""
 
 CHAIN_LENGTH = 3
-"""Stages of a full Davenport chain; closed loop and end-to-end get this many stage budgets."""
+"""Stages of a full Davenport chain; converge and end-to-end get this many stage budgets."""
 MAX_STEPS_PER_STAGE = 1000
 MAX_BUDGET = CHAIN_LENGTH * MAX_STEPS_PER_STAGE
 MAX_SEED = 2**63 - 1
@@ -77,7 +83,7 @@ class EpisodeRequest:
     record: str = "trajectory"
     """"summary" (no trajectory), "trajectory" (cube poses) or "full" (+ actions, observations)."""
     budget: int | None = None
-    """Total steps for closed loop and end-to-end; None = CHAIN_LENGTH * steps_per_stage."""
+    """Total steps for converge and end-to-end; None = CHAIN_LENGTH * steps_per_stage."""
     tilted_stages: str = AUTO_TILTED
     """Who runs a chained stage that starts off its primitive's training start: tilted
     (``planner.starts_tilted``), or after the episode's first stage, where the last one left
@@ -108,8 +114,9 @@ class EpisodeRequest:
             _integer(self.budget, "budget", 1, MAX_BUDGET)
         _integer(self.seed, "seed", 0, MAX_SEED)
         if self.mode not in MODES:
+            why = REMOVED_MODES.get(self.mode) if isinstance(self.mode, str) else None
             raise RequestError("mode", f"mode must be one of {', '.join(MODES)}, "
-                                       f"not {self.mode!r}")
+                                       f"not {self.mode!r}" + (f" ({why})" if why else ""))
         if self.record not in RECORDS:
             raise RequestError("record", f"record must be one of {', '.join(RECORDS)}, "
                                          f"not {self.record!r}")
@@ -151,7 +158,7 @@ class EpisodeRequest:
 
     @property
     def total_budget(self) -> int:
-        """Steps a closed-loop or end-to-end episode may use."""
+        """Steps a converge or end-to-end episode may use."""
         return self.budget if self.budget is not None else CHAIN_LENGTH * self.steps_per_stage
 
     @property
@@ -177,6 +184,8 @@ class StageRecord:
     """theta < SUCCESS_THRESHOLD to this stage's goal at the stage's end."""
     angle_error: float
     attempt: int
+    """``converge``'s round this stage ran in (0: the first plan's; each re-plan, or hold
+    of the target, starts the next); 0 in open loop and end to end."""
 
 
 @dataclass
@@ -197,7 +206,7 @@ class EpisodeRecord:
     trajectory: dict[str, np.ndarray] = field(default_factory=dict)
     models: dict[str, str] = field(default_factory=dict)
     reason: str | None = None
-    """Why the episode stopped before its plan or budget did: a closed-loop re-plan asked
+    """Why the episode stopped before its plan or budget did: a ``converge`` re-plan asked
     for a stage that no loaded primitive can run. None when it ran its course."""
     readout: str = ""
     """How ``success`` was read (``trainer.readout.READOUT``: within the bar of the target,

@@ -84,8 +84,6 @@ from trainer.chain.request import AWARE_TILTED, CHAINED
 from trainer.evaluation import journal
 from trainer.evaluation.lineage import manifest_lineage, spent_env_steps
 from trainer.evaluation.paper_tables import (
-    CLOSED,
-    CLOSED_SPLIT,
     CONVERGE,
     CONVERGE_AWARE,
     CONVERGE_SPLIT,
@@ -117,8 +115,8 @@ JOURNAL = "budget_curves.journal.jsonl"
 """Finished episodes of every point, appended as they come (``journal``); not committed."""
 PRIMITIVE_TASKS = {axis: task for task, axis in PRIMITIVE_AXES.items()}
 """axis -> the primitive task that chains it."""
-CHAINED_VARIANTS = {v.name: v for v in (OPEN, SPLIT, CLOSED, CLOSED_SPLIT, CONVERGE,
-                                         CONVERGE_SPLIT, OPEN_AWARE, CONVERGE_AWARE)}
+CHAINED_VARIANTS = {v.name: v for v in (OPEN, SPLIT, CONVERGE, CONVERGE_SPLIT, OPEN_AWARE,
+                                         CONVERGE_AWARE)}
 CHOICES = ("shares", "grid")
 PAPER_SHARES = "4:4:2"
 """x:y:z of the paper's budget: RotateX 4M, RotateY 4M, RotateZ 2M."""

@@ -15,7 +15,7 @@ are classified from their per-case records (``paper_tables._row``) by:
   miss (0.1-0.25 rad) wants a finer last stage, an error over 1 rad a whole stage lost.
 
 In open loop stage k is the plan's k-th stage (with ``split_large`` a split stage counts
-as two); in closed loop it is the k-th stage run, re-plans included. The breakdown needs
+as two); in ``converge`` it is the k-th stage run, re-plans included. The breakdown needs
 only the records, so it is a pure function of a run's rows and unit-testable on
 constructed ones.
 """

@@ -1,7 +1,7 @@
 """``python -m trainer paper-tables``: Tables II and III of the paper, measured on our models.
 
 Runs the chained method (open loop, each of the six proper sequences on its own
-cases; optionally the large-rotation split and closed loop) and the end-to-end
+cases; optionally the large-rotation split and ``converge``) and the end-to-end
 baselines (the rotate-xyz model on the xyz suite, rotate-parallel on the
 parallel suite, with the chain's budget of 3 stages and with one stage's) on
 the stored test set (``trainer.evaluation.testset``), then writes into ``--out``:
@@ -137,8 +137,7 @@ class Variant:
     def label(self, sequence: str, steps_per_stage: int) -> str:
         if self.policy != CHAINED:
             return f"End-to-end HER ({self.stages * steps_per_stage} steps)"
-        extras = [t for t, on in (("closed loop", self.mode == "closed_loop"),
-                                  ("converging", self.mode == "converge"),
+        extras = [t for t, on in (("converging", self.mode == "converge"),
                                   ("split large", self.split_large),
                                   ("chain-aware on tilted stages",
                                    self.tilted == AWARE_TILTED),
@@ -151,8 +150,6 @@ class Variant:
 
 OPEN = Variant("open")
 SPLIT = Variant("split", split_large=True)
-CLOSED = Variant("closed", mode="closed_loop")
-CLOSED_SPLIT = Variant("closed+split", mode="closed_loop", split_large=True)
 CONVERGE = Variant("converge", mode="converge")
 CONVERGE_SPLIT = Variant("converge+split", mode="converge", split_large=True)
 OPEN_AWARE = Variant("open+aware", tilted=AWARE_TILTED)
@@ -167,24 +164,19 @@ OPEN_HYBRID = Variant("open+e2e", tilted=BY_E2E)
 CONVERGE_HYBRID = Variant("converge+e2e", mode="converge", tilted=BY_E2E)
 E2E_FULL = Variant("e2e-3", policy="e2e", stages=3)
 E2E_ONE = Variant("e2e-1", policy="e2e", stages=1)
-VARIANTS = {v.name: v for v in (OPEN, SPLIT, CLOSED, CLOSED_SPLIT, CONVERGE, CONVERGE_SPLIT,
-                                OPEN_AWARE, CONVERGE_AWARE, CONVERGE_AUTO, CONVERGE_PLANNED,
-                                OPEN_HYBRID,
+VARIANTS = {v.name: v for v in (OPEN, SPLIT, CONVERGE, CONVERGE_SPLIT, OPEN_AWARE,
+                                CONVERGE_AWARE, CONVERGE_AUTO, CONVERGE_PLANNED, OPEN_HYBRID,
                                 CONVERGE_HYBRID, E2E_FULL, E2E_ONE)}
 """Every row family by name, for ``--rows``."""
 
 
-def choose_variants(split_large: bool = False, closed_loop: bool = False,
-                    all_variants: bool = False, converge: bool = False,
-                    hybrid: bool = False, aware: bool = False) -> list[Variant]:
+def choose_variants(split_large: bool = False, all_variants: bool = False,
+                    converge: bool = False, hybrid: bool = False,
+                    aware: bool = False) -> list[Variant]:
     """Open loop and both end-to-end budgets always; the rest when flagged."""
     out = [OPEN]
     if split_large or all_variants:
         out.append(SPLIT)
-    if closed_loop or all_variants:
-        out.append(CLOSED)
-    if all_variants:
-        out.append(CLOSED_SPLIT)
     if converge or all_variants:
         out.append(CONVERGE)
     if all_variants:
@@ -210,8 +202,8 @@ def variants_from_args(args: argparse.Namespace) -> list[Variant]:
     exactly, else the flags' families."""
     if args.rows is not None:
         return parse_rows(args.rows)
-    return choose_variants(args.split_large, args.closed_loop, args.all_variants, args.converge,
-                           args.hybrid, args.aware)
+    return choose_variants(args.split_large, args.all_variants, args.converge, args.hybrid,
+                           args.aware)
 
 
 @dataclass(frozen=True)
@@ -801,9 +793,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--limit", type=int, default=None,
                    help="first N cases of every (suite, sequence, n) cell")
     p.add_argument("--split-large", action="store_true", help="add the +-pi/2 split rows")
-    p.add_argument("--closed-loop", action="store_true", help="add the closed-loop rows")
     p.add_argument("--converge", action="store_true",
-                   help="add the converging closed-loop rows (mode converge)")
+                   help="add the closed-loop rows (mode converge)")
     p.add_argument("--hybrid", action="store_true",
                    help="add open loop and converge with the suite's end-to-end model on the "
                         "stages that start tilted")
@@ -812,8 +803,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "(rotate-z-tilted) on the stages that start tilted, and converge "
                         "with 'auto' (the service's default)")
     p.add_argument("--all-variants", action="store_true",
-                   help="split, closed loop, converge, each with split, the chain-aware rows "
-                        "and the hybrids")
+                   help="split, converge, each with split, the chain-aware rows and the "
+                        "hybrids")
     p.add_argument("--rows", default=None,
                    help="comma-separated row families, exactly these instead of the flags' "
                         f"(e.g. converge+aware for one row on the whole test set): "

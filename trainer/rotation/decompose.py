@@ -435,8 +435,8 @@ def split_large_stages(dec: Decomposition) -> Decomposition:
 def first_half(stage: Stage, initial: Any) -> Stage:
     """The first half of ``stage``, run from ``initial`` (where the cube is now).
 
-    A closed loop that halves a stage runs this and re-plans the rest from wherever
-    the cube ends, so no second half is planned here."""
+    The closed loop (``converge``) that halves a stage runs this and re-plans the rest
+    from wherever the cube ends, so no second half is planned here."""
     return turn_about(stage, initial, stage.angle / 2)
 
 
