@@ -19,9 +19,10 @@ CPU kernels by instruction set, and one rounding difference changes a trajectory
 test therefore runs where a recorded platform matches and says why it skips elsewhere;
 re-record ``PINNED`` (``print(_answers_hash(...))``) only for a deliberate change.
 
-#36 removed the ``closed_loop`` mode: the two episodes that ran it (the split episode and
-the z-only re-plan) run ``converge`` now, so ``PINNED`` is to be re-recorded for that
-change; until it is, the hash differs.
+Re-recorded on 2026-12-22 for two deliberate changes at once: the measured planner (#37:
+``auto`` and every ``converge`` choice read from stage tables; these untrained models have
+none, so they are planned as unmeasured) and the removal of ``closed_loop`` (#36: the two
+episodes that ran it, the split episode and the z-only re-plan, run ``converge``).
 """
 
 from __future__ import annotations
@@ -43,13 +44,15 @@ from service.config import Settings
 PLATFORM = {"torch": "2.13.0+cpu", "mujoco": "3.11.0", "numpy": "2.4.6"}
 """What the hashes below were recorded on, bar the CPU's instruction set (``PINNED``'s key)."""
 PINNED = {
-    "AVX512": "90749de78e8ae63e1b8c0cf36773849e05bef1109385e4b546674901c84d9dc5",
-    "AVX2": "327c2a72b3fb6e383005520e8281c9d07d39e01a373e68701de1bfbfd892b38f",
+    "AVX512": "095963248d2d92cfa72a8ade8962f6b8c5627b0932e0e82e9e5c3f94951baf94",
 }
-"""Per instruction set. The AVX2 hash was recorded on 2026-12-22 (an AMD EPYC, the machines
-CI runs on) twice, equal: with the code and this file of commit 2f5da34, before ``sequence``
-and ``tilted_stages`` took their z-y-z and ``aware`` defaults, and with the change. So from
-then on the test runs in CI too."""
+"""Per instruction set. The AVX-512 hash was recorded on 2026-12-22 (an Intel Xeon, the
+machine of that session) with the measured planner and without ``closed_loop``; before the
+change the same machine reproduced the earlier AVX-512 hash (``90749de7...``), so the
+platform key holds. The AVX2 hash (an AMD EPYC, ``327c2a72...``) is of the code before the
+change and cannot be re-made on an AVX-512 machine (``ATEN_CPU_CAPABILITY=avx2`` there gives
+the AVX-512 answers: the difference is not torch's dispatch alone), so AVX2 machines skip
+this test until one re-records it: ``print(_answers_hash(tmp_path))`` there, twice."""
 
 READOUT_FIELDS = ("readout", "held_steps", "paper_success")
 """What the strict read-out (#36) added to every ``/episode`` answer, left out of the hash:

@@ -579,7 +579,9 @@ def test_converge_halves_a_turn_its_primitive_is_measured_to_make_better_in_halv
     assert first.angle == pytest.approx(whole.angle / 2)
     assert angle_between(np.array(first.goal), np.array(rec.initial)) == pytest.approx(
         abs(whole.angle) / 2)
-    assert second.goal == whole.goal  # no re-plan between the halves
+    # no re-plan between the halves; the plan's last move aims at the target itself (the
+    # whole stage's goal, up to the decomposition's rounding)
+    assert second.goal == rec.target and angle_between(whole.goal, rec.target) < 1e-9
     # open loop is the paper's chain: it never halves; unmeasured primitives never do
     assert measured.run(replace(req, mode="open_loop")).stages[0].angle == whole.angle
     assert Executor(models).run(req).stages[0].angle == pytest.approx(whole.angle)
