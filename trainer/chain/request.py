@@ -19,14 +19,14 @@ from trainer.rotation.quaternion import Quat
 from trainer.rotation.validation import RequestError, check_quaternion, davenport_axes
 
 AUTO_TILTED = "auto"
-"""``tilted_stages``: a stage after the first runs on its axis's hand-over variant, a tilted
-stage on ``planner.select_tilted``'s model, where there is one."""
+"""``tilted_stages``: as "aware", and the end-to-end ``rotate-xyz`` a candidate too for the
+axes its stage table measured."""
 PLAIN_TILTED = "plain"
 """``tilted_stages``: every stage runs on its axis's plain primitive (the paper's chain)."""
 AWARE_TILTED = "aware"
-"""``tilted_stages``: a stage after the first, or a tilted one, runs on its axis's
-chain-aware variant for it when one is loaded, else on the plain primitive; never on an
-end-to-end model, so a row of chain-aware primitives is charged their budget only (#12)."""
+"""``tilted_stages``: a stage runs on its axis's plain primitive or on a loaded chain-aware
+variant of that axis, whichever the stage tables predict likelier from its start; never on
+an end-to-end model, so a row of chain-aware primitives is charged their budget only (#12)."""
 MODES = ("open_loop", "converge")
 """Chained modes: the paper's open loop and ``converge``, the closed loop. A mode named
 ``closed_loop`` (re-plan after every stage, retry in passes) was served until #36, where
@@ -85,14 +85,13 @@ class EpisodeRequest:
     budget: int | None = None
     """Total steps for converge and end-to-end; None = CHAIN_LENGTH * steps_per_stage."""
     tilted_stages: str = AUTO_TILTED
-    """Who runs a chained stage that starts off its primitive's training start: tilted
-    (``planner.starts_tilted``), or after the episode's first stage, where the last one left
-    the hand (``planner.Planner.primitive`` has the order). "auto": the axis's chain-aware
-    variant when one is loaded (``select_handover``, ``select_tilted``), else, for a tilted
-    stage, the end-to-end ``rotate-xyz`` when it is, else the primitive; "aware": the
-    chain-aware variant when loaded, else the primitive; "plain": always the primitive, the
-    paper's chain; or the name of a loaded end-to-end model, which then runs every axis's
-    tilted stages (and the others stay on the primitives)."""
+    """Which models may run a chained stage beside its axis's plain primitive; of those the
+    planner runs the one its stage table predicts likeliest from the stage's start
+    (``planner.Planner.choose``). "aware": the axis's chain-aware variants
+    (``select_handover``, ``select_tilted``); "auto": also the end-to-end ``rotate-xyz``
+    where its table measured the axis; "plain": the primitive only, the paper's chain; or
+    the name of a loaded end-to-end model, which then runs every stage that starts tilted
+    (``planner.starts_tilted``; the others stay on the primitives)."""
     perturbation: Perturbation | Mapping[str, Any] | None = None
     """Latency, noise and physics off nominal for this episode (``trainer.hand.perturbation``:
     a spec or a mapping of its fields); None, the nominal simulator."""

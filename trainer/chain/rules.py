@@ -8,8 +8,10 @@ how the tables' sparse cells are read. They live here, in one frozen object, so 
 evaluation or a request can set them (``EpisodeRequest.rules``) without monkeypatching,
 and so that they enter every evaluation digest (``asdict`` of the request).
 
-Each default says where it came from; none was chosen on the paper's test set by this
-object (the history of each is in ``docs/chain.md``).
+Each default says where it came from. The stage hold and the stall cut predate the
+dev-set protocol (chosen on the paper's test set; ``docs/evaluation.md`` lists which set
+chose what); the margins, ``retry_failed`` and the last move aimed at the target were
+chosen on the dev set (``docs/results.md``).
 """
 
 from __future__ import annotations
