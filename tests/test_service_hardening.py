@@ -21,6 +21,7 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
+from stage_tables import TILTED_SURE, measure_as
 
 from service import config as service_config
 from service.app import create_app
@@ -388,6 +389,8 @@ def test_models_names_the_chain_aware_variant_and_episodes_use_it(tmp_path):
     starts on an edge runs its z stage on it, and says so in the stage's record."""
     for name, seed in (("rotate-x", 0), ("rotate-z", 1), ("rotate-z-tilted", 2)):
         save_untrained(tmp_path / name, name, hidden=16, seed=seed)
+    # measured surer than the (unmeasured) plain rotate-z from a tilted start: it runs those
+    measure_as(tmp_path / "rotate-z-tilted", "z", TILTED_SURE)
     on_edge = {"rotvec": [0.8, 0.0, 0.0]}  # placed on an edge: the first z stage is tilted
     with TestClient(create_app(Settings(models_dir=tmp_path))) as c:
         listing = c.get("/models").json()
@@ -410,6 +413,9 @@ def test_models_names_the_chain_aware_variant_and_episodes_use_it(tmp_path):
 def test_models_names_the_hand_over_variant_and_later_stages_use_it(tmp_path):
     for name, seed in (("rotate-y", 0), ("rotate-z", 1), ("rotate-y-handover", 2)):
         save_untrained(tmp_path / name, name, hidden=16, seed=seed)
+    # measured surer than the (unmeasured) plain rotate-y after a first stage: it runs those
+    measure_as(tmp_path / "rotate-y-handover", "y",
+               lambda ctx, tip, angle: 0.9 if ctx == "handover" else 0.3)
     zyz = {"euler": {"sequence": "zyz", "angles": [0.4, 1.0, -0.3]}}
     with TestClient(create_app(Settings(models_dir=tmp_path))) as c:
         listing = c.get("/models").json()
