@@ -279,22 +279,6 @@ class Planner:
             self._tables[key] = load_stage_table(getattr(policy, "path", None), policy.sha256)
         return self._tables[key]
 
-    def tables(self) -> dict[str, StageTable | None]:
-        """model name -> its table, for every model a plan may run."""
-        out: dict[str, StageTable | None] = {}
-        for group in (self.primitives, self.tilted, self.handover):
-            for p in group.values():
-                out[p.name] = self.table(p)
-        return out
-
-    def stage_success(self, policy: Policy, axis: str, context: str, start: np.ndarray,
-                      angle: float, rules: ChainRules) -> float:
-        """``policy``'s predicted success at turning ``angle`` about ``axis`` from ``start``
-        in ``context`` (its table's estimate, else ``rules.unmeasured_success``)."""
-        return self._success(policy, axis, CONTEXTS.index(context),
-                             tipped_bin(_tipped(tuple(map(float, start)))),  # type: ignore[arg-type]
-                             angle_bin(angle), rules)
-
     def _success(self, policy: Policy, axis: str, ctx: int, tip: int, ang: int,
                  rules: ChainRules) -> float:
         table = self.table(policy)
@@ -405,16 +389,9 @@ class Planner:
         """A plan's predicted success: the product over its stages of their likeliest
         moves' predicted success, each stage from the goal of the one before (stages under
         ``rules.min_stage_angle`` count as done). 0 when a stage has no primitive."""
-        p = 1.0
         start: Q = tuple(float(v) for v in current)  # type: ignore[assignment]
-        for k, stage in enumerate(stages):
-            if abs(stage.angle) >= rules.min_stage_angle:
-                if stage.axis not in self.primitives:
-                    return 0.0
-                p *= self._best_option(stage.axis, stage.axis_vector, stage.angle, start,
-                                       handover or k > 0, tilted, rules)[0]
-            start = stage.goal
-        return p
+        return self.score_turns([(s.axis, s.axis_vector, s.angle) for s in stages], start,
+                                handover, tilted, rules)
 
     def score_turns(self, turns: Sequence[tuple[str, tuple[float, float, float], float]],
                     current: Q, handover: bool, tilted: Policy | str, rules: ChainRules,

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import bisect
 import hashlib
-import itertools
 import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
@@ -260,8 +259,3 @@ def load_stage_table(model_dir: str | Path | None, sha256: str) -> StageTable | 
         raise StageTableError(f"{path}: not JSON ({exc})") from None
     table = parse_stage_table(doc, str(path))
     return table if table.sha256 == sha256 else None
-
-
-def pairwise_bins() -> list[tuple[float, float]]:
-    """The signed-angle bins as (lo, hi) pairs."""
-    return list(itertools.pairwise(SIGNED_EDGES))
