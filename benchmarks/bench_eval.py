@@ -27,9 +27,10 @@ import warnings
 from pathlib import Path
 
 warnings.filterwarnings("ignore")
-from trainer.evaluation.paper_tables import OPEN, build_jobs, run_jobs  # noqa: E402
+from trainer.evaluation.paper_tables import build_jobs, run_jobs  # noqa: E402
 from trainer.evaluation.runners import available_models, make_runner  # noqa: E402
 from trainer.evaluation.testset import load_testset  # noqa: E402
+from trainer.evaluation.variants import OPEN  # noqa: E402
 from trainer.policy import save_untrained  # noqa: E402
 
 
@@ -96,12 +97,12 @@ def run(configs, models_dir: Path, jobs, args) -> None:
                 rows = run_jobs(jobs, runner, parallel, args.chunk, progress=False)
                 elapsed = time.perf_counter() - t0
                 if round_:
-                    rates[config].append(sum(r["steps"] for r in rows) / elapsed)
+                    rates[config].append(sum(r.steps for r in rows) / elapsed)
                 if reference is None:
                     reference = rows
                 elif rows != reference:
                     raise SystemExit(f"{config}: records differ from the first configuration")
-    steps = sum(r["steps"] for r in reference or [])
+    steps = sum(r.steps for r in reference or [])
     print(f"{len(jobs)} episodes, {steps} env steps per round, {args.rounds} round(s), "
           f"chunk {args.chunk}")
     base = statistics.median(rates["local", 1])

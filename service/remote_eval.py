@@ -90,15 +90,15 @@ def paper_tables_main(argv: Sequence[str]) -> int:
     import argparse
     import os
 
-    from trainer.evaluation.paper_tables import (
+    from trainer.evaluation.paper_args import (
         add_parser,
         command_line,
         exit_status,
         parse_sequences,
         parse_suite,
-        run_paper_tables,
-        variants_from_args,
     )
+    from trainer.evaluation.paper_tables import run_paper_tables
+    from trainer.evaluation.variants import variants_from_args
     from trainer.stopping import StopRequest
 
     holder = argparse.ArgumentParser(prog="python -m service")

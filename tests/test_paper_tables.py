@@ -8,17 +8,9 @@ import shutil
 import pytest
 
 from trainer.cli import main
-from trainer.evaluation import paper_tables
+from trainer.evaluation import paper_args
 from trainer.evaluation.journal import read_rows
-from trainer.evaluation.paper_tables import (
-    CASES,
-    CONVERGE,
-    E2E_FULL,
-    JOURNAL,
-    OPEN,
-    build_jobs,
-    run_paper_tables,
-)
+from trainer.evaluation.paper_tables import CASES, JOURNAL, build_jobs, run_paper_tables
 from trainer.evaluation.runners import (
     InProcessRunner,
     ProcessRunner,
@@ -27,6 +19,7 @@ from trainer.evaluation.runners import (
     model_dirs,
 )
 from trainer.evaluation.testset import PROPER, load_testset
+from trainer.evaluation.variants import CONVERGE, E2E_FULL, OPEN
 
 SPS = 4
 
@@ -93,7 +86,7 @@ def test_results_do_not_depend_on_workers(models_dir, tmp_path):
 
 
 def test_flags_choose_the_row_families_and_converge_rows_say_so():
-    from trainer.evaluation.paper_tables import VARIANTS, choose_variants, parse_rows
+    from trainer.evaluation.variants import VARIANTS, choose_variants, parse_rows
 
     names = lambda **kw: [v.name for v in choose_variants(**kw)]  # noqa: E731
     assert names() == ["open", "e2e-3", "e2e-1"]
@@ -238,7 +231,7 @@ def test_parts_run_one_sequence_each_assemble_into_the_whole_table(models_dir, t
 
 
 def test_a_retrained_model_reruns_the_rows_that_use_it_only(models_dir):
-    from trainer.evaluation.paper_tables import CONVERGE_HYBRID
+    from trainer.evaluation.variants import CONVERGE_HYBRID
 
     models = available_models(models_dir)
     cases = [c for c in load_testset(limit=1) if c.suite == "xyz"][:3]
@@ -276,7 +269,7 @@ def test_a_model_s_digest_key_names_its_stage_table(models_dir, tmp_path):
 
 
 def test_chain_aware_rows_name_the_variant_and_loading_it_reruns_no_other_row(models_dir):
-    from trainer.evaluation.paper_tables import (
+    from trainer.evaluation.variants import (
         CONVERGE_AUTO,
         CONVERGE_AWARE,
         CONVERGE_HYBRID,
@@ -391,7 +384,7 @@ def test_only_loads_just_the_named_models_and_a_name_not_there_is_refused(
         loaded.append(models)
         return make_runner(backend, models, *rest)
 
-    monkeypatch.setattr(paper_tables, "make_runner", recording)
+    monkeypatch.setattr(paper_args, "make_runner", recording)
     out = tmp_path / "yz"
     argv = ["--limit", "1", "--workers", "1", "--steps-per-stage", str(SPS), "--no-progress",
             "--sequences", "zyz", "--rows", "converge"]
@@ -431,15 +424,15 @@ def test_only_loads_just_the_named_models_and_a_name_not_there_is_refused(
 def test_a_model_subset_is_a_mapping_of_the_models_own_directories(models_dir, tmp_path):
     """``--only`` as data: no directory of links; a listed directory without a manifest is
     refused, and every ``ModelSet`` form reads the same manifests."""
-    assert paper_tables.only_models(models_dir, None) == models_dir
-    chosen = paper_tables.only_models(models_dir, "rotate-z, rotate-y")
+    assert paper_args.only_models(models_dir, None) == models_dir
+    chosen = paper_args.only_models(models_dir, "rotate-z, rotate-y")
     assert chosen == {"rotate-z": models_dir / "rotate-z", "rotate-y": models_dir / "rotate-y"}
     assert list(model_dirs(chosen)) == ["rotate-y", "rotate-z"]  # sorted, as a directory's
     whole = available_models(models_dir)
     assert available_models(chosen) == {n: whole[n] for n in ("rotate-y", "rotate-z")}
     with pytest.raises(ValueError, match=r"--only names models under .*rotate-xyz.*rotate-w"):
-        paper_tables.only_models(models_dir, "rotate-y,rotate-w")
+        paper_args.only_models(models_dir, "rotate-y,rotate-w")
     with pytest.raises(ValueError, match="--only names models under"):
-        paper_tables.only_models(models_dir, " , ")
+        paper_args.only_models(models_dir, " , ")
     with pytest.raises(FileNotFoundError, match=r"manifest\.json for rotate-z"):
         available_models({"rotate-z": tmp_path})

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from trainer.evaluation.paper_tables import CONVERGE, E2E_FULL, OPEN, run_paper_tables
+from trainer.evaluation.paper_tables import run_paper_tables
 from trainer.evaluation.runners import InProcessRunner, available_models, make_runner
+from trainer.evaluation.variants import CONVERGE, E2E_FULL, OPEN
 from trainer.policy import save_untrained
 
 try:

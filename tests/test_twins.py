@@ -16,21 +16,11 @@ import pytest
 from process_groups import group_empties, kill_group
 
 from trainer.evaluation.journal import read_rows
-from trainer.evaluation.paper_tables import (
-    CASES,
-    E2E_FULL,
-    E2E_ONE,
-    JOURNAL,
-    OPEN,
-    SPLIT,
-    _row,
-    build_jobs,
-    run_jobs,
-    run_paper_tables,
-)
+from trainer.evaluation.paper_tables import CASES, JOURNAL, build_jobs, run_jobs, run_paper_tables
 from trainer.evaluation.runners import InProcessRunner, Stopped, available_models, run_requests
 from trainer.evaluation.testset import load_testset
 from trainer.evaluation.twins import cut, split_follows
+from trainer.evaluation.variants import E2E_FULL, E2E_ONE, OPEN, SPLIT
 from trainer.stopping import EXIT_STOPPED
 
 SPS = 4
@@ -47,9 +37,8 @@ def test_rows_that_follow_from_their_twins_equal_the_episodes_run(models_dir):
     cases = [c for c in load_testset(limit=1) if c.sequence in ("zyz", "xyx")]
     jobs, _ = build_jobs(cases, [OPEN, SPLIT, E2E_FULL, E2E_ONE], models, SPS)
     runner = InProcessRunner(models_dir)
-    truth = sorted((_row(j, r) for j, r in zip(jobs, runner([j.request for j in jobs]),
-                                                strict=True)),
-                   key=lambda r: (r["variant"], r["case_id"]))
+    truth = sorted((j.row(r) for j, r in zip(jobs, runner([j.request for j in jobs]),
+                                              strict=True)), key=lambda r: r.key)
     sent: list[int] = []
 
     def counting(requests):
@@ -58,8 +47,8 @@ def test_rows_that_follow_from_their_twins_equal_the_episodes_run(models_dir):
 
     rows = run_jobs(jobs, counting, chunk=5, progress=False)
     assert rows == truth  # every field, bit for bit: angles, errors, steps, drops
-    by_key = {(r["variant"], r["case_id"]): r for r in truth}
-    follow = [c for c in cases if split_follows(by_key["open", c.case_id])]
+    by_key = {r.key: r for r in truth}
+    follow = [c for c in cases if split_follows(by_key["open", c.case_id].to_json())]
     n_e2e = sum(j.variant is E2E_ONE for j in jobs)
     assert 0 < len(follow) < len(cases)  # both kinds are in the sample
     assert n_e2e > 0

@@ -10,7 +10,7 @@ import sys
 
 from trainer.backends import BACKENDS
 from trainer.evaluation.budget_curves import add_parser as add_budget_curves
-from trainer.evaluation.paper_tables import add_parser as add_tables
+from trainer.evaluation.paper_args import add_parser as add_tables
 from trainer.evaluation.readme_tables import add_parser as add_readme_tables
 from trainer.evaluation.record_handovers import add_parser as add_handovers
 from trainer.evaluation.robustness import add_parser as add_robustness

@@ -46,7 +46,7 @@ plain z run, so a point on that run's 1M snapshot is charged the run to the fork
 **End to end**: every checkpoint of ``rotate-xyz`` (on the xyz suite) and of
 ``rotate-parallel`` (parallel suite), at its own env steps, run through the same
 executor as one stage with the chain's budget of 3 stages (300 steps), as paper-tables'
-end-to-end rows (``paper_tables.E2E_FULL``).
+end-to-end rows (``variants.E2E_FULL``).
 
 **Cases**: the first ``--limit`` cases of every (suite, sequence, n) cell of the test set
 (``testset.subset``), the same for every point of every method; a sequence that needs a
@@ -57,9 +57,9 @@ full test set has 600/2000/4000 per sequence).
 **How it runs**: each point gets its own runner (``runners.make_runner``: this process,
 a local process pool or Ray actors) given the point's checkpoints by task (task ->
 checkpoint directory, no directory of links), so the executor chains exactly them; jobs
-and rows are ``paper_tables``' (``build_jobs``, ``run_jobs``). Every record's model
-hashes are checked against the point's, so the JSON's hashes are what ran, not what was
-meant to. Every finished episode also goes to ``budget_curves.journal.jsonl`` in
+are ``paper_tables``' (``build_jobs``, ``run_jobs``) and rows ``case_rows.CaseRow``. Every
+record's model hashes are checked against the point's, so the JSON's hashes are what ran,
+not what was meant to. Every finished episode also goes to ``budget_curves.journal.jsonl`` in
 ``--out``, and a later run reuses the ones whose digest matches
 (``trainer.evaluation.journal``), so a run with a new snapshot measures only the points
 that changed (``--fresh``: all of them).
@@ -72,7 +72,7 @@ import itertools
 import json
 import logging
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from fractions import Fraction
@@ -82,8 +82,14 @@ from typing import Any
 from trainer.backends import connect_ray
 from trainer.chain.request import AWARE_TILTED, CHAINED
 from trainer.evaluation import journal
+from trainer.evaluation.case_rows import CaseRow, rows_for
 from trainer.evaluation.lineage import manifest_lineage, spent_env_steps
-from trainer.evaluation.paper_tables import (
+from trainer.evaluation.paper_args import add_run_arguments, check_run_args, parse_sequences
+from trainer.evaluation.paper_tables import build_jobs, run_jobs
+from trainer.evaluation.runners import Runner, Stopped, make_runner
+from trainer.evaluation.table_report import TABLE_TITLE, cell
+from trainer.evaluation.testset import DEFAULT_PATH, PROPER, SUITES, Case, load_testset
+from trainer.evaluation.variants import (
     CONVERGE,
     CONVERGE_AWARE,
     CONVERGE_SPLIT,
@@ -92,17 +98,8 @@ from trainer.evaluation.paper_tables import (
     OPEN_AWARE,
     SPLIT,
     SUITE_E2E_TASK,
-    TABLE_TITLE,
     Variant,
-    add_run_arguments,
-    build_jobs,
-    cell,
-    check_run_args,
-    parse_sequences,
-    run_jobs,
 )
-from trainer.evaluation.runners import Runner, Stopped, make_runner
-from trainer.evaluation.testset import DEFAULT_PATH, PROPER, SUITES, Case, load_testset
 from trainer.files import sha256_file, versions
 from trainer.hand.constants import PRIMITIVE_AXES, TASKS, is_chain_aware
 from trainer.her.run_dir import CANDIDATE, LINEAGE, SNAPSHOTS
@@ -391,14 +388,14 @@ def _cases_for(point: Point, cases: list[Case]) -> list[Case]:
 def measure(point: Point, cases: list[Case], variant: Variant, runner_factory: Callable[..., Any],
             backend: str, workers: int, address: str | None, steps_per_stage: int,
             chunk: int, progress: bool, store: journal.Journal | None = None,
-            done: dict[str, dict[str, Any]] | None = None,
+            done: Mapping[str, Mapping[str, Any]] | None = None,
             stop: Callable[[], bool] | None = None
-            ) -> tuple[list[dict[str, Any]], list[str]]:
+            ) -> tuple[list[CaseRow], list[str]]:
     """Run ``point`` on its cases; (per-case rows, the model hashes its rows name).
 
     The runner loads the point's checkpoints as ``<task> -> checkpoint directory``
     (``runners.ModelSet``), so it holds exactly the point's models; a record naming any
-    other hash is an error. Rows in ``done``
+    other hash is an error. Rows in ``done`` (``Journal.load``'s JSON rows)
     with a job's digest (which covers the point's hashes) are reused, new ones go to
     ``store`` (``paper_tables.run_jobs``).
     """
@@ -424,23 +421,26 @@ def measure(point: Point, cases: list[Case], variant: Variant, runner_factory: C
 
         rows = run_jobs(jobs, checked, parallel, chunk, progress,
                         desc=f"{point.method} @ {point.env_steps / 1e6:g}M",
-                        store=store, done=done, stop=stop)
-    return rows, sorted({h for r in rows for h in r["models"].values()})
+                        store=store, done=rows_for(done or {}, (j.digest for j in jobs)),
+                        stop=stop)
+    return rows, sorted({h for r in rows for h in r.models.values()})
 
 
-def results(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    """suite -> {"all", "1", "2", "3"} -> episodes, success, drops (``paper_tables.cell``)."""
+def results(rows: Sequence[CaseRow]) -> dict[str, dict[str, Any]]:
+    """suite -> {"all", "1", "2", "3"} -> episodes, success, drops (``table_report.cell``)."""
     out = {}
     for suite in SUITES:
-        mine = [r for r in rows if r["suite"] == suite]
+        mine = [r for r in rows if r.suite == suite]
         if mine:
             out[suite] = {"all": cell(mine), **{str(n): cell(
-                [r for r in mine if r["n_rotations"] == n]) for n in (1, 2, 3)}}
+                [r for r in mine if r.n_rotations == n]) for n in (1, 2, 3)}}
     return out
 
 
-def _case(row: dict[str, Any]) -> dict[str, Any]:
-    return {k: row[k] for k in ("case_id", "success", "angle_error", "dropped", "steps")}
+def _case(row: CaseRow) -> dict[str, Any]:
+    """What a point keeps of each of its episodes in ``budget_curves.json``."""
+    return {"case_id": row.case_id, "success": row.success, "angle_error": row.angle_error,
+            "dropped": row.dropped, "steps": row.steps}
 
 
 def _point_doc(point: Point, root: Path) -> dict[str, Any]:
@@ -513,7 +513,7 @@ def run_budget_curves(models_dir: str | Path, out_dir: str | Path, *,
                                 steps_per_stage, chunk, progress, store, done, stop)
             hashes.update(ran)
             entry.update(results=results(rows), measured_sha256=ran,
-                         episodes=len(rows), env_steps_run=sum(r["steps"] for r in rows),
+                         episodes=len(rows), env_steps_run=sum(r.steps for r in rows),
                          cases=[_case(r) for r in rows])
     meta.update(episodes=sum(p["episodes"] for p in doc["points"]),
                 wall_s=round(time.monotonic() - t0, 1))

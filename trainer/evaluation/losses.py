@@ -3,7 +3,7 @@
 A success rate says how often a chain fails, not where; the next improvement needs the
 where. For every chained variant, suite and rotation count of a paper-tables run, the
 sequences are ranked by success and the failed episodes of the best and the worst one
-are classified from their per-case records (``paper_tables._row``) by:
+are classified from their per-case records (``case_rows.CaseRow.to_json``) by:
 
 - **first missed**: the first stage (1-based, in the order the stages ran) whose cube
   ended theta >= 0.1 rad from that *stage's own goal*; "none" when every stage met its
@@ -120,7 +120,7 @@ def _stages(counts: dict[str, int]) -> str:
 def markdown(entries: Sequence[dict[str, Any]], titles: dict[str, str]) -> list[str]:
     """The "Where the chain loses" section of ``paper_tables.md`` (lines; empty if no entry).
 
-    ``titles`` names each suite's table (the paper's, as ``paper_tables`` heads them)."""
+    ``titles`` names each suite's table (the paper's, as ``table_report`` heads them)."""
     if not entries:
         return []
     lines = ["## Where the chain loses", "",

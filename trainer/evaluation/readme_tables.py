@@ -39,7 +39,7 @@ from typing import Any
 
 from trainer.evaluation.held_out import REPORT_SEED_BASE
 from trainer.evaluation.intervals import wilson
-from trainer.evaluation.paper_tables import PAPER, millions, pct
+from trainer.evaluation.table_report import PAPER, millions, pct
 from trainer.files import sha256_file
 from trainer.readout import READOUT
 

@@ -17,7 +17,7 @@ from typing import Any
 
 from trainer.backends import BACKENDS
 from trainer.chain.request import AUTO_TILTED, EpisodeRequest
-from trainer.evaluation.paper_tables import only_models
+from trainer.evaluation.paper_args import only_models
 from trainer.evaluation.runners import ModelSet, available_models, make_runner, run_requests
 from trainer.evaluation.testset import SUITES, generate_testset, subset
 from trainer.files import versions

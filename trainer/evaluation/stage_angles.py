@@ -4,7 +4,7 @@ A primitive's manifest measures it on its own task by |goal angle|, from the tra
 start: it cannot see a primitive that turns one way surer than the other, nor how a turn
 fares when it starts where the last stage left the cube. The chain's own records can:
 every stage of a ``paper-tables`` run is kept with its axis, signed angle and outcome
-(``paper_tables._row``). This tallies them per axis and signed-angle bin and plots them.
+(``case_rows.CaseRow``). This tallies them per axis and signed-angle bin and plots them.
 It is how the old hand-written "other way" rule was found (the shipped rotate-y, chained,
 made turns of 2.9 rad or more 85% of the time labelled negative and 96% positive), before
 the planner read such asymmetries from each model's measured stage table
