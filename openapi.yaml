@@ -857,6 +857,23 @@ components:
           title: Attempt
           description: 'converge''s round this stage ran in (0: the first plan''s; each re-plan starts
             the next); 0 in open loop and end to end.'
+        move:
+          type: string
+          enum:
+          - whole
+          - halves
+          - other_way
+          - out_and_back
+          - hold
+          title: Move
+          description: 'How the planned turn this stage belongs to ran: whole, as two halves, the other
+            way round (two turns summing to 2 pi less its angle), out past its goal and back, or ''hold'':
+            the target held by the last model.'
+        part:
+          type: integer
+          title: Part
+          description: 'Which turn of its move this is: 0, or 1 for the second of two (the two halves
+            of one turn share attempt and angle).'
       type: object
       required:
       - axis
@@ -867,6 +884,8 @@ components:
       - success
       - angle_error
       - attempt
+      - move
+      - part
       title: EpisodeStage
     ErrorBody:
       properties:
@@ -1317,6 +1336,12 @@ components:
           title: Out And Back
           description: How far past its goal (rad) an ``out_and_back`` move turns before it turns back.
           default: 0.5
+        score_holds:
+          type: boolean
+          title: Score Holds
+          description: Whether a plan's last move is scored as reached times held (its table's hold trials,
+            ``StageTable.estimates`` with ``final``).
+          default: false
         unmeasured_success:
           type: number
           maximum: 1.0

@@ -289,6 +289,8 @@ class RulesBody(Strict):
     retry_failed: bool = Field(DEFAULT_RULES.retry_failed,
                                description=_RULE_HELP.get("retry_failed", ""))
     out_and_back: float = _rule_field("out_and_back")
+    score_holds: bool = Field(DEFAULT_RULES.score_holds,
+                              description=_RULE_HELP.get("score_holds", ""))
     unmeasured_success: float = _rule_field("unmeasured_success")
     moves: list[MoveName] = Field(list(DEFAULT_RULES.moves), min_length=1,
                                   max_length=len(MOVES),
@@ -394,6 +396,13 @@ class EpisodeStage(BaseModel):
     attempt: int = Field(description="converge's round this stage ran in (0: the first "
                                      "plan's; each re-plan starts the next); 0 in open loop "
                                      "and end to end.")
+    move: Literal["whole", "halves", "other_way", "out_and_back", "hold"] = Field(
+        description="How the planned turn this stage belongs to ran: whole, as two halves, "
+                    "the other way round (two turns summing to 2 pi less its angle), out "
+                    "past its goal and back, or 'hold': the target held by the last model.")
+    part: int = Field(description="Which turn of its move this is: 0, or 1 for the second "
+                                  "of two (the two halves of one turn share attempt and "
+                                  "angle).")
 
 
 class Trajectory(BaseModel):

@@ -27,15 +27,19 @@ def flat(p: float) -> Rate:
     return lambda ctx, tip, angle: p
 
 
-def table(axes: str, rate: Rate, sha: str = "0" * 64, name: str = "model") -> StageTable:
-    """A table of every cell about each axis in ``axes`` ("z", or "xy")."""
+def table(axes: str, rate: Rate, sha: str = "0" * 64, name: str = "model",
+          hold: Rate | None = None) -> StageTable:
+    """A table of every cell about each axis in ``axes`` ("z", or "xy"); with ``hold``,
+    every successful stage of a hand-over cell was a hold trial, held at that rate."""
     cells = {}
     for axis, ctx in ((a, c) for a in axes for c in CONTEXTS):
         for tip in range(N_TIPPED):
             for ang in range(N_ANGLE):
                 mid = (SIGNED_EDGES[ang] + SIGNED_EDGES[ang + 1]) / 2
                 ok = round(rate(ctx, tip, mid) * N_MEASURED)
-                cells[(axis, ctx, tip, ang)] = Counts(N_MEASURED, ok, 0, 0.0)
+                trials = ok if hold is not None and ctx == CONTEXTS[1] else 0
+                held = round(hold(ctx, tip, mid) * trials) if hold is not None else 0
+                cells[(axis, ctx, tip, ang)] = Counts(N_MEASURED, ok, 0, 0.0, trials, held)
     out = StageTable(name, sha, cells)
     out.digest = table_digest(out.rows())
     return out

@@ -168,13 +168,13 @@ def test_the_driver_batches_each_step_by_policy_and_keeps_the_order():
 
 # ------------------------------------------------------------ measured tables
 def _measured(tmp_path, name: str, task: str, axis: str | None, rate, table_axis=None,
-              sha: str = "0" * 64) -> Stub:
-    """A model whose folder holds a stage table of ``rate`` for its weights."""
+              sha: str = "0" * 64, hold=None) -> Stub:
+    """A model whose folder holds a stage table of ``rate`` (and ``hold``) for its weights."""
     from trainer.chain.stage_table import write_stage_table
 
     folder = tmp_path / name
     folder.mkdir()
-    write_stage_table(folder, table(table_axis or axis, rate, sha, name))
+    write_stage_table(folder, table(table_axis or axis, rate, sha, name, hold))
     return Stub(name, task, axis, path=folder)
 
 
@@ -205,6 +205,92 @@ def test_a_stage_table_round_trips_and_is_read_only_for_its_own_weights(tmp_path
     (tmp_path / "stage_table.json").write_text(json.dumps(doc))
     with pytest.raises(StageTableError, match="other bin edges"):
         load_stage_table(tmp_path, "a" * 64)
+
+
+def test_hold_trials_make_a_final_stage_reach_and_then_hold(tmp_path):
+    """A final stage is predicted as reached times held; a table without hold trials (format
+    1) predicts it as any other, and keeps the digest it had."""
+    from trainer.chain.stage_table import (
+        StageTableError,
+        angle_bin,
+        load_stage_table,
+        parse_stage_table,
+        table_digest,
+        tally,
+        write_stage_table,
+    )
+
+    rows = [{"axis": "z", "context": "handover", "tipped": 1.2, "angle": 1.0, "success": ok,
+             "dropped": False, "angle_error": 0.05, "held": held}
+            for ok, held in [(True, True)] * 30 + [(True, False)] * 30 + [(False, None)] * 20]
+    rows += [{"axis": "z", "context": "first", "tipped": 0.1, "angle": 1.0, "success": True,
+              "dropped": False, "angle_error": 0.05, "held": None}] * 40
+    measured = tally(rows, "rotate-z", "a" * 64)
+    cell = measured.cells[("z", "handover", 1, angle_bin(1.0))]
+    assert (cell.stages, cell.succeeded, cell.hold_trials, cell.held) == (80, 60, 60, 30)
+    k = DEFAULT_RULES.prior_strength
+    reach = measured.success("z", "handover", 1.2, 1.0, k)
+    final = measured.success("z", "handover", 1.2, 1.0, k, final=True)
+    assert reach == pytest.approx(0.75, abs=0.03)
+    assert final == pytest.approx(reach * 0.5, abs=0.03)  # half the reached ones held
+    # the first stages held nothing on: their hold rate is the hand-overs' (pooled)
+    first = measured.success("z", "first", 0.1, 1.0, k, final=True)
+    assert first < measured.success("z", "first", 0.1, 1.0, k)
+    write_stage_table(tmp_path, measured)
+    back = load_stage_table(tmp_path, "a" * 64)
+    assert back is not None and back.digest == measured.digest
+    assert {key: (c.stages, c.succeeded, c.hold_trials, c.held) for key, c in back.cells.items()} \
+        == {key: (c.stages, c.succeeded, c.hold_trials, c.held)
+            for key, c in measured.cells.items()}
+    # format 1: no hold counts; final reads as any stage, and the digest is the old one
+    old = [{k2: v for k2, v in r.items() if k2 != "held"} for r in rows]
+    v1 = tally(old, "rotate-z", "a" * 64)
+    assert v1.success("z", "handover", 1.2, 1.0, k, final=True) == \
+        v1.success("z", "handover", 1.2, 1.0, k)
+    doc = v1.document()
+    doc["format"] = 1
+    for r in doc["cells"]:
+        del r["hold_trials"], r["held"]
+    assert parse_stage_table(doc).digest == v1.digest == table_digest(doc["cells"])
+    doc["cells"][0].update(hold_trials=1, held=2)
+    with pytest.raises(StageTableError, match="more outcomes"):
+        parse_stage_table(doc)
+
+
+def test_with_score_holds_a_plan_ends_on_the_model_that_holds_the_target(tmp_path):
+    """Two z models reach alike; the one that holds is the last move's, and a sequence whose
+    last stage cannot hold ranks below one whose last stage can. The default rules score
+    no holds (measured worse on the dev set): then only reaching counts."""
+    holding = DEFAULT_RULES.__class__(score_holds=True)
+    reach = flat(0.95)
+    models = {"rotate-z": _measured(tmp_path, "rotate-z", "rotate-z", "z", reach,
+                                    hold=flat(0.5)),
+              "rotate-z-tilted": _measured(tmp_path, "rotate-z-tilted", "rotate-z-tilted",
+                                           "z", reach, hold=flat(0.99))}
+    p = Planner(select_primitives(models), tilted=select_tilted(models))
+    stage = _turn("z", 1.0)
+    assert p.primitive(stage, IDENTITY, "aware", handover=True).name == "rotate-z"  # a tie
+    assert p.primitive(stage, IDENTITY, "aware", handover=True, rules=holding,
+                       final=True).name == "rotate-z-tilted"
+    assert p.primitive(stage, IDENTITY, "aware", handover=True, final=True).name == "rotate-z"
+    # y reaches surer than z but cannot hold: without holds y-z-y wins (0.97 * 0.95 * 0.97
+    # against 0.95 * 0.97 * 0.95); with them z-y-z, which ends on the z that holds
+    holds = {"y": _measured(tmp_path, "rotate-y", "rotate-y", "y", flat(0.97), hold=flat(0.4)),
+             "z": _measured(tmp_path, "z-holds", "rotate-z", "z", flat(0.95), hold=flat(0.99))}
+    q = Planner(holds)
+    target = quat_mul(quat_from_axis_angle("z", 0.7),
+                      quat_mul(quat_from_axis_angle("y", 0.9), quat_from_axis_angle("z", 0.6)))
+    pair = ("yzy", "zyz")
+    plans = {s: decompose(target, IDENTITY, s).stages for s in pair}
+    assert [st.axis for st in plans["zyz"]] == ["z", "y", "z"]
+    assert [st.axis for st in plans["yzy"]] == ["y", "z", "y"]
+    assert all(abs(st.angle) >= 0.25 for st in plans["yzy"])
+    scores = {s: q.score(plans[s], IDENTITY, False, rules=holding) for s in pair}
+    assert scores["zyz"] == pytest.approx(0.95 * 0.97 * 0.95 * 0.99, abs=0.01)
+    assert scores["yzy"] == pytest.approx(0.97 * 0.95 * 0.97 * 0.4, abs=0.01)
+    assert q.measured_rule(rules=holding)(target, IDENTITY, pair) == "zyz"
+    assert q.measured_rule()(target, IDENTITY, pair) == "yzy"
+    assert q.score(plans["yzy"], IDENTITY, False) == pytest.approx(0.97 * 0.95 * 0.97, abs=0.01)
 
 
 def test_the_likeliest_model_runs_a_stage_and_plain_wins_ties(tmp_path):
@@ -290,6 +376,9 @@ def test_a_turn_is_halved_where_the_table_makes_two_halves_likelier(tmp_path):
     assert p.moves(first, start) == (first,)  # 1.4 rad: one turn is the likeliest already
     even = Planner({"z": _measured(tmp_path, "even", "rotate-z", "z", flat(0.95))})
     assert even.moves(turn, start) == (turn,)  # a flat table never halves
+    # halves under min_stage_angle would score as done (1.0 against 0.95): never offered
+    small = _turn("z", 1.8 * DEFAULT_RULES.min_stage_angle, start)
+    assert even.moves(small, start) == (small,)
 
 
 def test_a_turn_one_sign_of_which_is_unsure_runs_the_other_way_round(tmp_path):

@@ -55,6 +55,8 @@ the AVX-512 answers: the difference is not torch's dispatch alone), so AVX2 mach
 this test until one re-records it: ``print(_answers_hash(tmp_path))`` there, twice."""
 
 READOUT_FIELDS = ("readout", "held_steps", "paper_success")
+STAGE_FIELDS = ("move", "part")
+"""Stage fields added after the hash (the move a stage belongs to: tests/test_chain.py)."""
 """What the strict read-out (#36) added to every ``/episode`` answer, left out of the hash:
 with them out, the hash recorded before it still holds, so the read-out changed no
 trajectory, stage or ``success`` of these episodes (their budgets are too short to hold a
@@ -116,6 +118,9 @@ def _answers(models_dir: Path, episodes: list[dict[str, Any]],
                 answer.pop("recomposition_error", None)  # /decompose's: see the docstring
                 for name in READOUT_FIELDS:  # added after the hash: tests/test_readout.py
                     answer.pop(name, None)
+                for stage in answer["stages"] if path == "/episode" else []:
+                    for name in STAGE_FIELDS:
+                        stage.pop(name)
                 out.append(answer)
     return out
 

@@ -576,6 +576,7 @@ def test_converge_halves_a_turn_its_primitive_is_measured_to_make_better_in_halv
     assert whole.axis == "z" and abs(whole.angle) > 2.7
     first, second = rec.stages[:2]
     assert first.axis == second.axis == "z" and first.attempt == second.attempt == 0
+    assert (first.move, first.part, second.move, second.part) == ("halves", 0, "halves", 1)
     assert first.angle == pytest.approx(whole.angle / 2)
     assert angle_between(np.array(first.goal), np.array(rec.initial)) == pytest.approx(
         abs(whole.angle) / 2)
@@ -584,6 +585,9 @@ def test_converge_halves_a_turn_its_primitive_is_measured_to_make_better_in_halv
     assert second.goal == rec.target and angle_between(whole.goal, rec.target) < 1e-9
     # open loop is the paper's chain: it never halves; unmeasured primitives never do
     assert measured.run(replace(req, mode="open_loop")).stages[0].angle == whole.angle
+    assert {(st.move, st.part) for st in measured.run(replace(req, mode="open_loop")).stages} \
+        == {("whole", 0)}
+    assert all(st.move == "hold" for st in rec.stages[2:] if st.angle == 0.0)
     assert Executor(models).run(req).stages[0].angle == pytest.approx(whole.angle)
 
 
@@ -593,8 +597,10 @@ def test_converge_keeps_off_the_cell_a_move_just_failed_in(models):
     from trainer.chain.stage_table import angle_bin
 
     ex = Executor(models)
+    # seed 4: from where its first stage leaves the cube, the likeliest re-plan turns about z
+    # again in the same bin, so only the rule decides whether it may
     body = dict(rotation=quat_from_axis_angle("z", 0.7), sequence="zxz", steps_per_stage=SPS,
-                seed=3, mode="converge", budget=4 * SPS, tilted_stages="plain")
+                seed=4, mode="converge", budget=4 * SPS, tilted_stages="plain")
 
     def first_two(rules):
         rec = ex.run(EpisodeRequest(**body, rules=rules))

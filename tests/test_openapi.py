@@ -45,3 +45,21 @@ def test_the_episode_schema_names_the_modes_and_records_the_executor_runs():
     fields = EpisodeBody.model_fields
     assert get_args(fields["mode"].annotation) == MODES
     assert get_args(fields["record"].annotation) == RECORDS
+
+
+def test_a_stage_reply_is_the_executor_record_and_the_client_types_it_alike():
+    """The service's stage, the trainer's record and the light client's TypedDict name the
+    same fields (the client cannot import either, so this is where they are kept equal)."""
+    from dataclasses import fields as dataclass_fields
+    from typing import get_args, get_type_hints
+
+    from davenport_client import EpisodeResult, StageResult
+    from service.schemas import EpisodeResponse, EpisodeStage
+    from trainer.chain.request import StageRecord
+    from trainer.chain.rules import MOVES
+
+    stage = list(EpisodeStage.model_fields)
+    assert stage == [f.name for f in dataclass_fields(StageRecord)]
+    assert sorted(get_type_hints(StageResult)) == sorted(stage)
+    assert get_args(EpisodeStage.model_fields["move"].annotation) == (*MOVES, "hold")
+    assert sorted(get_type_hints(EpisodeResult)) == sorted(EpisodeResponse.model_fields)

@@ -20,7 +20,13 @@ from trainer.chain.stage_table import (
     tipped_bin,
 )
 from trainer.cli import main
-from trainer.evaluation.stage_tables import SEED_BASE, draw_probe, measurable
+from trainer.evaluation.stage_tables import (
+    PROTOCOL,
+    SEED_BASE,
+    STAGES_PER_PROBE,
+    draw_probe,
+    measurable,
+)
 from trainer.policy import read_manifest
 
 PROBES = 6
@@ -72,6 +78,12 @@ def test_stage_table_measures_probes_writes_tables_and_resumes(models, tmp_path,
         probe = draw_probe(r["probe"], {"rotate-x": "x", "rotate-z": "z"},
                            DEFAULT_RULES.min_stage_angle)
         assert (r["model"], r["axis"], r["angle"]) == probe.stages[r["stage"]]
+        assert r["protocol"] == PROTOCOL
+        # only a probe's last stage, once it succeeded, is held on
+        if r["success"] and r["stage"] == STAGES_PER_PROBE - 1:
+            assert isinstance(r["held"], bool)
+        else:
+            assert r["held"] is None
     first = [r for r in rows if r["stage"] == 0]
     assert len(first) == PROBES and all(r["tipped"] < 0.3 for r in first)  # settled, upright
     for name, axis in (("rotate-x", "x"), ("rotate-z", "z")):
@@ -97,6 +109,15 @@ def test_stage_table_measures_probes_writes_tables_and_resumes(models, tmp_path,
     for n, text in tables.items():
         assert json.loads((models / n / TABLE_FILE).read_text())["digest"] == \
             json.loads(text)["digest"]
+    # rows of another probe protocol are measured again, not reused
+    (out / "stage_probes.jsonl").write_text("".join(
+        json.dumps({**json.loads(line), "protocol": PROTOCOL - 1}) + "\n"
+        for line in journal.splitlines()))
+    assert main(argv) == 0
+    again = (out / "stage_probes.jsonl").read_text().splitlines()
+    assert len(again) == 2 * len(journal.splitlines())
+    assert [json.loads(x) for x in again[len(journal.splitlines()):]] == \
+        [json.loads(x) for x in journal.splitlines()]  # the same probes, measured alike
     # another model's weights: its journal rows are not this model's
     assert load_stage_table(models / "rotate-x", "0" * 64) is None
 

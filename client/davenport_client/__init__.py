@@ -82,6 +82,10 @@ class StageResult(TypedDict):
     success: bool
     angle_error: float
     attempt: int
+    move: str
+    """"whole", "halves", "other_way", "out_and_back" or "hold"."""
+    part: int
+    """0, or 1 for the second turn of a two-turn move."""
 
 
 class EpisodeResult(TypedDict):
@@ -100,6 +104,9 @@ class EpisodeResult(TypedDict):
     stages: list[StageResult]
     trajectory: dict[str, list[list[float]]] | None
     models: dict[str, str]
+    reason: str | None
+    """Why a converge episode stopped early (a re-plan needed a stage no loaded primitive
+    runs); None when it ran its course."""
     elapsed_s: float
 
 

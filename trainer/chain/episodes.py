@@ -183,16 +183,19 @@ class Run:
         return steps, False, obs
 
     def planned_stage(self, planner: Planner, stage: Stage, steps: int, obs: np.ndarray,
-                      attempt: int, hold: int | None = None
+                      attempt: int, hold: int | None = None, final: bool = False,
+                      move: str = "whole", part: int = 0
                       ) -> Generator[StepRequest, np.ndarray, tuple[int, bool, np.ndarray]]:
-        """One planned stage on the primitive the planner picks for the cube's pose and for
-        whether a stage ran before it (a hand-over), recorded."""
+        """One planned stage on the primitive the planner picks for the cube's pose, for
+        whether a stage ran before it (a hand-over) and for whether it is the plan's last
+        move (``final``: the one that must hold the target), recorded as turn ``part`` of
+        its ``move``."""
         policy = planner.primitive(stage, self.env.cube_pose()[3:], self.tilted,
                                    handover=bool(self.records), rules=self.rules,
-                                   failed=self.avoid)
+                                   failed=self.avoid, final=final)
         goal = np.asarray(stage.goal, np.float64)
         used, dropped, obs = yield from self.stage(policy, goal, steps, obs, hold)
-        self.finish(policy, stage.axis, stage.angle, goal, used, attempt)
+        self.finish(policy, stage.axis, stage.angle, goal, used, attempt, move, part)
         if self.records[-1].success:
             self.failed.clear()
         else:
@@ -207,12 +210,13 @@ class Run:
         return frozenset(self.failed)
 
     def finish(self, policy: Policy, axis: str | None, angle: float, goal: np.ndarray,
-               steps: int, attempt: int) -> None:
+               steps: int, attempt: int, move: str = "whole", part: int = 0) -> None:
         """Record a stage that just ended: its error to its own goal, read now."""
         err = float(angle_between(self.env.cube_pose()[3:], goal))
         self.used[policy.name] = policy.sha256
         self.records.append(StageRecord(axis, float(angle), as_tuple(goal), policy.name, steps,
-                                        bool(err < SUCCESS_THRESHOLD), err, attempt))
+                                        bool(err < SUCCESS_THRESHOLD), err, attempt, move,
+                                        part))
 
 
 def end_to_end(run: Run, policy: Policy, target: np.ndarray, start: np.ndarray,
@@ -227,8 +231,9 @@ def open_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarra
               start: np.ndarray, obs: np.ndarray) -> Steps:
     """The plan from the settled start, every stage its whole ``steps_per_stage``."""
     sequence, stages = planner.plan(target, start, req, tilted=run.tilted)
-    for stage in stages:
-        _, dropped, obs = yield from run.planned_stage(planner, stage, req.steps_per_stage, obs, 0)
+    for k, stage in enumerate(stages):
+        _, dropped, obs = yield from run.planned_stage(planner, stage, req.steps_per_stage, obs,
+                                                       0, final=k + 1 == len(stages))
         if dropped:
             return sequence, True, None
     return sequence, False, None
@@ -286,20 +291,23 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
             if last_move is None:
                 break
             moves: Sequence[Stage] = [replace(last_move, angle=0.0, goal=as_tuple(target))]
+            kind = "hold"
         else:
-            moves = planner.moves(plan[0], run.env.cube_pose()[3:], run.tilted,
-                                  handover=bool(run.records), rules=rules, failed=run.avoid)
+            _, kind, moves = planner.best_moves(plan[0], run.env.cube_pose()[3:],
+                                                bool(run.records), run.tilted, rules,
+                                                run.avoid, final=len(plan) == 1)
         for i, move in enumerate(moves):
             if budget <= 0:
                 break
-            if not hold and len(plan) == 1 and i == len(moves) - 1:
+            final = hold or (len(plan) == 1 and i == len(moves) - 1)
+            if final and not hold:
                 # the plan's last move: aimed at the target itself, it runs until the target
                 # has held (or it stalls), not 3 steps within the bar of a goal that is
                 # itself off the target by the stages too small to run
                 move = replace(move, goal=as_tuple(target))
             steps, dropped, obs = yield from run.planned_stage(
                 planner, move, min(req.steps_per_stage, budget), obs, attempt,
-                rules.stage_hold_steps)
+                rules.stage_hold_steps, final=final, move=kind, part=i)
             budget -= steps
             last_move = move
             if dropped:

@@ -17,6 +17,10 @@ never from a rule written for one set of weights:
   successes multiply highest, each stage scored from the start the one before hands it
   (``Planner.score``, ``Planner.measured_rule``).
 
+With ``rules.score_holds`` a plan's last move is scored, and its model chosen, as the
+read-out will judge it: it must reach the target and then hold it (``final``: the table's
+success times its hold rate). Off by default: measured on the dev set, it did worse.
+
 Where a table says nothing (a model without one for these weights), a stage is predicted
 ``rules.unmeasured_success``, so unmeasured plans rank by their stage count alone. What no
 table can decide (hold steps, the stall cut, how sparse cells are read) is the frozen
@@ -280,9 +284,10 @@ class Planner:
         return self._tables[key]
 
     def _success(self, policy: Policy, axis: str, ctx: int, tip: int, ang: int,
-                 rules: ChainRules) -> float:
+                 rules: ChainRules, final: bool = False) -> float:
+        """``policy``'s predicted success in a cell (``final``: reached, then held)."""
         table = self.table(policy)
-        est = None if table is None else table.estimates(axis, rules.prior_strength)
+        est = None if table is None else table.estimates(axis, rules.prior_strength, final)
         return rules.unmeasured_success if est is None else float(est[ctx, tip, ang])
 
     def candidates_for(self, axis: str, tilted: Policy | str) -> list[Policy]:
@@ -304,32 +309,34 @@ class Planner:
 
     def choose(self, axis: str, angle: float, start: np.ndarray, context: str,
                tilted: Policy | str = AUTO_TILTED, rules: ChainRules = DEFAULT_RULES,
-               failed: Failed = NONE_FAILED) -> tuple[Policy, float]:
+               failed: Failed = NONE_FAILED, final: bool = False) -> tuple[Policy, float]:
         """The model that runs a stage about ``axis`` of ``angle`` from ``start``, and its
         predicted success: a request's named ``tilted_stages`` model for a stage that
         ``starts_tilted``, else the likeliest of ``candidates_for`` (ties: the earlier),
-        none in a cell of ``failed`` (then the plain primitive, predicted 0)."""
+        none in a cell of ``failed`` (then the plain primitive, predicted 0). ``final``:
+        the plan's last move, which must also hold the target (``StageTable.estimates``)."""
         q: Q = tuple(float(v) for v in start)  # type: ignore[assignment]
         return self._choose(axis, angle, CONTEXTS.index(context), _tipped(q), tilted, rules,
-                            failed)
+                            failed, final)
 
     def _choose(self, axis: str, angle: float, ctx: int, tipped_now: float,
-                tilted: Policy | str, rules: ChainRules, failed: Failed = NONE_FAILED
-                ) -> tuple[Policy, float]:
+                tilted: Policy | str, rules: ChainRules, failed: Failed = NONE_FAILED,
+                final: bool = False) -> tuple[Policy, float]:
         tip, ang = tipped_bin(tipped_now), angle_bin(angle)
+        final = final and rules.score_holds  # what the answer depends on (the cache's key)
         if not isinstance(tilted, str) and tipped_now >= TIPPED_EDGES[0]:
-            p = self._success(tilted, axis, ctx, tip, ang, rules)
+            p = self._success(tilted, axis, ctx, tip, ang, rules, final)
             return tilted, 0.0 if (axis, tilted.name, ang) in failed else p
         # A plan's score asks the same few cells again and again: remember each answer
         # (bounded: the key holds only what a cell's answer depends on).
         key = (axis, ctx, tip, ang, tilted if isinstance(tilted, str) else id(tilted),
-               rules.prior_strength, rules.unmeasured_success, failed)
+               rules.prior_strength, rules.unmeasured_success, failed, final)
         hit = self._chosen.get(key)
         if hit is not None:
             return hit
         best: tuple[Policy, float] | None = None
         for policy in self.candidates_for(axis, tilted):
-            p = self._success(policy, axis, ctx, tip, ang, rules)
+            p = self._success(policy, axis, ctx, tip, ang, rules, final)
             if (axis, policy.name, ang) in failed:
                 p = 0.0
             if best is None or p > best[1]:
@@ -343,24 +350,31 @@ class Planner:
     # ------------------------------------------------------------ scoring
     def _best_option(self, axis: str, vector: tuple[float, float, float], angle: float,
                      start: Q, handover: bool, tilted: Policy | str, rules: ChainRules,
-                     failed: Failed = NONE_FAILED) -> tuple[float, str]:
+                     failed: Failed = NONE_FAILED, final: bool = False) -> tuple[float, str]:
         """The likeliest way to turn ``angle`` about ``axis`` from ``start``: (its predicted
         success, its kind). Whole unless another way is likelier by ``rules.move_margin``;
         of those, the likeliest, then the least turning (time and drops grow with it), then
-        the first listed (``move_angles``)."""
+        the first listed (``move_angles``). ``final``: the stage is the plan's last, so its
+        last move is scored as one that must hold the target. A way with a turn under
+        ``rules.min_stage_angle`` is not offered: such a turn still runs (a move's turns all
+        do) but would score as done, so halving a 0.09 rad correction scored 1.0 (dev set:
+        corrections then ran as two 0.045 rad halves, the second stalling)."""
         best: tuple[float, float, str] | None = None
         whole = 0.0
         first_ctx = CONTEXTS.index(HANDOVER if handover else FIRST)
         later_ctx = CONTEXTS.index(HANDOVER)
         start_tip = _tipped(start)
         for kind, angles in move_angles(angle, rules):
+            if kind != "whole" and min(abs(a) for a in angles) < rules.min_stage_angle:
+                continue
             p, q, tip = 1.0, start, start_tip
             for k, a in enumerate(angles):
                 if k:
                     tip = _tipped(q)
                 if abs(a) >= rules.min_stage_angle:
                     p *= self._choose(axis, a, first_ctx if k == 0 else later_ctx, tip,
-                                      tilted, rules, failed)[1]
+                                      tilted, rules, failed,
+                                      final and k + 1 == len(angles))[1]
                 if k + 1 < len(angles):
                     q = _turned(vector, a, q)
             turning = sum(abs(a) for a in angles)
@@ -375,14 +389,15 @@ class Planner:
         return best[0], best[2]
 
     def best_moves(self, stage: Stage, current: np.ndarray, handover: bool,
-                   tilted: Policy | str, rules: ChainRules, failed: Failed = NONE_FAILED
-                   ) -> tuple[float, tuple[Stage, ...]]:
-        """The likeliest way to run ``stage`` from ``current`` (``_best_option``), as stages:
-        each move's goal from where the one before aims, the last one the stage's own."""
+                   tilted: Policy | str, rules: ChainRules, failed: Failed = NONE_FAILED,
+                   final: bool = False) -> tuple[float, str, tuple[Stage, ...]]:
+        """The likeliest way to run ``stage`` from ``current`` (``_best_option``): its
+        predicted success, its kind (``rules.MOVES``) and its stages, each move's goal from
+        where the one before aims, the last one the stage's own."""
         q: Q = tuple(float(v) for v in current)  # type: ignore[assignment]
         p, kind = self._best_option(stage.axis, stage.axis_vector, stage.angle, q, handover,
-                                    tilted, rules, failed)
-        return p, as_moves(kind, stage, current, rules)
+                                    tilted, rules, failed, final)
+        return p, kind, as_moves(kind, stage, current, rules)
 
     def score(self, stages: Sequence[Stage], current: np.ndarray, handover: bool,
               tilted: Policy | str = AUTO_TILTED, rules: ChainRules = DEFAULT_RULES) -> float:
@@ -398,14 +413,18 @@ class Planner:
                     failed: Failed = NONE_FAILED) -> float:
         """``score`` of a plan given as (axis, axis vector, angle) turns from ``current``
         (``decompose.stage_turns``), each stage's start turned in plain floats; its first
-        stage's moves keep off the cells that just ``failed``."""
+        stage's moves keep off the cells that just ``failed``; its last stage that runs is
+        scored as the one that must hold the target."""
         p, start = 1.0, current
+        last = max((k for k, t in enumerate(turns) if abs(t[2]) >= rules.min_stage_angle),
+                   default=-1)
         for k, (axis, vector, angle) in enumerate(turns):
             if abs(angle) >= rules.min_stage_angle:
                 if axis not in self.primitives:
                     return 0.0
                 p *= self._best_option(axis, vector, angle, start, handover or k > 0, tilted,
-                                       rules, failed if k == 0 else NONE_FAILED)[0]
+                                       rules, failed if k == 0 else NONE_FAILED,
+                                       k == last)[0]
             if k + 1 < len(turns):
                 start = _turned(vector, angle, start)
         return p
@@ -502,22 +521,25 @@ class Planner:
 
     def moves(self, stage: Stage, current: np.ndarray, tilted: Policy | str = AUTO_TILTED,
               handover: bool = False, rules: ChainRules = DEFAULT_RULES,
-              failed: Failed = NONE_FAILED) -> tuple[Stage, ...]:
+              failed: Failed = NONE_FAILED, final: bool = False) -> tuple[Stage, ...]:
         """``stage`` as ``converge`` runs it from ``current``: the likeliest of its move
-        options (``best_moves``). All of a stage's moves run before the next re-plan:
-        re-planned half way, a route through another sequence took over and the cube was
-        dropped on four of five three-rotation goals lost that way."""
-        return self.best_moves(stage, current, handover, tilted, rules, failed)[1]
+        options (``best_moves``; ``final``: the plan's last stage). All of a stage's moves
+        run before the next re-plan: re-planned half way, a route through another sequence
+        took over and the cube was dropped on four of five three-rotation goals lost that
+        way."""
+        return self.best_moves(stage, current, handover, tilted, rules, failed, final)[2]
 
     def primitive(self, stage: Stage, current: np.ndarray | None = None,
                   tilted: Policy | str = AUTO_TILTED, handover: bool = False,
-                  rules: ChainRules = DEFAULT_RULES, failed: Failed = NONE_FAILED) -> Policy:
+                  rules: ChainRules = DEFAULT_RULES, failed: Failed = NONE_FAILED,
+                  final: bool = False) -> Policy:
         """The model that runs ``stage`` from the cube's ``current`` orientation (``choose``;
         without ``current``, the axis's plain primitive). ``handover`` says the stage is
-        not the episode's first: it starts where the last stage left the hand."""
+        not the episode's first: it starts where the last stage left the hand; ``final``
+        that it is the plan's last move, the one that must hold the target."""
         if current is None:
             return self.candidates_for(stage.axis, PLAIN_TILTED)[0]
         context = HANDOVER if handover else FIRST
         return self.choose(stage.axis, stage.angle, np.asarray(current, np.float64), context,
-                           tilted, rules, failed)[0]
+                           tilted, rules, failed, final)[0]
 

@@ -185,6 +185,12 @@ class StageRecord:
     attempt: int
     """``converge``'s round this stage ran in (0: the first plan's; each re-plan, or hold
     of the target, starts the next); 0 in open loop and end to end."""
+    move: str = "whole"
+    """How the planned stage this belongs to ran (``rules.MOVES``: "whole", "halves",
+    "other_way", "out_and_back"), or "hold": the target held by the last move's model."""
+    part: int = 0
+    """Which of its move's turns this is (0, or 1 for the second of two): the two halves
+    of one turn share an attempt and a planned angle, and this tells them apart."""
 
 
 @dataclass

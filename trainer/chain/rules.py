@@ -73,6 +73,12 @@ class ChainRules:
     likeliest. Cleared by the next move that succeeds."""
     out_and_back: float = 0.5
     """How far past its goal (rad) an ``out_and_back`` move turns before it turns back."""
+    score_holds: bool = False
+    """Whether a plan's last move is scored as reached times held (its table's hold trials,
+    ``StageTable.estimates`` with ``final``). Off: on the dev set's 100 uniform goals z-y-z
+    made 94 with it against 97 without, on the same tables; the hold rate is read by the
+    move's angle bin, where small turns hold best, so it made corrections run as halves
+    whose second half then stalled (docs/results.md, "Hold trials")."""
     moves: tuple[str, ...] = MOVES
     """The move kinds the planner may choose among (``MOVES``); "whole" is always one."""
     unmeasured_success: float = 0.5
@@ -94,9 +100,10 @@ class ChainRules:
             if not ok:
                 raise RequestError(f"rules.{name}", f"rules.{name} must be {what}, "
                                                     f"got {value!r}")
-        if not isinstance(self.retry_failed, bool):
-            raise RequestError("rules.retry_failed", f"rules.retry_failed must be true or "
-                                                     f"false, got {self.retry_failed!r}")
+        for name in ("retry_failed", "score_holds"):
+            if not isinstance(getattr(self, name), bool):
+                raise RequestError(f"rules.{name}", f"rules.{name} must be true or false, "
+                                                    f"got {getattr(self, name)!r}")
         if not isinstance(self.moves, tuple) or "whole" not in self.moves \
                 or not set(self.moves) <= set(MOVES) or len(set(self.moves)) != len(self.moves):
             raise RequestError("rules.moves", f"rules.moves must list distinct moves of "

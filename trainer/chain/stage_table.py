@@ -20,6 +20,15 @@ Each cell counts stages, successes (the stage's goal within the success bar and 
 the rules' ``stage_hold_steps``, undropped, within the stage budget), drops and the summed
 final error. Sparse cells are read through their coarser cells (``StageTable.success``).
 
+A plan's last stage must do more than reach its goal: the read-out (``trainer.readout``)
+wants the target held ``HOLD_STEPS`` undropped, by the model that reached it. Reaching and
+holding are different skills (on the dev set's uniform goals, six of the nine episodes
+``auto`` lost had reached the target and then let the cube drift off or fall while
+holding it), so a cell also counts its hold trials: stages that succeeded and were then
+held on, and how many of them held the read-out's ``HOLD_STEPS`` (``hold_trials``,
+``held``). A final stage's prediction is the stage's success times its hold rate
+(``StageTable.estimates`` with ``final``).
+
 The file is ``stage_table.json`` beside the model's manifest, keyed by the weights' sha256:
 a table of other weights is not read (``load_stage_table``).
 """
@@ -38,7 +47,9 @@ from typing import Any
 import numpy as np
 
 TABLE_FILE = "stage_table.json"
-TABLE_FORMAT = 1
+TABLE_FORMAT = 2
+READ_FORMATS = (1, 2)
+"""Formats read: 1 has no hold trials (its final stages are predicted as its others)."""
 CONTEXTS = ("first", "handover")
 FIRST, HANDOVER = CONTEXTS
 ANGLE_EDGES = (0.25, 0.8, 1.4, 1.8, 2.4)
@@ -84,12 +95,18 @@ class Counts:
     succeeded: int = 0
     dropped: int = 0
     error_sum: float = 0.0
+    hold_trials: int = 0
+    """Successful stages then held on towards the same goal (a probe's last stage)."""
+    held: int = 0
+    """Of ``hold_trials``, those that held ``HOLD_STEPS``, undropped."""
 
     def add(self, other: Counts) -> None:
         self.stages += other.stages
         self.succeeded += other.succeeded
         self.dropped += other.dropped
         self.error_sum += other.error_sum
+        self.hold_trials += other.hold_trials
+        self.held += other.held
 
 
 CellKey = tuple[str, str, int, int]
@@ -98,6 +115,16 @@ CellKey = tuple[str, str, int, int]
 
 def _shrunk(counts: np.ndarray, n: np.ndarray, prior: np.ndarray, k: float) -> np.ndarray:
     return (counts + k * prior) / (n + k)
+
+
+def _hierarchical(s: np.ndarray, n: np.ndarray, k: float) -> np.ndarray:
+    """Rates of [context, tipped, angle] counts ``s`` of ``n``, each cell shrunk with
+    strength ``k`` towards its (tipped, angle) over contexts, that towards its angle, that
+    towards the whole rate with one success and one failure added."""
+    root = (s.sum() + 1.0) / (n.sum() + 2.0)
+    by_angle = _shrunk(s.sum((0, 1)), n.sum((0, 1)), np.full(N_ANGLE, root), k)
+    by_start = _shrunk(s.sum(0), n.sum(0), np.broadcast_to(by_angle, (N_TIPPED, N_ANGLE)), k)
+    return _shrunk(s, n, np.broadcast_to(by_start, s.shape), k)
 
 
 @dataclass
@@ -110,46 +137,60 @@ class StageTable:
     meta: dict[str, Any] = field(default_factory=dict)
     digest: str = ""
     """sha256 of the table's cells and edges: what an evaluation digest keys on."""
-    _estimates: dict[tuple[str, float], np.ndarray] = field(default_factory=dict, repr=False)
+    _estimates: dict[tuple[str, float, bool], np.ndarray] = field(default_factory=dict,
+                                                                  repr=False)
 
     @property
     def axes(self) -> tuple[str, ...]:
         return tuple(sorted({key[0] for key in self.cells}))
 
-    def estimates(self, axis: str, prior_strength: float) -> np.ndarray | None:
+    def estimates(self, axis: str, prior_strength: float, final: bool = False
+                  ) -> np.ndarray | None:
         """[context, tipped, angle] predicted success for stages about ``axis`` (None when
-        the table has none).
+        the table has none); with ``final``, for a plan's last stage: reached, then held
+        for the read-out.
 
         Each cell is shrunk towards the same (tipped, angle) over both contexts, that
         towards the same angle over every start, that towards the axis's whole rate (with
         one success and one failure added): a sparse cell reads as its coarser neighbours
         until its own stages outweigh ``prior_strength``. The start's tilt comes before the
         context because a cube on its side is what a primitive trained upright never saw.
+
+        A final stage's estimate is that times the hold rate of its (tipped, angle),
+        shrunk the same way over its hold trials (both contexts pooled: probes hold on
+        only after their last stage, a hand-over). A table without hold trials for
+        ``axis`` (format 1) predicts a final stage as any other.
         """
-        key = (axis, float(prior_strength))
+        key = (axis, float(prior_strength), bool(final))
         if key in self._estimates:
             return self._estimates[key]
         if axis not in self.axes:
             return None
         s = np.zeros((len(CONTEXTS), N_TIPPED, N_ANGLE))
         n = np.zeros_like(s)
+        h = np.zeros((N_TIPPED, N_ANGLE))
+        t = np.zeros_like(h)
         for (a, ctx, tip, ang), c in self.cells.items():
             if a == axis:
                 s[CONTEXTS.index(ctx), tip, ang] += c.succeeded
                 n[CONTEXTS.index(ctx), tip, ang] += c.stages
+                h[tip, ang] += c.held
+                t[tip, ang] += c.hold_trials
         k = float(prior_strength)
-        root = (s.sum() + 1.0) / (n.sum() + 2.0)
-        by_angle = _shrunk(s.sum((0, 1)), n.sum((0, 1)), np.full(N_ANGLE, root), k)
-        by_start = _shrunk(s.sum(0), n.sum(0), np.broadcast_to(by_angle, (N_TIPPED, N_ANGLE)), k)
-        out = _shrunk(s, n, np.broadcast_to(by_start, s.shape), k)
+        out = _hierarchical(s, n, k)
+        if final and t.sum() > 0:
+            root = (h.sum() + 1.0) / (t.sum() + 2.0)
+            by_angle = _shrunk(h.sum(0), t.sum(0), np.full(N_ANGLE, root), k)
+            out = out * _shrunk(h, t, np.broadcast_to(by_angle, h.shape), k)
         self._estimates[key] = out
         return out
 
     def success(self, axis: str, context: str, tipped: float, angle: float,
-                prior_strength: float) -> float | None:
+                prior_strength: float, final: bool = False) -> float | None:
         """Predicted success of a stage about ``axis`` turning ``angle`` from a start of
-        ``context`` tipped ``tipped`` (None: this model was never measured about ``axis``)."""
-        est = self.estimates(axis, prior_strength)
+        ``context`` tipped ``tipped`` (None: this model was never measured about ``axis``);
+        ``final``: a plan's last stage, which must then hold (``estimates``)."""
+        est = self.estimates(axis, prior_strength, final)
         if est is None:
             return None
         return float(est[CONTEXTS.index(context), tipped_bin(tipped), angle_bin(angle)])
@@ -162,8 +203,13 @@ class StageTable:
             out.append({"axis": axis, "context": ctx, "tipped": list(bin_span(
                 (0.0, *TIPPED_EDGES, math.pi), tip)), "angle": list(bin_span(SIGNED_EDGES, ang)),
                 "stages": c.stages, "succeeded": c.succeeded, "dropped": c.dropped,
-                "mean_error": round(c.error_sum / c.stages, 6) if c.stages else None})
+                "mean_error": round(c.error_sum / c.stages, 6) if c.stages else None,
+                "hold_trials": c.hold_trials, "held": c.held})
         return out
+
+    @property
+    def measures_holds(self) -> bool:
+        return any(c.hold_trials for c in self.cells.values())
 
     def document(self) -> dict[str, Any]:
         return {"format": TABLE_FORMAT, "kind": "stage-table", "model": self.model,
@@ -173,26 +219,34 @@ class StageTable:
 
 
 def table_digest(rows: Iterable[Mapping[str, Any]]) -> str:
-    """sha256 over the cells' counts and the edges (not the metadata around them)."""
+    """sha256 over the cells' counts and the edges (not the metadata around them); the
+    hold counts enter only where some cell has them, so a format-1 table keeps its digest."""
+    rows = list(rows)
+    holds = any(r.get("hold_trials") for r in rows)
     body = {"edges": [list(ANGLE_EDGES), list(TIPPED_EDGES)],
             "cells": [[r["axis"], r["context"], r["tipped"], r["angle"], r["stages"],
-                       r["succeeded"], r["dropped"]] for r in rows]}
+                       r["succeeded"], r["dropped"],
+                       *((r.get("hold_trials", 0), r.get("held", 0)) if holds else ())]
+                      for r in rows]}
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
 
 
 def tally(stages: Iterable[Mapping[str, Any]], model: str, sha256: str,
           meta: Mapping[str, Any] | None = None) -> StageTable:
     """A table from measured stages: dicts with ``axis``, ``context``, ``tipped``,
-    ``angle``, ``success``, ``dropped``, ``angle_error`` (the probe's records)."""
+    ``angle``, ``success``, ``dropped``, ``angle_error`` (the probe's records), and
+    ``held`` where the stage was held on after it (True / False; None or absent: not)."""
     cells: dict[CellKey, Counts] = {}
     for st in stages:
         if st["context"] not in CONTEXTS:
             raise ValueError(f"unknown stage context {st['context']!r}")
         key = (str(st["axis"]), str(st["context"]), tipped_bin(st["tipped"]),
                angle_bin(st["angle"]))
-        cells.setdefault(key, Counts()).add(Counts(1, int(bool(st["success"])),
-                                                   int(bool(st["dropped"])),
-                                                   float(st["angle_error"])))
+        success = bool(st["success"])
+        trial = success and st.get("held") is not None
+        cells.setdefault(key, Counts()).add(Counts(1, int(success), int(bool(st["dropped"])),
+                                                   float(st["angle_error"]), int(trial),
+                                                   int(trial and bool(st["held"]))))
     table = StageTable(model, sha256, cells, dict(meta or {}))
     table.digest = table_digest(table.rows())
     return table
@@ -212,8 +266,9 @@ class StageTableError(ValueError):
 
 def parse_stage_table(doc: Mapping[str, Any], where: str = "stage table") -> StageTable:
     """A table from its JSON document, every field checked (StageTableError)."""
-    if doc.get("format") != TABLE_FORMAT or doc.get("kind") != "stage-table":
-        raise StageTableError(f"{where}: not a format-{TABLE_FORMAT} stage table")
+    if doc.get("format") not in READ_FORMATS or doc.get("kind") != "stage-table":
+        raise StageTableError(f"{where}: not a stage table of format "
+                              f"{' or '.join(map(str, READ_FORMATS))}")
     edges = doc.get("edges", {})
     if list(edges.get("angle", [])) != list(ANGLE_EDGES) \
             or list(edges.get("tipped", [])) != list(TIPPED_EDGES):
@@ -229,8 +284,10 @@ def parse_stage_table(doc: Mapping[str, Any], where: str = "stage table") -> Sta
             if row["context"] not in CONTEXTS:
                 raise StageTableError(f"{where}: unknown context {row['context']!r}")
             c = Counts(int(row["stages"]), int(row["succeeded"]), int(row["dropped"]),
-                       float(row["mean_error"] or 0.0) * int(row["stages"]))
-            if not 0 <= c.succeeded <= c.stages or not 0 <= c.dropped <= c.stages:
+                       float(row["mean_error"] or 0.0) * int(row["stages"]),
+                       int(row.get("hold_trials", 0)), int(row.get("held", 0)))
+            if not 0 <= c.succeeded <= c.stages or not 0 <= c.dropped <= c.stages \
+                    or not 0 <= c.held <= c.hold_trials <= c.succeeded:
                 raise StageTableError(f"{where}: a cell counts more outcomes than stages")
             cells[(str(row["axis"]), str(row["context"]), tip, ang)] = c
     except (KeyError, TypeError, ValueError, StopIteration) as exc:

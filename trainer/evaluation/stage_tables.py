@@ -17,6 +17,11 @@ has held the rules' ``stage_hold_steps``, it stalls, or ``steps_per_stage`` are 
 (``episodes.Run.stage``); success is the goal held, undropped. A dropped first stage ends
 its probe. Every model gets the same share of stages, so its table's cells fill alike.
 
+A probe's last stage, once it succeeds, is held on as a plan's last stage is: the same
+model, the same goal, for up to ``HOLD_BUDGET`` more steps, until the cube has been within
+the bar for the read-out's ``HOLD_STEPS`` in a row (its ``held``: a hold trial of the
+table). Nothing follows it, so holding on changes no other stage's start.
+
 Probe ``i`` uses env seed ``SEED_BASE + i`` and draws its stages from
 ``default_rng([SEED_BASE, i])``: a table is reproducible from its probe count alone, and
 these seeds are disjoint from the test sets', the held-out evaluations' and the
@@ -58,6 +63,7 @@ from trainer.chain.stage_table import (
 )
 from trainer.files import versions
 from trainer.hand.constants import CHAIN_ENV_TASK, TASKS
+from trainer.readout import HOLD_STEPS, HoldCounter
 from trainer.rotation.quaternion import (
     angle_between,
     canonical,
@@ -73,6 +79,12 @@ SEED_BASE = 7_000_000
 """Env seeds of the probes: SEED_BASE + probe index (dev seeds of their own)."""
 JOURNAL = "stage_probes.jsonl"
 STAGES_PER_PROBE = 2
+PROTOCOL = 2
+"""The probes' protocol, in every journal row: 2 holds the last stage on (hold trials);
+rows of another protocol are not reused."""
+HOLD_BUDGET = 2 * HOLD_STEPS
+"""Steps a hold trial may run after its stage succeeded: room for the read-out's hold, and
+for one slip back into the bar, as a plan's last stage has before a re-plan corrects it."""
 
 
 @dataclass(frozen=True)
@@ -135,15 +147,34 @@ def probe_episode(env: Any, probe: Probe, policies: Mapping[str, Any], rules: Ch
         used, dropped, obs = yield from run.stage(policy, goal, steps_per_stage, obs,
                                                   hold=rules.stage_hold_steps, final=False)
         err = float(angle_between(env.cube_pose()[3:], goal))
+        success = bool(not dropped and run.stage_held)
+        held: bool | None = None
+        if success and k == len(probe.stages) - 1:
+            held, obs = yield from hold_on(run, policy, goal, obs, rules.stage_hold_steps)
         rows.append({"probe": probe.index, "stage": k, "model": name, "sha256": policy.sha256,
                      "axis": axis, "context": FIRST if k == 0 else HANDOVER,
                      "tipped": float(tipped(current)), "angle": angle, "steps": int(used),
-                     "dropped": bool(dropped),
-                     "success": bool(not dropped and run.stage_held),
-                     "angle_error": err})
+                     "dropped": bool(dropped), "success": success, "angle_error": err,
+                     "held": held, "protocol": PROTOCOL})
         if dropped:
             break
     return rows
+
+
+def hold_on(run: Run, policy: Any, goal: np.ndarray, obs: np.ndarray, in_bar: int
+            ) -> Generator[StepRequest, np.ndarray, tuple[bool, np.ndarray]]:
+    """Hold ``goal`` with ``policy`` after a stage that has just been within its bar for
+    ``in_bar`` steps: whether it then held the read-out's ``HOLD_STEPS`` in a row (those
+    ``in_bar`` steps counted, as the read-out counts them), undropped, within
+    ``HOLD_BUDGET`` steps; and the last observation."""
+    run.target = goal
+    run.hold = HoldCounter()
+    run.hold.run = in_bar
+    run.stop_when_held = True
+    if run.done:
+        return True, obs
+    _, dropped, obs = yield from run.stage(policy, goal, HOLD_BUDGET, obs)
+    return bool(run.done and not dropped), obs
 
 
 # ------------------------------------------------------------------ workers
@@ -203,7 +234,8 @@ def _journal_rows(path: Path, shas: Mapping[str, str]) -> dict[int, list[dict[st
             row = json.loads(line)
         except json.JSONDecodeError:
             continue  # a line cut by a stop mid-write
-        if shas.get(row.get("model")) == row.get("sha256"):
+        if shas.get(row.get("model")) == row.get("sha256") \
+                and row.get("protocol") == PROTOCOL:
             out.setdefault(int(row["probe"]), []).append(row)
     return out
 
@@ -285,7 +317,9 @@ def tables_of(rows: Sequence[Mapping[str, Any]], m: Measurement, command: str = 
                                         for n, p in sorted(m.model_dirs.items())}},
                 "readout": (f"stage goal within the success bar for "
                             f"{m.rules.stage_hold_steps} steps in a row, undropped, within "
-                            f"{m.steps_per_stage} steps"),
+                            f"{m.steps_per_stage} steps; held: then {HOLD_STEPS} in a row "
+                            f"within {HOLD_BUDGET} more, undropped"),
+                "protocol": PROTOCOL,
                 "versions": versions(), "command": command}
         out[name] = tally(mine, name, sha, meta)
     return out
@@ -318,7 +352,25 @@ def markdown(tables: Mapping[str, StageTable], m: Measurement) -> str:
                         cells.append(f"{100 * est[c, t, a]:.0f}% ({raw})")
                     lines.append(f"| {ctx}, {TIPPED_LABELS[t]} | " + " | ".join(cells) + " |")
             lines.append("")
+            if table.measures_holds:
+                lines += _hold_lines(table, axis, bins)
     return "\n".join(lines)
+
+
+def _hold_lines(table: StageTable, axis: str, bins: Sequence[str]) -> list[str]:
+    """The hold trials of ``axis``'s stages: held / trials by start tilt and signed angle
+    (contexts pooled, as the planner reads them)."""
+    lines = [f"Held {HOLD_STEPS} steps after reaching the goal (hold trials, both contexts):",
+             "", "| start | " + " | ".join(bins) + " |", "|---|" + "---|" * N_ANGLE]
+    for t in range(N_TIPPED):
+        cells = []
+        for a in range(N_ANGLE):
+            c = [table.cells.get((axis, ctx, t, a)) for ctx in CONTEXTS]
+            held = sum(x.held for x in c if x)
+            trials = sum(x.hold_trials for x in c if x)
+            cells.append(f"{100 * held / trials:.0f}% ({held}/{trials})" if trials else "-")
+        lines.append(f"| {TIPPED_LABELS[t]} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def plot(tables: Mapping[str, StageTable], m: Measurement, path: Path) -> None:
@@ -399,8 +451,11 @@ def cmd_stage_table(args: argparse.Namespace) -> int:
     for name, t in tables.items():
         n = sum(c.stages for c in t.cells.values())
         s = sum(c.succeeded for c in t.cells.values())
-        print(f"{name}: {n} stages, {100 * s / max(n, 1):.1f}% held; wrote "
-              f"{m.model_dirs[name] / 'stage_table.json'}")
+        trials = sum(c.hold_trials for c in t.cells.values())
+        held = sum(c.held for c in t.cells.values())
+        print(f"{name}: {n} stages, {100 * s / max(n, 1):.1f}% reached their goal; "
+              f"{100 * held / max(trials, 1):.1f}% of {trials} then held {HOLD_STEPS} steps; "
+              f"wrote {m.model_dirs[name] / 'stage_table.json'}")
     print(f"summary: {Path(args.out) / 'stage_tables.md'}")
     return 0
 
