@@ -44,23 +44,27 @@ from service.config import Settings
 PLATFORM = {"torch": "2.13.0+cpu", "mujoco": "3.11.0", "numpy": "2.4.6"}
 """What the hashes below were recorded on, bar the CPU's instruction set (``PINNED``'s key)."""
 PINNED = {
-    "AVX512": "095963248d2d92cfa72a8ade8962f6b8c5627b0932e0e82e9e5c3f94951baf94",
+    "AVX512": "746fa7a2ea4b88fb8a38d838085fbd6698329bec64736f82f0e000bf7be579ff",
 }
-"""Per instruction set. The AVX-512 hash was recorded on 2026-12-22 (an Intel Xeon, the
-machine of that session) with the measured planner and without ``closed_loop``; before the
-change the same machine reproduced the earlier AVX-512 hash (``90749de7...``), so the
-platform key holds. The AVX2 hash (an AMD EPYC, ``327c2a72...``) is of the code before the
+"""Per instruction set. The AVX-512 hash was re-recorded on 2026-12-22 (session 25, an Intel
+Xeon) when the planner stopped offering ways of running a stage with a turn under
+``rules.min_stage_angle`` (those turns had scored as done, so these untrained models' plans
+halved tiny corrections); the same code with that one check taken out reproduced the hash
+before it (``09596324...``, recorded that morning with the measured planner and without
+``closed_loop``, itself after the same machine reproduced ``90749de7...``), so the platform
+key holds. The AVX2 hash (an AMD EPYC, ``327c2a72...``) is of the code before the
 change and cannot be re-made on an AVX-512 machine (``ATEN_CPU_CAPABILITY=avx2`` there gives
 the AVX-512 answers: the difference is not torch's dispatch alone), so AVX2 machines skip
 this test until one re-records it: ``print(_answers_hash(tmp_path))`` there, twice."""
 
 READOUT_FIELDS = ("readout", "held_steps", "paper_success")
-STAGE_FIELDS = ("move", "part")
-"""Stage fields added after the hash (the move a stage belongs to: tests/test_chain.py)."""
 """What the strict read-out (#36) added to every ``/episode`` answer, left out of the hash:
 with them out, the hash recorded before it still holds, so the read-out changed no
 trajectory, stage or ``success`` of these episodes (their budgets are too short to hold a
 goal 25 steps, as they were too short to reach one)."""
+STAGE_FIELDS = ("move", "part")
+"""What every stage of an answer gained in #39 (the move it belongs to), left out of the
+hash the same way: with them out, the answers were bit for bit the pinned ones."""
 EULER = {"euler": {"sequence": "zxz", "angles": [0.4, 0.6, -0.3]}}
 RECORDED_DEFAULTS: dict[str, Any] = {"sequence": "auto", "tilted_stages": "auto"}
 """``/episode``'s defaults when the hash was recorded, sent with every episode below that
