@@ -234,6 +234,19 @@
     $("plan-caption").textContent = "(/decompose)";
   }
 
+  // How a stage's planned turn ran, beside its round: the two halves of one turn share
+  // a round and an angle, and this says which is which.
+  const MOVE_PARTS = {
+    halves: ["half 1 of 2", "half 2 of 2"],
+    other_way: ["the other way, 1 of 2", "the other way, 2 of 2"],
+    out_and_back: ["out past the goal", "back to it"],
+    hold: ["holding the target"],
+  };
+  function moveText(stage) {
+    const parts = MOVE_PARTS[stage.move];
+    return parts ? ` · ${parts[stage.part] || stage.move}` : "";
+  }
+
   function renderEpisode(ep) {
     const tbody = $("episode-table").tBodies[0];
     tbody.replaceChildren();
@@ -246,7 +259,7 @@
       cell(tr, String(stage.steps));
       cell(tr, stage.success ? "✓ yes" : "✗ no", stage.success ? "ok success" : "bad success");
       cell(tr, angleText(stage.angle_error), "angle-error");
-      cell(tr, String(stage.attempt));
+      cell(tr, String(stage.attempt) + moveText(stage));
       tbody.append(tr);
     });
     if (!ep.stages.length) emptyRow(tbody, 8, "no stage was needed");
