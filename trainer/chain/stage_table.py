@@ -27,7 +27,8 @@ holding are different skills (on the dev set's uniform goals, six of the nine ep
 holding it), so a cell also counts its hold trials: stages that succeeded and were then
 held on, and how many of them held the read-out's ``HOLD_STEPS`` (``hold_trials``,
 ``held``). A final stage's prediction is the stage's success times its hold rate
-(``StageTable.estimates`` with ``final``).
+(``StageTable.estimates`` with ``final``), which the planner reads only with
+``rules.score_holds`` (off: it chose worse on the dev set, ``docs/results.md``).
 
 The file is ``stage_table.json`` beside the model's manifest, keyed by the weights' sha256:
 a table of other weights is not read (``load_stage_table``).
