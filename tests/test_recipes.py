@@ -71,6 +71,28 @@ def test_a_recipe_trains_its_phases_and_a_second_call_has_nothing_left(trained, 
     assert again["finished"] and _saved(out)["env_steps"] == 400  # nothing trained twice
 
 
+def test_a_finished_run_without_its_resume_state_is_finished_not_retrained(trained, tiny,
+                                                                          capsys):
+    """A finished run keeps no resume state in git: a fresh checkout's recipe call must see
+    it finished (from its progress log) and, once shipped, leave it alone."""
+    import shutil
+
+    root, _ = trained
+    out = root / "tiny" / "seed-3"
+    shutil.copytree(root / "tiny" / "seed-1", out)
+    shutil.rmtree(RunDir(out).state_dir)
+    res = train_recipe("tiny", 3, root=root, progress=False)
+    assert res["finished"] and not res["trained"] and res["env_steps"] == 400
+    (out / "manifest.json").write_text("{}")  # shipped
+    assert main(["recipe", "tiny", "--seed", "3", "--root", str(root), "--no-progress"]) == 0
+    assert "finished and shipped before; nothing to do" in capsys.readouterr().out
+    # an unfinished run without its resume state cannot go on: said, not crashed
+    rows = (out / "progress.csv").read_text().splitlines()
+    (out / "progress.csv").write_text("\n".join(rows[:2]) + "\n")
+    with pytest.raises(ValueError, match="holds no resume state to go on from"):
+        train_recipe("tiny", 3, root=root, progress=False)
+
+
 def test_a_run_of_another_seed_is_refused_not_continued(trained, tiny):
     import shutil
 
@@ -86,6 +108,21 @@ def test_a_child_recipe_waits_for_its_parents_finished_run(tiny, tmp_path, monke
                                _frozen(TINY), parent="tiny"))
     with pytest.raises(ValueError, match="has not finished its 400 steps"):
         train_recipe("tiny-child", 0, root=tmp_path, progress=False)
+
+
+def test_a_child_starts_from_its_parents_resume_state_and_says_when_it_is_gone(
+        trained, tiny, monkeypatch):
+    import shutil
+
+    root, _ = trained
+    monkeypatch.setitem(RECIPES, "tiny-child",
+                        Recipe("tiny-child", "rotate-z-tilted", "faithful", (Phase(200),),
+                               _frozen(TINY), parent="tiny"))
+    parent = root / "tiny" / "seed-4"
+    shutil.copytree(root / "tiny" / "seed-1", parent)
+    shutil.rmtree(RunDir(parent).state_dir)  # finished: its resume state left git
+    with pytest.raises(ValueError, match="resume state is not here"):
+        train_recipe("tiny-child", 4, root=root, progress=False)
 
 
 def test_the_cli_lists_the_recipes_and_names_an_unknown_one(capsys):

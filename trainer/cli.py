@@ -7,6 +7,7 @@ import dataclasses
 import json
 import logging
 import sys
+from pathlib import Path
 
 from trainer.backends import BACKENDS
 from trainer.evaluation.budget_curves import add_parser as add_budget_curves
@@ -109,6 +110,10 @@ def cmd_recipe(args: argparse.Namespace) -> int:
     if not result["finished"]:
         return EXIT_STOPPED
     if args.no_ship:
+        return 0
+    if not result["trained"] and (Path(result["run"]) / "manifest.json").is_file():
+        print(f"recipe {args.name} seed {args.seed}: finished and shipped before; "
+              f"nothing to do (ship {result['run']} to compare its checkpoints again)")
         return 0
     from trainer.evaluation.ship import describe, ship
     from trainer.recipes import SHIP_SNAPSHOTS

@@ -113,9 +113,19 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
 
 
 def saved_steps(out: Path) -> int:
-    """Env steps a run directory's resume state has reached (0: no run there yet)."""
-    state = RunDir(out).state_dir / STATE_JSON
-    return int(json.loads(state.read_text())["env_steps"]) if state.is_file() else 0
+    """Env steps a run directory has reached: its resume state's, else its progress log's
+    last row (a finished run keeps no resume state in git: docs/training.md); 0: no run
+    there yet."""
+    run = RunDir(out)
+    state = run.state_dir / STATE_JSON
+    if state.is_file():
+        return int(json.loads(state.read_text())["env_steps"])
+    rows = run.progress() if run.holds_run() else []
+    return int(rows[-1]["env_steps"]) if rows else 0
+
+
+def has_resume_state(out: Path) -> bool:
+    return (RunDir(out).state_dir / STATE_JSON).is_file()
 
 
 def _saved_config(out: Path) -> dict[str, Any]:
@@ -142,8 +152,13 @@ def train_recipe(name: str, seed: int, root: str | Path = "models", progress: bo
                  backend: str = "local", address: str | None = None) -> dict[str, Any]:
     """Train (or resume) one seed of a recipe to its budget, phase by phase.
 
-    Returns ``{"finished": bool, "env_steps": int, ...}``; not finished means a signal
-    stopped it with everything saved, and the same call goes on from there.
+    Returns ``{"finished": bool, "trained": bool, "env_steps": int, ...}``; not finished
+    means a signal stopped it with everything saved, and the same call goes on from there;
+    not ``trained``, that the run had finished before this call.
+
+    A child recipe (``parent``) starts from its parent's finished learner, so the parent's
+    resume state must be here when the child starts; once the child has a run of its own,
+    the parent is not read again.
     """
     from trainer.her.train import train
 
@@ -152,20 +167,29 @@ def train_recipe(name: str, seed: int, root: str | Path = "models", progress: bo
     recipe = RECIPES[name]
     out = recipe.run_dir(seed, root)
     parent_out = None
-    if recipe.parent is not None:
+    if recipe.parent is not None and not RunDir(out).holds_run():
         parent = RECIPES[recipe.parent]
         parent_out = parent.run_dir(seed, root)
         if saved_steps(parent_out) < parent.own_steps:
             raise ValueError(f"{name} seed {seed} starts from {parent_out}, which has not "
                              f"finished its {parent.own_steps} steps: train recipe "
                              f"{parent.name} --seed {seed} first")
-    if saved_steps(out):
+        if not has_resume_state(parent_out):
+            raise ValueError(f"{name} seed {seed} starts from {parent_out}'s learner, whose "
+                             f"resume state is not here (a finished run drops it from git): "
+                             f"unpack that run from the run store first (trainer unpack)")
+    if has_resume_state(out):
         check_matches(recipe, seed, out)
-    result: dict[str, Any] = {"env_steps": saved_steps(out)}
+    result: dict[str, Any] = {"env_steps": saved_steps(out), "trained": False}
     for phase in recipe.phases:
         steps = saved_steps(out)
         if steps >= phase.until:
             continue
+        result["trained"] = True
+        if steps and not has_resume_state(out):
+            raise ValueError(f"{out} has trained {steps} of {phase.until} steps but holds no "
+                             f"resume state to go on from (resume/): unpack the run from "
+                             f"the run store (trainer unpack) or move it aside")
         if steps == 0 and not RunDir(out).holds_run():
             cfg = recipe.config(seed, phase)
             log.info("recipe %s seed %d: from scratch to %d steps", name, seed, phase.until)
@@ -177,6 +201,7 @@ def train_recipe(name: str, seed: int, root: str | Path = "models", progress: bo
             log.info("recipe %s seed %d: %d -> %d steps", name, seed, steps, phase.until)
             result = train(cfg, out, resume=True, progress=progress, backend=backend,
                            address=address)
+        result = {**result, "trained": True}
         if result["env_steps"] < phase.until:
             return {**result, "finished": False, "run": str(out)}
     return {**result, "finished": True, "run": str(out)}
