@@ -188,3 +188,35 @@ def test_the_matrix_puts_both_suites_on_one_line_beside_the_papers(readme):
                       "<!-- /readme-matrix -->\n")
     with pytest.raises(BlockError, match="has no nothing row"):
         rewrite(readme.read_text(), readme.parent)
+
+
+def test_the_seeds_table_says_where_every_recipe_seed_stands(tmp_path):
+    """Shipped seeds read their manifests (a primitive under 95% says by how much), a run
+    with a resume state is training, the rest queued; a manifest of other weights is
+    refused."""
+    from trainer.her.run_dir import STATE_JSON, RunDir
+
+    for name in ("rotate-y", "rotate-z"):
+        run = tmp_path / "models" / name / "seed-0"
+        run.mkdir(parents=True)
+        for f in ("manifest.json", "policy.safetensors"):
+            shutil.copy(ROOT / "models" / name / "seed-0" / f, run / f)
+    training = RunDir(tmp_path / "models" / "rotate-z" / "seed-1")
+    training.state_dir.mkdir(parents=True)
+    (training.state_dir / STATE_JSON).write_text(json.dumps({"env_steps": 1_250_000}))
+    page = tmp_path / "README.md"
+    page.write_text("<!-- readme-seeds: models -->\n<!-- /readme-seeds -->\n")
+    assert main(["readme-tables", str(page)]) == 0
+    rows = {line.split(" | ")[0]: line.split(" | ")[2:] for line in
+            page.read_text().splitlines() if line.startswith("| `")}
+    ev = json.loads((ROOT / "models/rotate-y/seed-0/manifest.json").read_text())[
+        "evaluations"]["rotate-y"]
+    assert rows["| `rotate-y`"][0].startswith(f"{100 * ev['success_rate']:.1f}% [")
+    assert ("under 95%" in rows["| `rotate-y`"][0]) == (ev["success_rate"] < 0.95)
+    assert rows["| `rotate-z`"][1] == "training: 1.25M"
+    assert rows["| `rotate-x`"] == ["queued", "queued", "queued |"]
+    assert rows["| `rotate-parallel`"] == ["queued", "-", "- |"]  # one seed only
+    weights = tmp_path / "models" / "rotate-z" / "seed-0" / "policy.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-1] + b"\0")
+    with pytest.raises(BlockError, match=r"seed-0: policy\.safetensors is not the file"):
+        rewrite(page.read_text(), page.parent)

@@ -25,6 +25,10 @@ at a glance: a line a method, both suites side by side, each cell ours / the pap
 
 ``<!-- readme-models: models -->`` ... ``<!-- /readme-models -->`` is the shipped models'
 table: each manifest's own held-out measurement, refused where it measured other weights.
+
+``<!-- readme-seeds: models -->`` is every recipe seed's state (#38): shipped, with its
+report-seed figure and whether a primitive meets the 95% bar, training (the steps its
+resume state reached) or queued.
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ from trainer.evaluation.table_report import PAPER, millions, pct
 from trainer.files import sha256_file
 from trainer.readout import READOUT
 
-OPEN_MARK = re.compile(r"^<!-- readme-(?P<kind>tables|matrix|models): (?P<args>.+?) -->$",
+OPEN_MARK = re.compile(r"^<!-- readme-(?P<kind>tables|matrix|models|seeds): (?P<args>.+?) -->$",
                        re.MULTILINE)
 CLOSE_MARK = "<!-- /readme-{kind} -->"
 SUITE_NAME = {"xyz": "XYZ-comparable", "parallel": "Parallel-comparable"}
@@ -166,6 +170,59 @@ def render_models(args: str, root: Path) -> list[str]:
     return lines
 
 
+def _report(m: dict[str, Any], where: str) -> dict[str, Any]:
+    """A manifest's evaluation on its own task, checked to be the read-out's on the report
+    seeds for its own weights (BlockError otherwise)."""
+    ev = (m.get("evaluations") or {}).get(m["task"])
+    if ev is None or ev.get("sha256") != m["sha256"] or ev.get("readout") != READOUT \
+            or ev.get("seeds", [None])[0] != REPORT_SEED_BASE:
+        raise BlockError(f"{where}: its manifest has no {READOUT} evaluation of its own "
+                         f"weights on the report seeds ({REPORT_SEED_BASE} on)")
+    return dict(ev)
+
+
+PRIMITIVE_BAR = 0.95
+"""#38's bar for a primitive's recipe on its report seeds, drops as failures."""
+PRIMITIVES = ("rotate-x", "rotate-y", "rotate-z")
+"""The tasks the bar is for (a chain-aware variant's own task is its tilted starts)."""
+
+
+def render_seeds(args: str, root: Path) -> list[str]:
+    """Every recipe seed (``trainer.recipes``), a line a recipe: shipped ones with their
+    report-seed figure from their manifest (a primitive under the 95% bar says by how
+    much), unfinished ones with the steps their resume state reached, the rest queued."""
+    from trainer.recipes import RECIPES, SEEDS, has_resume_state, saved_steps
+
+    models_dir = root / args.strip()
+    lines = ["| recipe | budget | " + " | ".join(f"seed {k}" for k in SEEDS) + " |",
+             "|---|---|" + "---|" * len(SEEDS)]
+    for recipe in RECIPES.values():
+        cells = []
+        for seed in SEEDS:
+            run = recipe.run_dir(seed, models_dir)
+            manifest = run / "manifest.json"
+            if seed not in recipe.seeds:
+                cells.append("-")
+            elif manifest.is_file():
+                m = json.loads(manifest.read_text())
+                if sha256_file(run / Path(m["weights"]).name) != m["sha256"]:
+                    raise BlockError(f"{run}: {m['weights']} is not the file its manifest "
+                                     f"hashed")
+                ev = _report(m, str(run))
+                rate = ev["success_rate"]
+                lo, hi = wilson(round(rate * ev["episodes"]), ev["episodes"])
+                short = (f", **{100 * (PRIMITIVE_BAR - rate):.1f} under 95%**"
+                         if recipe.task in PRIMITIVES and rate < PRIMITIVE_BAR else "")
+                cells.append(f"{100 * rate:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}], "
+                             f"{100 * ev['drop_rate']:.1f}% drops{short}")
+            elif has_resume_state(run):
+                cells.append(f"training: {saved_steps(run) / 1e6:.2f}M")
+            else:
+                cells.append("queued")
+        lines.append(f"| `{recipe.name}` | {recipe.own_steps / 1e6:g}M | {' | '.join(cells)} |")
+    return lines
+
+
 def render_matrix(sources: list[Source], root: Path) -> list[str]:
     """At a glance: one line a method, both suites' cells side by side, each ``ours /
     paper`` and ours in bold where it beats the paper's. The same rows as ``render``'s,
@@ -203,7 +260,8 @@ def render_matrix(sources: list[Source], root: Path) -> list[str]:
 
 RENDER = {"tables": lambda args, root: render(parse_marker(args), root),
           "matrix": lambda args, root: render_matrix(parse_marker(args), root),
-          "models": render_models}
+          "models": render_models,
+          "seeds": render_seeds}
 """Block kind (``<!-- readme-KIND: ... -->``) -> its table's lines from the marker's args."""
 
 
