@@ -1083,6 +1083,13 @@ components:
           description: 'Axis -> the chain-aware variant (e.g. rotate-y-handover) that may run the axis''s
             stages beside the primitive, where its stage table predicts it likelier: it trained from where
             chained stages leave the hand.'
+        sequence_table:
+          anyOf:
+          - $ref: '#/components/schemas/SequenceTableInfo'
+          - type: 'null'
+          description: 'How each sequence''s first plans fared as whole converge episodes on dev goals
+            (trainer sequence-table): ''auto'' ranks a converge episode''s first plans by it. null: none
+            measured.'
       type: object
       required:
       - models
@@ -1375,6 +1382,74 @@ components:
       description: 'The chain''s policy where the models'' stage tables say nothing; an absent field keeps
 
         its default (``trainer.chain.rules``, docs/chain.md).'
+    SequenceRowInfo:
+      properties:
+        episodes:
+          type: integer
+          title: Episodes
+        succeeded:
+          type: integer
+          title: Succeeded
+        dropped:
+          type: integer
+          title: Dropped
+        predicted:
+          type: number
+          title: Predicted
+          description: The mean open-loop score of its first plans.
+        shift:
+          type: number
+          title: Shift
+          description: The logit shift 'auto' adds to its first plans' scores.
+      type: object
+      required:
+      - episodes
+      - succeeded
+      - dropped
+      - predicted
+      - shift
+      title: SequenceRowInfo
+    SequenceTableInfo:
+      properties:
+        digest:
+          type: string
+          title: Digest
+          description: 'sha256 of what the planner reads of it: part of every evaluation digest of an
+            episode that may use it.'
+        applies:
+          type: boolean
+          title: Applies
+          description: Whether it measured exactly the models the chain runs now (by weights hash); if
+            not, 'auto' ranks first plans uncalibrated.
+        setting:
+          additionalProperties: true
+          type: object
+          title: Setting
+          description: 'The episode setting it measured (mode, tilted_stages, steps, budget, rules): a
+            request of another setting is uncalibrated.'
+        seed:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Seed
+          description: The robustness goal stream it measured (dev).
+        goals:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Goals
+        sequences:
+          additionalProperties:
+            $ref: '#/components/schemas/SequenceRowInfo'
+          type: object
+          title: Sequences
+      type: object
+      required:
+      - digest
+      - applies
+      - setting
+      - sequences
+      title: SequenceTableInfo
     StageOut:
       properties:
         axis:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from trainer.chain.planner import select_handover, select_tilted
+from trainer.chain.sequence_table import SequenceTable, SequenceTableError, load_sequence_table
 from trainer.chain.stage_table import load_stage_table
 from trainer.hand.constants import PRIMITIVE_AXES
 from trainer.policy import MANIFEST, Policy
@@ -34,6 +35,23 @@ class Registry:
     unresolved: dict[str, str] = field(default_factory=dict)
     tilted: dict[str, str] = field(default_factory=dict)
     handover: dict[str, str] = field(default_factory=dict)
+    sequences: SequenceTable | None = None
+    """The models directory's sequence table (``trainer.chain.sequence_table``), if any."""
+
+    def sequence_table_info(self) -> dict[str, Any] | None:
+        """What ``GET /models`` shows of the sequence table (None: there is none)."""
+        table = self.sequences
+        if table is None:
+            return None
+        chained = {*self.primitives.values(), *self.tilted.values(), *self.handover.values()}
+        hashes = {self.models[n].sha256 for n in chained if n in self.models}
+        return {"digest": table.digest,
+                "applies": sorted(hashes) == sorted(set(table.models.values())),
+                "setting": table.config, "seed": table.meta.get("seed"),
+                "goals": table.meta.get("goals"),
+                "sequences": {s: {"episodes": r.episodes, "succeeded": r.succeeded,
+                                  "dropped": r.dropped, "predicted": r.predicted,
+                                  "shift": r.shift} for s, r in sorted(table.rows.items())}}
 
 
 def choose_variants(models: dict[str, Policy], chosen: Mapping[str, str]
@@ -114,7 +132,16 @@ def load_models(models_dir: Path, primitives: Mapping[str, str] | None = None) -
         log.info("loaded model %s (task %s, sha256 %s...)", sub.name, policy.task,
                  policy.sha256[:12])
     chosen, unresolved = choose_primitives(models, primitives)
-    return Registry(models, refused, chosen, unresolved, *choose_variants(models, chosen))
+    try:
+        sequences = load_sequence_table(p.path for p in models.values())
+    except SequenceTableError as exc:
+        log.error("refusing the sequence table: %s", exc)
+        sequences = None
+    if sequences is not None:
+        log.info("loaded the sequence table (%d sequences, digest %s...)",
+                 len(sequences.rows), sequences.digest[:12])
+    return Registry(models, refused, chosen, unresolved, *choose_variants(models, chosen),
+                    sequences)
 
 
 def model_info(name: str, policy: Policy) -> dict[str, Any]:

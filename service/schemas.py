@@ -470,6 +470,28 @@ class ModelInfo(BaseModel):
                           "predicted at the rules' unmeasured_success.")
 
 
+class SequenceRowInfo(BaseModel):
+    episodes: int
+    succeeded: int
+    dropped: int
+    predicted: float = Field(description="The mean open-loop score of its first plans.")
+    shift: float = Field(description="The logit shift 'auto' adds to its first plans' scores.")
+
+
+class SequenceTableInfo(BaseModel):
+    digest: str = Field(description="sha256 of what the planner reads of it: part of every "
+                                    "evaluation digest of an episode that may use it.")
+    applies: bool = Field(description="Whether it measured exactly the models the chain "
+                                      "runs now (by weights hash); if not, 'auto' ranks "
+                                      "first plans uncalibrated.")
+    setting: dict[str, Any] = Field(description="The episode setting it measured (mode, "
+                                                "tilted_stages, steps, budget, rules): a "
+                                                "request of another setting is uncalibrated.")
+    seed: int | None = Field(None, description="The robustness goal stream it measured (dev).")
+    goals: int | None = None
+    sequences: dict[str, SequenceRowInfo]
+
+
 class ModelsResponse(BaseModel):
     models: list[ModelInfo]
     primitives: dict[str, str] = Field(
@@ -489,6 +511,10 @@ class ModelsResponse(BaseModel):
         description="Axis -> the chain-aware variant (e.g. rotate-y-handover) that may run "
                     "the axis's stages beside the primitive, where its stage table predicts "
                     "it likelier: it trained from where chained stages leave the hand.")
+    sequence_table: SequenceTableInfo | None = Field(
+        None, description="How each sequence's first plans fared as whole converge "
+                          "episodes on dev goals (trainer sequence-table): 'auto' ranks a "
+                          "converge episode's first plans by it. null: none measured.")
 
 
 class Health(BaseModel):

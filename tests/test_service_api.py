@@ -498,3 +498,27 @@ def test_models_show_each_model_s_stage_table(client, models_dir):
     assert shown["digest"] == table.digest and shown["stages"] > 0
     assert 0.0 < shown["success"] < 1.0
     assert models["rotate-z"]["stage_table"] is None  # unmeasured
+
+
+def test_models_show_the_sequence_table_and_refuse_a_broken_one(tmp_path, caplog):
+    from trainer.chain.sequence_table import TABLE_FILE, fit_table, write_sequence_table
+
+    root = write_models(tmp_path / "models", end_to_end=False)  # the chain runs all three
+    chained = {n: read_manifest(root / n)["sha256"] for n in ("rotate-x", "rotate-y", "rotate-z")}
+    rows = {"zyz": [(0.8, True, False)] * 9 + [(0.8, False, True)]}
+    for measured, applies in ((chained, True), ({"rotate-z": "f" * 64}, False)):
+        table = fit_table(rows, measured, {"mode": "converge"}, prior=2.0, meta={"seed": 2})
+        write_sequence_table(root, table)
+        with TestClient(create_app(settings_for(root))) as c:
+            shown = c.get("/models").json()["sequence_table"]
+        assert shown["digest"] == table.digest and shown["applies"] is applies
+        assert shown["seed"] == 2 and shown["sequences"]["zyz"]["episodes"] == 10
+        assert shown["sequences"]["zyz"]["shift"] == table.rows["zyz"].shift
+    (root / TABLE_FILE).write_text('{"format": 1, "kind": "sequence-table"}')
+    with caplog.at_level(logging.ERROR), TestClient(create_app(settings_for(root))) as c:
+        got = c.get("/models")
+        ep = c.post("/episode", json={"rotation": ROT, "steps_per_stage": STEPS,
+                                      "sequence": "auto", "record": "summary"})
+    assert got.status_code == 200 and got.json()["sequence_table"] is None
+    assert ep.status_code == 200  # a broken table is left out, never a 500
+    assert any("sequence table" in r.getMessage() for r in caplog.records)

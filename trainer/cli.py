@@ -15,6 +15,7 @@ from trainer.evaluation.paper_args import add_parser as add_tables
 from trainer.evaluation.readme_tables import add_parser as add_readme_tables
 from trainer.evaluation.record_handovers import add_parser as add_handovers
 from trainer.evaluation.robustness import add_parser as add_robustness
+from trainer.evaluation.sequence_tables import add_parser as add_sequence_table
 from trainer.evaluation.stage_angles import add_parser as add_stage_angles
 from trainer.evaluation.stage_tables import add_parser as add_stage_table
 from trainer.evaluation.start_poses import add_parser as add_start_poses
@@ -195,6 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_start_poses(sub)
     add_stage_angles(sub)
     add_stage_table(sub)
+    add_sequence_table(sub)
     add_handovers(sub)
     add_readme_tables(sub)
     add_robustness(sub)

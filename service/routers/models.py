@@ -18,4 +18,5 @@ async def list_models(state: ServiceDep) -> ModelsResponse:
     return ModelsResponse(models=[ModelInfo(**model_info(name, policy))
                                   for name, policy in sorted(registry.models.items())],
                           primitives=registry.primitives, unresolved=registry.unresolved,
-                          tilted=registry.tilted, handover=registry.handover)
+                          tilted=registry.tilted, handover=registry.handover,
+                          sequence_table=registry.sequence_table_info())

@@ -273,7 +273,8 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
     """
     rules = run.rules
     run.keeps_off_failed = True
-    sequence, plan = planner.plan(target, start, req, rules.min_stage_angle, tilted=run.tilted)
+    sequence, plan = planner.plan(target, start, req, rules.min_stage_angle, tilted=run.tilted,
+                                  calibrate=True)
     replan = req if req.axes is not None else replace(req, sequence="auto")
     route = sequence  # the sequence being followed: a re-plan keeps it unless clearly worse
     budget = req.total_budget
@@ -347,13 +348,10 @@ STOPS_WHEN_HELD = {"open_loop": False, "converge": True}
 stages, the paper's method, and is read at their end); end to end always does."""
 
 
-def episode(env: HandRotateEnv, req: EpisodeRequest, planner: Planner,
-            model: Policy | None = None, tilted: Policy | str = AUTO_TILTED) -> EpisodeGen:
-    """One episode as a generator: yields step requests, returns its record.
-
-    ``model`` is the end-to-end policy of a request whose ``policy`` is not "chained";
-    ``tilted`` its ``tilted_stages`` resolved (the model it names, or the word).
-    """
+def begin(env: HandRotateEnv, req: EpisodeRequest) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``env`` reset for ``req``: the first observation, the cube's start orientation (the
+    seeded settled reset's, or the request's ``initial``) and the target (the request's
+    ``target``, else its ``rotation`` applied to the start)."""
     obs = env.reset(seed=int(req.seed))[0]["observation"]
     if req.initial is not None:
         env.set_cube_orientation(unit_quaternion(req.initial, "initial"))
@@ -364,6 +362,17 @@ def episode(env: HandRotateEnv, req: EpisodeRequest, planner: Planner,
     else:
         target = quat_mul(unit_quaternion(req.rotation, "rotation"), start)
         target /= np.linalg.norm(target)
+    return obs, start, target
+
+
+def episode(env: HandRotateEnv, req: EpisodeRequest, planner: Planner,
+            model: Policy | None = None, tilted: Policy | str = AUTO_TILTED) -> EpisodeGen:
+    """One episode as a generator: yields step requests, returns its record.
+
+    ``model`` is the end-to-end policy of a request whose ``policy`` is not "chained";
+    ``tilted`` its ``tilted_stages`` resolved (the model it names, or the word).
+    """
+    obs, start, target = begin(env, req)
     if req.policy == CHAINED:
         mode = CHAIN_MODES[req.mode]  # validated: a KeyError here is a bug, not a request
         stops = STOPS_WHEN_HELD[req.mode]

@@ -10,6 +10,7 @@ so one executor may serve several threads.
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections.abc import Mapping
 from typing import TYPE_CHECKING
@@ -25,6 +26,7 @@ from trainer.chain.request import (
     EpisodeRecord,
     EpisodeRequest,
 )
+from trainer.chain.sequence_table import SequenceTable, SequenceTableError, load_sequence_table
 from trainer.hand.constants import CHAIN_ENV_TASK, TASKS
 from trainer.hand.env import HandRotateEnv, make_env
 from trainer.rotation.decompose import SequenceRule
@@ -32,6 +34,8 @@ from trainer.rotation.validation import RequestError
 
 if TYPE_CHECKING:
     from trainer.policy import Policy
+
+log = logging.getLogger(__name__)
 
 
 def one_axis(policy: Policy) -> str | None:
@@ -42,6 +46,17 @@ def one_axis(policy: Policy) -> str | None:
         return policy.axis
     spec = TASKS.get(policy.task)
     return None if spec is None else spec.axis
+
+
+def _sequence_table(models: Mapping[str, Policy]) -> SequenceTable | None:
+    """The models' sequence table; a malformed one is logged and left out (the episodes
+    then rank first plans uncalibrated, as a server keeps serving past a bad model), while
+    an evaluation's digest (``available_models``) refuses it loudly."""
+    try:
+        return load_sequence_table(getattr(p, "path", None) for p in models.values())
+    except SequenceTableError as exc:
+        log.error("sequence table left out: %s", exc)
+        return None
 
 
 class Executor:
@@ -57,13 +72,16 @@ class Executor:
                  rule: SequenceRule | None = None) -> None:
         """``primitives`` (axis -> model name), when given, says which models chain which
         axes, and no other model does; else each axis's primitive is found by its task.
-        ``rule`` is the "auto" sequence rule (the default one when None)."""
+        ``rule`` is the "auto" sequence rule (the default one when None). The models'
+        sequence table, when their folders share a directory that holds one, calibrates
+        "auto"'s first ``converge`` plans (``trainer.chain.sequence_table``)."""
         if max_batch < 1:
             raise ValueError("max_batch must be positive")
         self.models = dict(models)
         self.max_batch = max_batch
         self.planner = Planner(select_primitives(self.models, primitives), rule,
-                               select_tilted(self.models), select_handover(self.models))
+                               select_tilted(self.models), select_handover(self.models),
+                               _sequence_table(self.models))
         self._free_envs: list[HandRotateEnv] = []
         self._lock = threading.Lock()
 

@@ -15,7 +15,11 @@ never from a rule written for one set of weights:
 - **which sequence** "auto" and every ``converge`` re-plan take: of every proper and
   Tait-Bryan sequence over the loaded primitives, the plan whose stages' predicted
   successes multiply highest, each stage scored from the start the one before hands it
-  (``Planner.score``, ``Planner.measured_rule``).
+  (``Planner.score``, ``Planner.measured_rule``); a ``converge`` episode's first plan by
+  that score as its sequence's measured episodes bear it out, the sequence measured best
+  kept unless another is clearly likelier, where the models' sequence table applies
+  (``trainer.chain.sequence_table``: converge recovers some sequences' misses far better
+  than others').
 
 With ``rules.score_holds`` a plan's last move is scored, and its model chosen, as the
 read-out will judge it: it must reach the target and then hold it (``final``: the table's
@@ -43,6 +47,7 @@ import numpy as np
 
 from trainer.chain.request import AUTO_TILTED, AWARE_TILTED, PLAIN_TILTED, EpisodeRequest
 from trainer.chain.rules import DEFAULT_RULES, ChainRules
+from trainer.chain.sequence_table import SequenceTable
 from trainer.chain.stage_table import (
     CONTEXTS,
     FIRST,
@@ -260,18 +265,22 @@ class Planner:
     and ``handover`` (axis -> model) are the other candidates a request's ``tilted_stages``
     lets run that axis's stages ("aware": chain-aware variants; "auto": also the
     ``TILTED_FALLBACK`` end-to-end model). ``rule``, when given, replaces the measured
-    "auto" rule (``measured_rule``).
+    "auto" rule (``measured_rule``). ``sequences``, the models' sequence table
+    (``trainer.chain.sequence_table``), calibrates a ``converge`` episode's first plan where
+    it applies.
     """
 
     def __init__(self, primitives: Mapping[str, Policy], rule: SequenceRule | None = None,
                  tilted: Mapping[str, Policy] | None = None,
-                 handover: Mapping[str, Policy] | None = None) -> None:
+                 handover: Mapping[str, Policy] | None = None,
+                 sequences: SequenceTable | None = None) -> None:
         self.primitives = dict(primitives)
         self.tilted = {a: p for a, p in (tilted or {}).items() if a in self.primitives}
         """axis -> a variant (or end-to-end model) for its stages (only beside a plain one)."""
         self.handover = {a: p for a, p in (handover or {}).items() if a in self.primitives}
         """axis -> the hand-over variant for its stages (only beside a plain one)."""
         self.rule = rule
+        self.sequences = sequences
         self._tables: dict[int, StageTable | None] = {}
         self._chosen: dict[tuple[object, ...], tuple[Policy, float]] = {}
 
@@ -282,6 +291,16 @@ class Planner:
         if key not in self._tables:
             self._tables[key] = load_stage_table(getattr(policy, "path", None), policy.sha256)
         return self._tables[key]
+
+    def hashes(self) -> set[str]:
+        """The weights hashes of every model this planner may run a stage on."""
+        held = [*self.primitives.values(), *self.tilted.values(), *self.handover.values()]
+        return {p.sha256 for p in held}
+
+    def calibration(self, req: EpisodeRequest) -> SequenceTable | None:
+        """The sequence table, where it measured these models and ``req``'s setting."""
+        table = self.sequences
+        return table if table is not None and table.applies(self.hashes(), req) else None
 
     def _success(self, policy: Policy, axis: str, ctx: int, tip: int, ang: int,
                  rules: ChainRules, final: bool = False) -> float:
@@ -429,20 +448,33 @@ class Planner:
                 start = _turned(vector, angle, start)
         return p
 
+    def plan_scores(self, target: object, initial: object, candidates: Sequence[str],
+                    tilted: Policy | str = AUTO_TILTED, handover: bool = False,
+                    rules: ChainRules = DEFAULT_RULES, split: bool = False,
+                    failed: Failed = NONE_FAILED) -> dict[str, float]:
+        """Each candidate sequence's plan from ``initial`` to ``target``, ``score``d (what
+        "auto" ranks, and what ``trainer sequence-table`` calibrates)."""
+        current = canonical(np.asarray(initial, np.float64))
+        relative = relative_rotation(canonical(np.asarray(target, np.float64)), current)
+        start: Q = tuple(float(v) for v in current)  # type: ignore[assignment]
+        return {name: self.score_turns(stage_turns(relative, name, split), start, handover,
+                                       tilted, rules, failed)
+                for name in candidates}
+
     def measured_rule(self, tilted: Policy | str = AUTO_TILTED, handover: bool = False,
                       rules: ChainRules = DEFAULT_RULES, incumbent: str | None = None,
-                      split: bool = False, failed: Failed = NONE_FAILED) -> SequenceRule:
+                      split: bool = False, failed: Failed = NONE_FAILED,
+                      calibration: SequenceTable | None = None) -> SequenceRule:
         """The "auto" rule: of the candidate sequences, the one whose plan ``score`` rates
-        likeliest (ties: the earlier). With ``incumbent`` (the route a ``converge`` episode
-        is on), that one stays unless another is likelier by ``rules.route_margin``; the
-        first stage keeps off the cells that just ``failed``."""
+        likeliest (ties: the earlier), each score first ``calibration``'s for its sequence
+        when one is given (a ``converge`` episode's first plan). With ``incumbent`` (the
+        route a ``converge`` episode is on), that one stays unless another is likelier by
+        ``rules.route_margin``; the first stage keeps off the cells that just ``failed``."""
         def rule(target: object, initial: object, candidates: Sequence[str]) -> str:
-            current = canonical(np.asarray(initial, np.float64))
-            relative = relative_rotation(canonical(np.asarray(target, np.float64)), current)
-            start: Q = tuple(float(v) for v in current)  # type: ignore[assignment]
-            scores = {name: self.score_turns(stage_turns(relative, name, split), start,
-                                             handover, tilted, rules, failed)
-                      for name in candidates}
+            scores = self.plan_scores(target, initial, candidates, tilted, handover, rules,
+                                      split, failed)
+            if calibration is not None:
+                scores = {n: calibration.calibrated(n, p) for n, p in scores.items()}
             best = max(candidates, key=lambda n: scores[n])  # first of ties
             if incumbent in scores and scores[incumbent] >= scores[best] - rules.route_margin:
                 return incumbent
@@ -487,12 +519,15 @@ class Planner:
 
     def plan(self, target: np.ndarray, current: np.ndarray, req: EpisodeRequest,
              skip_below: float = 0.0, rule: SequenceRule | None = None,
-             tilted: Policy | str = AUTO_TILTED, handover: bool = False
-             ) -> tuple[str, list[Stage]]:
+             tilted: Policy | str = AUTO_TILTED, handover: bool = False,
+             calibrate: bool = False) -> tuple[str, list[Stage]]:
         """The stages from ``current`` to ``target`` and the sequence that gave them.
 
         "auto" takes ``rule``, else the planner's own, else ``measured_rule`` for a stage
-        that starts as ``handover`` says, its models as ``tilted`` allows.
+        that starts as ``handover`` says, its models as ``tilted`` allows; ``calibrate``
+        (a ``converge`` episode's first plan) ranks its plans by the sequence table's
+        ``calibration`` where one applies, its ``incumbent`` kept unless another is likelier
+        by ``rules.route_margin``.
 
         Stages under ``skip_below`` are dropped first (all of them under it: the largest
         still runs, the target is not reached yet); then a stage without a primitive is a
@@ -504,8 +539,10 @@ class Planner:
             if not candidates:
                 raise RequestError("sequence", f"sequence: no sequence reaches this target "
                                                f"with the loaded primitives ({self.loaded()})")
+        calibration = self.calibration(req) if calibrate else None
         chosen = rule or self.rule or self.measured_rule(
-            tilted, handover, req.chain_rules, split=req.split_large)
+            tilted, handover, req.chain_rules, split=req.split_large, calibration=calibration,
+            incumbent=None if calibration is None else calibration.incumbent(candidates))
         dec = decompose(target, current, req.resolved_sequence, axes=req.axis_vectors(),
                         split_large=req.split_large, candidates=candidates, rule=chosen)
         # Small stages go first: a re-plan's stage under the tolerance is skipped anyway, so

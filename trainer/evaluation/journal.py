@@ -11,7 +11,8 @@ A row is reused only when nothing that decides its episode changed. Its digest c
 - the request (rotation, seed, sequence, mode, split, budgets) and the case id;
 - the sha256 of every model the executor could choose from (a chained plan picks among
   all loaded primitives, so a new or retrained one re-runs every chained row; an
-  end-to-end row depends on its one model);
+  end-to-end row depends on its one model), with its stage table's digest and, for a
+  "auto" ``converge`` row, the sequence table's;
 - the code of every ``trainer`` module the episode path imports (found by reading
   their imports, so an edit to the planner re-runs rows, an edit to the learner does not),
   as its syntax tree without docstrings (``code_form``: rewording or re-wrapping keeps rows);
@@ -156,9 +157,17 @@ def _plain(value: Any) -> Any:
 
 
 def job_digest(request: Any, case_id: str, model_hashes: Iterable[str]) -> str:
-    """What decides one evaluation episode, hashed (see the module docstring)."""
+    """What decides one evaluation episode, hashed (see the module docstring). A model's
+    ``+sequences:`` part (``runners.available_models``) counts only for a request whose
+    first plan the sequence table can rank (``sequence_table.ranks_first_plan``): a fixed
+    sequence's episode is the same with or without one."""
+    from trainer.chain.sequence_table import SEQUENCES_KEY, ranks_first_plan
+
+    hashes = [str(h) for h in model_hashes]
+    if not ranks_first_plan(request):
+        hashes = [h.split(SEQUENCES_KEY)[0] for h in hashes]
     body = {"request": _plain(asdict(request)), "case": case_id,
-            "models": sorted(model_hashes), "code": episode_code_digest()}
+            "models": sorted(hashes), "code": episode_code_digest()}
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
 
 

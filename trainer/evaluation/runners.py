@@ -149,21 +149,31 @@ def available_models(models: ModelSet) -> dict[str, dict[str, Any]]:
 
     ``digest_key`` is what an evaluation digest names the model by: its weights' sha256 and,
     when it has one, its stage table's digest, since the planner's choices read the table
-    (a re-measured table re-runs the rows that may use the model).
+    (a re-measured table re-runs the rows that may use the model); and, for a model of the
+    set the models' sequence table measured, that table's digest
+    (``trainer.chain.sequence_table``: it calibrates "auto"'s first plans).
 
     ``env_steps`` is what the model's whole lineage trained (``budget_env_steps``); the
     rest place it on its run, so ``lineage.spent_env_steps`` counts a shared ancestor once.
     """
+    from trainer.chain.sequence_table import SEQUENCES_KEY, load_sequence_table
     from trainer.chain.stage_table import load_stage_table
 
     out = {}
-    for name, d in model_dirs(models).items():
+    dirs = model_dirs(models)
+    for name, d in dirs.items():
         m = read_manifest(d)
         table = load_stage_table(d, m["sha256"])
         out[name] = {"task": m["task"], "sha256": m["sha256"],
                      "digest_key": m["sha256"] if table is None
                      else f"{m['sha256']}+table:{table.digest}",
                      "untrained": bool(m.get("untrained", False)), **manifest_lineage(m)}
+    sequences = load_sequence_table(dirs.values())
+    measured = set() if sequences is None else set(sequences.models.values())
+    if sequences is not None and measured <= {m["sha256"] for m in out.values()}:
+        for m in out.values():
+            if m["sha256"] in measured:
+                m["digest_key"] += f"{SEQUENCES_KEY}{sequences.digest}"
     return out
 
 
