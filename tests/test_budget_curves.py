@@ -23,6 +23,9 @@ from trainer.evaluation.runners import make_runner
 from trainer.files import write_json
 from trainer.policy import MANIFEST, save_untrained
 
+# make test-fast leaves this module out: runs real episodes at several budgets (~15 s)
+pytestmark = pytest.mark.slow
+
 M = 1_000_000
 
 

@@ -89,6 +89,7 @@ def test_a_buffer_from_another_save_or_run_is_refused(tmp_path, caplog):
     assert isinstance(got, BufferMismatch) and "someone-else" in got.reason
 
 
+@pytest.mark.slow
 def test_no_buffer_on_a_new_machine_warns_and_starts_empty(tmp_path, caplog, monkeypatch):
     out = tmp_path / "rz"
     assert main(["train", "--out", str(out), "--steps", "400", *FLAGS]) == 0

@@ -155,6 +155,7 @@ def test_the_cli_refuses_the_test_sets_seeds_and_an_empty_bank(tiny_models, tmp_
     assert not (tmp_path / "y.npz").exists()
 
 
+@pytest.mark.slow
 def test_a_primitive_trains_from_the_shipped_hand_overs(tmp_path):
     """The rollout workers make the env by task name: the package's bank is found there."""
     from trainer.cli import main

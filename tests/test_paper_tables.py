@@ -372,6 +372,7 @@ def test_rows_run_exactly_the_named_families_and_a_bad_name_is_refused(models_di
     assert not (tmp_path / "bad").exists()  # refused before any work
 
 
+@pytest.mark.slow
 def test_only_loads_just_the_named_models_and_a_name_not_there_is_refused(
         models_dir, tmp_path, capsys, monkeypatch):
     """Without rotate-x loaded no plan takes an x stage, and the row's cost leaves it out.

@@ -6,6 +6,7 @@ import json
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from trainer.cli import main
 from trainer.hand.perturbation import (
@@ -74,6 +75,7 @@ def test_worker_perturbs_each_exploring_episode_and_keeps_its_state_in_its_rngs(
     assert not np.array_equal(nominal["o"][:, 0, :48], first["o"][:, 0, :48])
 
 
+@pytest.mark.slow
 def test_perturb_is_a_setting_of_the_run(tmp_path):
     out = tmp_path / "rz"
     flags = ["--task", "rotate-z", "--n-cycles", "1", "--n-batches", "1", "--batch-size", "16",

@@ -47,8 +47,13 @@ PINNED_ROLLOUTS = {
     "rotate-z-tilted": "c00125c78192cb5e91667da2f3bcecb131e01621e60968f50685973b5532c51a",
     "rotate-y-handover": "2e01177ba01a410c7133a0855b77e4d4c2800e2f28fd6b99f8092a17b9e4f2c2",
 }
-PINNED_EPISODE = "565e1be8a957ba322ac6ad05fb22fcb9b8a0c884a571e0861447d4d5c7b97fb1"
-"""A served-default chained episode (z-y-z, converge, aware) on untrained models."""
+PINNED_EPISODE = "815e45ce667f383f59bb15dcaabfe188b2a8efd22b4e99274514e0f7cab83a0a"
+"""A served-default chained episode (z-y-z, converge, aware) on untrained models.
+
+Re-pinned 2026-12-22 (an AVX2 machine; the pin is only checked on one): the measured planner
+(#37, 40aadd4) re-plans a missed turn in halves where the old rules retried it whole, and
+bfaed8b added each stage's ``move`` and ``part``; both were intended, the first two stages'
+trajectories are unchanged, and no AVX2 run had checked the pin since."""
 
 
 def _platform_matches() -> bool:

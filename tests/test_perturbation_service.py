@@ -9,6 +9,9 @@ from service.schemas import PerturbationBody
 from service.testing import serve, write_models
 from trainer.hand.perturbation import FIELD_NAMES, field_specs
 
+# make test-fast leaves this module out: a real server running perturbed episodes (~7 s)
+pytestmark = pytest.mark.slow
+
 BODY = {"rotation": {"euler": {"sequence": "zyz", "angles": [0.4, 0.6, -0.3]}},
         "steps_per_stage": 6, "seed": 11}
 

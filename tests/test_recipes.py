@@ -10,6 +10,9 @@ from trainer.cli import main
 from trainer.her.run_dir import STATE_JSON, RunDir
 from trainer.recipes import RECIPES, Phase, Recipe, _frozen, markdown, train_recipe
 
+# make test-fast leaves this module out: its fixture trains a recipe's phases for real (~10 s)
+pytestmark = pytest.mark.slow
+
 TINY = {"n_cycles": 1, "n_batches": 2, "batch_size": 32, "hidden": 16, "layers": 1,
         "n_test_episodes": 1, "snapshot_every": 0, "learner_threads": 1}
 

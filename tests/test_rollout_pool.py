@@ -9,6 +9,8 @@ import sys
 import time
 from multiprocessing.connection import Listener, Pipe
 
+import pytest
+
 from trainer.her.rollout import await_reply
 
 WAITER = """
@@ -30,6 +32,7 @@ def test_a_reply_that_never_comes_ends_the_wait_within_its_timeout():
     assert await_reply(mine, timeout_s=0.3, slice_s=0.1) and mine.recv() == "late"
 
 
+@pytest.mark.slow
 def test_a_waiter_stopped_longer_than_its_timeout_still_takes_the_reply(tmp_path):
     """SIGSTOP the waiting process for 5 s (its timeout is 3 s), continue it, then reply:
     a single poll(3) would wake with its deadline gone and call the worker dead."""

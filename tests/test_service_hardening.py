@@ -29,6 +29,9 @@ from service.config import Settings
 from service.testing import free_port, serve, write_models
 from trainer.policy import save_untrained
 
+# make test-fast leaves this module out: real uvicorn servers, stalled bodies and timeouts (~15 s)
+pytestmark = pytest.mark.slow
+
 KEY = "hardening-key-0123456789"
 AUTH = {"Authorization": f"Bearer {KEY}"}
 GOAL = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]

@@ -42,6 +42,9 @@ from service.testing import (
     write_models,
 )
 
+# make test-fast leaves this module out: real uvicorn servers, slow clients and timeouts (~25 s)
+pytestmark = pytest.mark.slow
+
 GOAL = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
 YAW = {"rotvec": [0.0, 0.0, 0.6]}
 KEY = "hardening-40-key-7c1e93d0"

@@ -29,6 +29,9 @@ from service.app import create_app
 from service.config import Settings
 from service.testing import serve, write_models
 
+# make test-fast leaves this module out: its server starts in ~6 s, each test reads /metrics
+pytestmark = pytest.mark.slow
+
 ROT = {"euler": {"sequence": "zxz", "angles": [0.4, 0.6, -0.3]}}
 KEY = "metrics-test-key-8e3a61c5"  # random-looking: Settings refuses low-entropy keys
 METHODS = {"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS", "TRACE", "CONNECT", "other"}

@@ -29,6 +29,9 @@ from trainer.evaluation.stage_tables import (
 )
 from trainer.policy import read_manifest
 
+# make test-fast leaves this module out: measures real probes in worker processes (~15 s)
+pytestmark = pytest.mark.slow
+
 PROBES = 6
 
 

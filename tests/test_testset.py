@@ -78,6 +78,7 @@ def test_parallel_xy_angles_are_multiples_of_half_pi(cases):
                 assert abs(k - round(k)) < 1e-9, case
 
 
+@pytest.mark.slow
 def test_regeneration_equals_the_stored_file():
     stored, fresh = read_arrays(), _arrays(0)
     assert sorted(stored) == sorted(fresh)

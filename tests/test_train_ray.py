@@ -29,6 +29,9 @@ except ImportError:  # pragma: no cover - depends on the install
 
 from trainer.her.ray_pool import RayWorkerPool
 
+# make test-fast leaves this module out: starts a local Ray cluster (~10 s with its shutdown)
+pytestmark = pytest.mark.slow
+
 FLAGS = ["--task", "rotate-z", "--n-cycles", "2", "--n-batches", "2", "--batch-size", "32",
          "--hidden", "32", "--n-test-episodes", "2", "--buffer-size", "2000", "--no-progress",
          "--n-workers", "2", "--envs", "2"]
