@@ -21,7 +21,11 @@ from typing import Any
 from service.client import Client, Json, episode_body
 
 PASSED_FIELDS = ("sequence", "policy", "mode", "split_large", "steps_per_stage", "budget",
-                 "seed", "record", "tilted_stages")
+                 "seed", "record", "tilted_stages", "perturbation", "rules")
+"""The request's fields the body carries (``None`` left out: the server's default). A field
+missing here runs remotely as the server's default while the local run honours it, so every
+field that changes an episode is listed (``tests/test_service_e2e.py`` checks perturbation
+and rules against the local record)."""
 
 
 def request_body(request: Any) -> Json:

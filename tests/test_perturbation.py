@@ -184,6 +184,39 @@ def test_served_episode_is_unchanged_by_the_identity(served_models):
     assert again == ex.run(served_request(perturbation=EVERYTHING)).to_dict()  # seeded noise
 
 
+def test_the_controller_sees_the_observed_pose_the_readout_the_true_one(served_models,
+                                                                        monkeypatch):
+    """Under cube-quaternion noise every pose the planner is asked about is one the policy
+    observed (noise and all), never the simulator's true one; the record's read-out and
+    trajectory stay the truth. Nominally the two are the same numbers."""
+    from trainer.chain.planner import Planner
+
+    asked: list[np.ndarray] = []
+    real = Planner.primitive
+
+    def spying(self, stage, current, *args, **kwargs):  # type: ignore[no-untyped-def]
+        asked.append(np.array(current))
+        return real(self, stage, current, *args, **kwargs)
+
+    monkeypatch.setattr(Planner, "primitive", spying)
+    ex = Executor(served_models, max_batch=1)
+    for std in (0.05, 0.0):
+        asked.clear()
+        rec = ex.run(served_request(perturbation={"obs_cube_quat_std": std})).to_dict()
+        seen = np.asarray(rec["trajectory"]["observation"])[:, CUBE_QUAT]
+        true = np.asarray(rec["trajectory"]["quaternion"])
+        assert len(asked) >= 2
+        for pose in asked:
+            step = int(np.argmin(np.abs(seen - pose).sum(axis=1)))
+            assert np.array_equal(seen[step], pose)
+            if std > 0:
+                assert angle_between(true[step], pose) > 1e-4  # the estimate, not the truth
+            else:
+                assert np.array_equal(true[step], pose)
+        final = float(angle_between(true[-1], rec["target"]))
+        assert rec["angle_error"] == pytest.approx(final, abs=1e-12)
+
+
 # --------------------------------------------------------------------- the delay
 @pytest.mark.parametrize(("steps", "substeps"), [(0, 5), (0, 10), (1, 0), (1, 10), (2, 3)])
 def test_delayed_action_reaches_ctrl_at_its_substep(monkeypatch, steps, substeps):

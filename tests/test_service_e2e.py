@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import statistics
 import threading
+from dataclasses import replace
 
 import httpx
 import numpy as np
@@ -98,6 +99,28 @@ def test_remote_runner_retries_through_503_and_matches_run_batch(server, executo
         runner.close()
     assert _metric(server, "service_rejected_total") > before, "no 503 was provoked"
     assert remote == [r.to_dict() for r in executor.run_batch(requests)]
+
+
+def test_perturbation_and_rules_travel_over_http(server, executor):
+    """A perturbed request with its own rules gives over HTTP (the runner, and the client's
+    own keywords) the record the executor gives in process, and not the nominal one."""
+    req = EpisodeRequest(rotation=Q, seed=4, steps_per_stage=12, record="summary",
+                         mode="converge", perturbation={"delay_steps": 1, "action_std": 0.1},
+                         rules={"stage_hold_steps": 2})
+    local = executor.run(req).to_dict()
+    assert local != executor.run(replace(req, perturbation=None, rules=None)).to_dict()
+    runner = HttpEpisodeRunner(server.url, concurrency=1, retry_deadline=120)
+    try:
+        assert runner([req]) == [local]
+    finally:
+        runner.close()
+    with Client(server.url, retry_deadline=120) as client:
+        got = client.episode(rotation=quaternion(*Q), seed=4, steps_per_stage=12,
+                             record="summary", mode="converge", sequence="auto",
+                             tilted_stages="auto",
+                             perturbation={"delay_steps": 1, "action_std": 0.1},
+                             rules={"stage_hold_steps": 2})
+    assert local_record(dict(got)) == local
 
 
 @pytest.mark.slow

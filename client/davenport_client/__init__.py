@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import json as json_module
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, Literal, TypedDict
 
 import httpx
@@ -326,16 +326,22 @@ class Client:
                 mode: Literal["open_loop", "converge"] | None = None,
                 split_large: bool = False, steps_per_stage: int = 100, budget: int | None = None,
                 seed: int = 0, record: Literal["summary", "trajectory", "full"] = "trajectory",
-                tilted_stages: str | None = None, timeout: float | None = None
+                tilted_stages: str | None = None, perturbation: Mapping[str, Any] | None = None,
+                rules: Mapping[str, Any] | None = None, timeout: float | None = None
                 ) -> EpisodeResult:
         """``POST /episode``; a field left ``None`` (``sequence``, ``mode``, ``budget``,
-        ``tilted_stages``) takes the server's default, so the client never disagrees with
-        the server it talks to."""
+        ``tilted_stages``, ``perturbation``, ``rules``) takes the server's default, so the
+        client never disagrees with the server it talks to. ``perturbation`` stress-tests
+        the controller (e.g. ``{"delay_steps": 1}``: 40 ms of action latency); ``rules``
+        overrides the chain's policy where no table decides (the server's ``/models`` and
+        docs/robustness.md, docs/chain.md name the fields)."""
         body = episode_body(target=target, rotation=rotation, initial=initial,
                             sequence=sequence, axes=axes, policy=policy, mode=mode,
                             split_large=split_large, steps_per_stage=steps_per_stage,
                             budget=budget, seed=seed, record=record,
-                            tilted_stages=tilted_stages)
+                            tilted_stages=tilted_stages,
+                            perturbation=None if perturbation is None else dict(perturbation),
+                            rules=None if rules is None else dict(rules))
         return self.post_episode(body, timeout)
 
     def post_episode(self, body: Json, timeout: float | None = None) -> EpisodeResult:

@@ -30,6 +30,13 @@ steps. ``converge`` and end-to-end stop as soon as the target has held
 that long (``Run.stop_when_held``); open loop runs its fixed stages and is read at their
 end. The record also keeps the paper's read-out (``paper_success``: the angle alone at
 the last step), labelled as such.
+
+What decides and what is read apart: the controller (the planner's choices, a stage's
+hold and stall checks, the re-plans, which moves failed) sees the cube as the policy does,
+through the observation (``sensed``: under ``obs_cube_quat_std`` a noisy estimate, as a
+real hand's tracker gives; nominally MuJoCo's own quaternion bit for bit). The read-out,
+the drop check and the stage records read the true pose: they are the measurement, not
+part of the controller.
 """
 
 from __future__ import annotations
@@ -54,7 +61,7 @@ from trainer.chain.request import (
 )
 from trainer.chain.rules import DEFAULT_RULES, ChainRules
 from trainer.chain.stage_table import angle_bin
-from trainer.hand.constants import ACTION_DIM
+from trainer.hand.constants import ACTION_DIM, CUBE_QUAT
 from trainer.readout import READOUT, HoldCounter
 from trainer.rotation.decompose import Stage
 from trainer.rotation.quaternion import SUCCESS_THRESHOLD, angle_between, as_tuple, quat_mul
@@ -69,6 +76,12 @@ AT_TARGET = 1e-6
 Outcome = tuple[str, bool, "str | None"]
 """How an episode kind ended: (sequence, dropped, reason)."""
 Steps = Generator[StepRequest, np.ndarray, Outcome]
+
+
+def sensed(obs: np.ndarray) -> np.ndarray:
+    """The cube's orientation as the controller sees it: the observation's quaternion (its
+    noise included), never the simulator's true pose, which a real hand does not have."""
+    return obs[CUBE_QUAT].copy()
 
 
 class Trace:
@@ -166,12 +179,11 @@ class Run:
             self.trace.observe(env, obs)
             if env.cube_dropped():
                 return t + 1, True, obs
-            current = env.cube_pose()[3:]
-            self.hold.observe(float(angle_between(current, self.target)))
+            self.hold.observe(float(angle_between(env.cube_pose()[3:], self.target)))
             if self.done:
                 return t + 1, False, obs
             if hold is not None:
-                err = float(angle_between(current, goal))
+                err = float(angle_between(sensed(obs), goal))
                 held = held + 1 if err < SUCCESS_THRESHOLD else 0
                 if held >= hold and not at_target:
                     self.stage_held = True
@@ -190,13 +202,13 @@ class Run:
         whether a stage ran before it (a hand-over) and for whether it is the plan's last
         move (``final``: the one that must hold the target), recorded as turn ``part`` of
         its ``move``."""
-        policy = planner.primitive(stage, self.env.cube_pose()[3:], self.tilted,
+        policy = planner.primitive(stage, sensed(obs), self.tilted,
                                    handover=bool(self.records), rules=self.rules,
                                    failed=self.avoid, final=final)
         goal = np.asarray(stage.goal, np.float64)
         used, dropped, obs = yield from self.stage(policy, goal, steps, obs, hold)
         self.finish(policy, stage.axis, stage.angle, goal, used, attempt, move, part)
-        if self.records[-1].success:
+        if angle_between(sensed(obs), goal) < SUCCESS_THRESHOLD:  # as the controller saw it
             self.failed.clear()
         else:
             self.failed.add((stage.axis, policy.name, angle_bin(stage.angle)))
@@ -230,7 +242,7 @@ def end_to_end(run: Run, policy: Policy, target: np.ndarray, start: np.ndarray,
 def open_loop(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray,
               start: np.ndarray, obs: np.ndarray) -> Steps:
     """The plan from the settled start, every stage its whole ``steps_per_stage``."""
-    sequence, stages = planner.plan(target, start, req, tilted=run.tilted)
+    sequence, stages = planner.plan(target, sensed(obs), req, tilted=run.tilted)
     for k, stage in enumerate(stages):
         _, dropped, obs = yield from run.planned_stage(planner, stage, req.steps_per_stage, obs,
                                                        0, final=k + 1 == len(stages))
@@ -273,8 +285,8 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
     """
     rules = run.rules
     run.keeps_off_failed = True
-    sequence, plan = planner.plan(target, start, req, rules.min_stage_angle, tilted=run.tilted,
-                                  calibrate=True)
+    sequence, plan = planner.plan(target, sensed(obs), req, rules.min_stage_angle,
+                                  tilted=run.tilted, calibrate=True)
     replan = req if req.axes is not None else replace(req, sequence="auto")
     route = sequence  # the sequence being followed: a re-plan keeps it unless clearly worse
     budget = req.total_budget
@@ -294,7 +306,7 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
             moves: Sequence[Stage] = [replace(last_move, angle=0.0, goal=as_tuple(target))]
             kind = "hold"
         else:
-            _, kind, moves = planner.best_moves(plan[0], run.env.cube_pose()[3:],
+            _, kind, moves = planner.best_moves(plan[0], sensed(obs),
                                                 bool(run.records), run.tilted, rules,
                                                 run.avoid, final=len(plan) == 1)
         for i, move in enumerate(moves):
@@ -315,7 +327,7 @@ def converge(run: Run, planner: Planner, req: EpisodeRequest, target: np.ndarray
                 return sequence, True, None
             if run.done:
                 return sequence, False, None
-        current = run.env.cube_pose()[3:]
+        current = sensed(obs)
         attempt += 1
         hold = bool(angle_between(current, target) < SUCCESS_THRESHOLD)
         if hold:
