@@ -118,7 +118,8 @@ def paper_tables_main(argv: Sequence[str]) -> int:
     for flag, value, default in (("--backend", args.backend, "local"),
                                  ("--address", args.address, None),
                                  ("--models", args.models, "models"),
-                                 ("--only", args.only, None)):
+                                 ("--only", args.only, None),
+                                 ("--recipe-seed", args.recipe_seed, None)):
         if value != default:
             parser.error(f"{flag} does not apply with --url (the server runs the episodes)")
     if args.limit is not None and args.limit < 1:

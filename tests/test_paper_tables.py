@@ -437,3 +437,38 @@ def test_a_model_subset_is_a_mapping_of_the_models_own_directories(models_dir, t
         paper_args.only_models(models_dir, " , ")
     with pytest.raises(FileNotFoundError, match=r"manifest\.json for rotate-z"):
         available_models({"rotate-z": tmp_path})
+
+
+def test_recipe_seed_runs_one_seeds_chain_and_refuses_a_mix(models_dir, tmp_path, monkeypatch):
+    """``--recipe-seed K`` loads every chosen model's ``seed-K`` run, as data; a model with
+    no recipe is left out, one whose seed K has not finished is refused by name."""
+    root = tmp_path / "models"
+    for name in ("rotate-y", "rotate-z"):
+        shutil.copytree(models_dir / name, root / name)
+        shutil.copytree(models_dir / name, root / name / "seed-1")
+    shutil.copytree(models_dir / "rotate-y", root / "rotate-y-dropped")  # no recipe
+    assert paper_args.recipe_seed_models(root, 1) == {
+        "rotate-y": root / "rotate-y" / "seed-1", "rotate-z": root / "rotate-z" / "seed-1"}
+    with pytest.raises(ValueError, match=r"no finished seed-2 run of rotate-y .*rotate-z "):
+        paper_args.recipe_seed_models(root, 2)
+    shutil.copytree(models_dir / "rotate-z", root / "rotate-z-tilted")
+    with pytest.raises(ValueError, match=r"seed-1 run of rotate-z-tilted"):
+        paper_args.recipe_seed_models(root, 1)
+    assert paper_args.recipe_seed_models(root, 1, "rotate-z") == {
+        "rotate-z": root / "rotate-z" / "seed-1"}
+    loaded: list = []
+
+    def recording(backend, models, *rest):
+        loaded.append(models)
+        return make_runner(backend, models, *rest)
+
+    monkeypatch.setattr(paper_args, "make_runner", recording)
+    out = tmp_path / "seed-1"
+    assert main(["paper-tables", "--models", str(root), "--out", str(out), "--limit", "1",
+                 "--workers", "1", "--steps-per-stage", str(SPS), "--no-progress",
+                 "--sequences", "zyz", "--rows", "converge", "--recipe-seed", "1",
+                 "--only", "rotate-y,rotate-z"]) == 0
+    assert loaded == [{"rotate-y": root / "rotate-y" / "seed-1",
+                       "rotate-z": root / "rotate-z" / "seed-1"}]
+    assert sorted(json.loads((out / "paper_tables.json").read_text())["meta"]["models"]) == [
+        "rotate-y", "rotate-z"]

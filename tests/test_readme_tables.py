@@ -196,11 +196,12 @@ def test_the_seeds_table_says_where_every_recipe_seed_stands(tmp_path):
     refused."""
     from trainer.her.run_dir import STATE_JSON, RunDir
 
-    for name in ("rotate-y", "rotate-z"):
-        run = tmp_path / "models" / name / "seed-0"
-        run.mkdir(parents=True)
-        for f in ("manifest.json", "policy.safetensors"):
-            shutil.copy(ROOT / "models" / name / "seed-0" / f, run / f)
+    for name, seeds in (("rotate-y", (0, 2)), ("rotate-z", (0,))):
+        for seed in seeds:  # rotate-y's seed 0 stands in for seed 2 as well
+            run = tmp_path / "models" / name / f"seed-{seed}"
+            run.mkdir(parents=True)
+            for f in ("manifest.json", "policy.safetensors"):
+                shutil.copy(ROOT / "models" / name / "seed-0" / f, run / f)
     training = RunDir(tmp_path / "models" / "rotate-z" / "seed-1")
     training.state_dir.mkdir(parents=True)
     (training.state_dir / STATE_JSON).write_text(json.dumps({"env_steps": 1_250_000}))
@@ -214,8 +215,13 @@ def test_the_seeds_table_says_where_every_recipe_seed_stands(tmp_path):
     assert rows["| `rotate-y`"][0].startswith(f"{100 * ev['success_rate']:.1f}% [")
     assert ("under 95%" in rows["| `rotate-y`"][0]) == (ev["success_rate"] < 0.95)
     assert rows["| `rotate-z`"][1] == "training: 1.25M"
-    assert rows["| `rotate-x`"] == ["queued", "queued", "queued |"]
-    assert rows["| `rotate-parallel`"] == ["queued", "-", "- |"]  # one seed only
+    assert rows["| `rotate-z`"][3] == "- |"  # one finished seed: no figure over seeds yet
+    assert rows["| `rotate-y`"][2] == rows["| `rotate-y`"][0]
+    over = rows["| `rotate-y`"][3]
+    assert over.startswith(f"{100 * ev['success_rate']:.1f}% [") and over.endswith(
+        "over 2 seeds |")
+    assert rows["| `rotate-x`"] == ["queued", "queued", "queued", "- |"]
+    assert rows["| `rotate-parallel`"] == ["queued", "-", "-", "- |"]  # one seed only
     weights = tmp_path / "models" / "rotate-z" / "seed-0" / "policy.safetensors"
     weights.write_bytes(weights.read_bytes()[:-1] + b"\0")
     with pytest.raises(BlockError, match=r"seed-0: policy\.safetensors is not the file"):

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from trainer.backends import BACKENDS
 from trainer.evaluation.budget_curves import add_parser as add_budget_curves
+from trainer.evaluation.over_seeds import add_parser as add_seeds_summary
 from trainer.evaluation.paper_args import add_parser as add_tables
 from trainer.evaluation.readme_tables import add_parser as add_readme_tables
 from trainer.evaluation.record_handovers import add_parser as add_handovers
@@ -197,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_stage_angles(sub)
     add_stage_table(sub)
     add_sequence_table(sub)
+    add_seeds_summary(sub)
     add_handovers(sub)
     add_readme_tables(sub)
     add_robustness(sub)

@@ -172,3 +172,14 @@ def record_evaluation(model_dir: str | Path, result: dict[str, Any]) -> None:
     key = evaluation_key(result["seeds"][0] if result.get("seeds") else REPORT_SEED_BASE)
     manifest.setdefault(key, {})[result["task"]] = result
     write_json(Path(model_dir) / MANIFEST, manifest)
+
+
+def report_evaluation(m: dict[str, Any], where: str) -> dict[str, Any]:
+    """A manifest's evaluation on its own task, checked to be the read-out's on the report
+    seeds for its own weights (ValueError otherwise)."""
+    ev = (m.get("evaluations") or {}).get(m["task"])
+    if ev is None or ev.get("sha256") != m["sha256"] or ev.get("readout") != READOUT \
+            or ev.get("seeds", [None])[0] != REPORT_SEED_BASE:
+        raise ValueError(f"{where}: its manifest has no {READOUT} evaluation of its own "
+                         f"weights on the report seeds ({REPORT_SEED_BASE} on)")
+    return dict(ev)

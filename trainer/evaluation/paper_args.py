@@ -84,6 +84,43 @@ def only_models(models_dir: str | Path, only: str | None) -> ModelSet:
     return {name: found[name] for name in names}
 
 
+def recipe_seed_models(models_dir: str | Path, seed: int, only: str | None = None
+                       ) -> dict[str, Path]:
+    """``--recipe-seed K``: each chosen model's seed-K recipe run (``<model>/seed-K/``,
+    ``trainer.recipes``) in place of the shipped one, so one seed's chain runs the tables
+    and the results over seeds (``over_seeds``) have a table per seed.
+
+    A chosen model without a recipe (an experiment such as ``rotate-y-dropped``) is left
+    out; one whose recipe has not finished seed K is refused, naming it: a chain that
+    mixed seeds, or fell back to the shipped model, would be no seed's. Each run plans
+    with its own stage table where it has one (``trainer stage-table``); without one its
+    moves are scored at the rules' ``unmeasured_success``, which the row then measures.
+    """
+    from trainer.policy import MANIFEST
+    from trainer.recipes import RECIPES
+
+    chosen = only_models(models_dir, only)
+    names = list(chosen) if isinstance(chosen, dict) else list(model_dirs(chosen))
+    out: dict[str, Path] = {}
+    missing = []
+    for name in names:
+        recipe = RECIPES.get(name)
+        if recipe is None:
+            continue
+        run = recipe.run_dir(seed, models_dir)
+        if seed in recipe.seeds and (run / MANIFEST).is_file():
+            out[name] = run
+        else:
+            missing.append(f"{name} ({run})")
+    if missing:
+        raise ValueError(f"--recipe-seed {seed}: no finished seed-{seed} run of "
+                         f"{', '.join(missing)}: train it (trainer recipe NAME --seed {seed}) "
+                         f"or leave it out with --only")
+    if not out:
+        raise ValueError(f"--recipe-seed {seed}: none of {', '.join(names)} has a recipe")
+    return out
+
+
 def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any] | None = None
                      ) -> int:
     """The CLI entry; ``runner_factory`` (same signature as ``make_runner``) swaps the backend."""
@@ -91,7 +128,8 @@ def cmd_paper_tables(args: argparse.Namespace, runner_factory: Callable[..., Any
     sequences = parse_sequences(args.sequences)
     variants = variants_from_args(args)
     factory = runner_factory or make_runner
-    chosen = only_models(args.models, args.only)
+    chosen: ModelSet = (only_models(args.models, args.only) if args.recipe_seed is None
+                        else recipe_seed_models(args.models, args.recipe_seed, args.only))
     with factory(args.backend, chosen, args.workers, args.address) as (runner, parallel), \
             StopRequest("keeping the episodes in flight, then writing what ran") as stop:
         models = available_models(chosen)
@@ -173,6 +211,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--only", default=None,
                    help="comma-separated model names under --models: load just these (e.g. "
                         "rotate-y,rotate-z,rotate-z-tilted: the chain without an x primitive)")
+    p.add_argument("--recipe-seed", type=int, default=None, metavar="K",
+                   help="run each chosen model's seed-K recipe run (<model>/seed-K/) instead "
+                        "of the shipped one: one seed's table for the results over seeds "
+                        "(trainer seeds-summary --tables K=...)")
     p.add_argument("--suite", choices=("both", *SUITES), default="both",
                    help="one table's cases only (xyz: Table II, parallel: Table III); a later "
                         "run with both reuses them (--reuse)")

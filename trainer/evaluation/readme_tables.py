@@ -28,7 +28,8 @@ table: each manifest's own held-out measurement, refused where it measured other
 
 ``<!-- readme-seeds: models -->`` is every recipe seed's state (#38): shipped, with its
 report-seed figure and whether a primitive meets the 95% bar, training (the steps its
-resume state reached) or queued.
+resume state reached) or queued; once two seeds are finished, their mean over seeds with
+its stratified bootstrap interval (``over_seeds``).
 """
 
 from __future__ import annotations
@@ -41,8 +42,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from trainer.evaluation.held_out import REPORT_SEED_BASE
+from trainer.evaluation.held_out import REPORT_SEED_BASE, report_evaluation
 from trainer.evaluation.intervals import wilson
+from trainer.evaluation.over_seeds import evaluation_counts, over_seeds
 from trainer.evaluation.table_report import PAPER, millions, pct
 from trainer.files import sha256_file
 from trainer.readout import READOUT
@@ -170,17 +172,6 @@ def render_models(args: str, root: Path) -> list[str]:
     return lines
 
 
-def _report(m: dict[str, Any], where: str) -> dict[str, Any]:
-    """A manifest's evaluation on its own task, checked to be the read-out's on the report
-    seeds for its own weights (BlockError otherwise)."""
-    ev = (m.get("evaluations") or {}).get(m["task"])
-    if ev is None or ev.get("sha256") != m["sha256"] or ev.get("readout") != READOUT \
-            or ev.get("seeds", [None])[0] != REPORT_SEED_BASE:
-        raise BlockError(f"{where}: its manifest has no {READOUT} evaluation of its own "
-                         f"weights on the report seeds ({REPORT_SEED_BASE} on)")
-    return dict(ev)
-
-
 PRIMITIVE_BAR = 0.95
 """#38's bar for a primitive's recipe on its report seeds, drops as failures."""
 PRIMITIVES = ("rotate-x", "rotate-y", "rotate-z")
@@ -194,10 +185,10 @@ def render_seeds(args: str, root: Path) -> list[str]:
     from trainer.recipes import RECIPES, SEEDS, has_resume_state, saved_steps
 
     models_dir = root / args.strip()
-    lines = ["| recipe | budget | " + " | ".join(f"seed {k}" for k in SEEDS) + " |",
-             "|---|---|" + "---|" * len(SEEDS)]
+    lines = ["| recipe | budget | " + " | ".join(f"seed {k}" for k in SEEDS)
+             + " | over seeds |", "|---|---|" + "---|" * (len(SEEDS) + 1)]
     for recipe in RECIPES.values():
-        cells = []
+        cells, counts = [], []
         for seed in SEEDS:
             run = recipe.run_dir(seed, models_dir)
             manifest = run / "manifest.json"
@@ -208,7 +199,11 @@ def render_seeds(args: str, root: Path) -> list[str]:
                 if sha256_file(run / Path(m["weights"]).name) != m["sha256"]:
                     raise BlockError(f"{run}: {m['weights']} is not the file its manifest "
                                      f"hashed")
-                ev = _report(m, str(run))
+                try:
+                    ev = report_evaluation(m, str(run))
+                except ValueError as exc:
+                    raise BlockError(str(exc)) from exc
+                counts.append(evaluation_counts(seed, ev))
                 rate = ev["success_rate"]
                 lo, hi = wilson(round(rate * ev["episodes"]), ev["episodes"])
                 short = (f", **{100 * (PRIMITIVE_BAR - rate):.1f} under 95%**"
@@ -219,7 +214,9 @@ def render_seeds(args: str, root: Path) -> list[str]:
                 cells.append(f"training: {saved_steps(run) / 1e6:.2f}M")
             else:
                 cells.append("queued")
-        lines.append(f"| `{recipe.name}` | {recipe.own_steps / 1e6:g}M | {' | '.join(cells)} |")
+        over = over_seeds(counts).text() if len(counts) > 1 else "-"
+        lines.append(f"| `{recipe.name}` | {recipe.own_steps / 1e6:g}M | {' | '.join(cells)} "
+                     f"| {over} |")
     return lines
 
 
