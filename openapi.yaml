@@ -1358,6 +1358,15 @@ components:
             an even chance, so an unmeasured model is never preferred to a measured one that is likely
             to make the turn, and plans of unmeasured models rank by their stage count alone.'
           default: 0.5
+        action_smoothing:
+          type: number
+          maximum: 0.95
+          minimum: 0.0
+          title: Action Smoothing
+          description: 'Each action the hand is sent is this share of the one sent before plus the rest
+            of the policy''s (an exponential low-pass filter on the joint targets; 0: the policy''s own,
+            bit for bit).'
+          default: 0.0
         moves:
           items:
             type: string

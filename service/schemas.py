@@ -292,6 +292,7 @@ class RulesBody(Strict):
     score_holds: bool = Field(DEFAULT_RULES.score_holds,
                               description=_RULE_HELP.get("score_holds", ""))
     unmeasured_success: float = _rule_field("unmeasured_success")
+    action_smoothing: float = _rule_field("action_smoothing")
     moves: list[MoveName] = Field(list(DEFAULT_RULES.moves), min_length=1,
                                   max_length=len(MOVES),
                                   description=_RULE_HELP.get("moves", ""))

@@ -217,6 +217,30 @@ def test_the_controller_sees_the_observed_pose_the_readout_the_true_one(served_m
         assert rec["angle_error"] == pytest.approx(final, abs=1e-12)
 
 
+def test_action_smoothing_filters_what_the_hand_is_sent(served_models):
+    """rules.action_smoothing s: every action sent after the episode's first is s times the
+    one sent before plus (1 - s) times the policy's; 0 sends the policy's own."""
+    from trainer.chain.episodes import Run, Trace
+    from trainer.chain.rules import ChainRules
+
+    run = Run(make_env("rotate-z"), Trace("summary"), np.array([1.0, 0, 0, 0]),
+              rules=ChainRules(action_smoothing=0.5))
+    first, second = np.full(ACTION_DIM, 0.8), np.full(ACTION_DIM, -0.4)
+    assert np.array_equal(run.filtered(first), first)
+    assert np.allclose(run.filtered(second), 0.5 * first + 0.5 * second)
+    ex = Executor(served_models, max_batch=1)
+    plain = ex.run(served_request(record="full")).to_dict()
+    smooth = ex.run(served_request(record="full", rules={"action_smoothing": 0.6})).to_dict()
+    a0, a1 = np.asarray(plain["trajectory"]["action"]), np.asarray(smooth["trajectory"]["action"])
+    assert np.array_equal(a0[0], a1[0])  # the same state, nothing sent before
+    raw = (a1[1:] - 0.6 * a1[:-1]) / 0.4  # what the policy asked for
+    assert np.all(np.abs(raw) <= 1 + 1e-9) and not np.allclose(raw, a1[1:])
+    assert plain == ex.run(served_request(record="full", rules={"action_smoothing": 0.0})
+                           ).to_dict()
+    with pytest.raises(RequestError, match="rules.action_smoothing"):
+        served_request(rules={"action_smoothing": 1.0}).validate()
+
+
 # --------------------------------------------------------------------- the delay
 @pytest.mark.parametrize(("steps", "substeps"), [(0, 5), (0, 10), (1, 0), (1, 10), (2, 3)])
 def test_delayed_action_reaches_ctrl_at_its_substep(monkeypatch, steps, substeps):

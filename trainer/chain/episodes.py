@@ -150,6 +150,18 @@ class Run:
 
     stage_held: bool = False
     """Whether the last ``stage`` with ``hold`` ended because its goal held."""
+    sent: np.ndarray | None = None
+    """The last action sent to the hand (after ``rules.action_smoothing``); None before the
+    episode's first."""
+
+    def filtered(self, action: np.ndarray) -> np.ndarray:
+        """``action`` as sent to the hand: the rules' low-pass filter over what was sent
+        before (none at 0, so the policy's action passes untouched)."""
+        share = self.rules.action_smoothing
+        if share > 0.0 and self.sent is not None:
+            action = share * self.sent + (1.0 - share) * np.asarray(action, np.float64)
+        self.sent = np.asarray(action, np.float64)
+        return action
 
     def stage(self, policy: Policy, goal: np.ndarray, steps: int, obs: np.ndarray,
               hold: int | None = None, final: bool | None = None
@@ -173,7 +185,7 @@ class Run:
         rules = self.rules
         held, best, best_at = 0, np.inf, 0
         for t in range(steps):
-            action = yield policy, obs, env.goal.copy()
+            action = self.filtered((yield policy, obs, env.goal.copy()))
             self.trace.action(action)
             obs = env.step(action)[0]["observation"]
             self.trace.observe(env, obs)

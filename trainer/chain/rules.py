@@ -86,6 +86,14 @@ class ChainRules:
     even chance, so an unmeasured model is never preferred to a measured one that is likely
     to make the turn, and plans of unmeasured models rank by their stage count alone."""
 
+    action_smoothing: float = 0.0
+    """Each action the hand is sent is this share of the one sent before plus the rest of
+    the policy's (an exponential low-pass filter on the joint targets; 0: the policy's own,
+    bit for bit). For a hand whose actions land late: with one step (40 ms) of action
+    delay the policies, trained without it, overcorrect, swing the cube through the goal
+    and drop it; smoothing trades speed for that (docs/robustness.md, "A filter for
+    latency"). The filter restarts with every episode and runs across its stages."""
+
     def validate(self) -> None:
         """Refuse values that would make an episode unbounded or meaningless (RequestError)."""
         for name, (kind, lo, hi) in BOUNDS.items():
@@ -150,6 +158,7 @@ BOUNDS: dict[str, tuple[type, float, float]] = {
     "move_margin": (float, 0.0, 1.0),
     "out_and_back": (float, 0.0, math.pi / 2),
     "unmeasured_success": (float, 0.0, 1.0),
+    "action_smoothing": (float, 0.0, 0.95),
 }
 """Each numeric rule's kind and bounds (what ``validate`` checks and the HTTP schema says)."""
 

@@ -26,7 +26,7 @@ import json
 import logging
 import statistics
 import subprocess
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +35,7 @@ import numpy as np
 
 from trainer.backends import default_workers
 from trainer.chain.request import AWARE_TILTED, CHAINED, EpisodeRequest
+from trainer.chain.rules import ChainRules
 from trainer.evaluation.journal import Journal, job_digest, read_rows, write_rows
 from trainer.evaluation.runners import Runner, Stopped, available_models, run_requests
 from trainer.evaluation.stage_angles import wilson
@@ -102,10 +103,12 @@ def episode_seed(seed: int, goal: int) -> int:
 
 
 def build_jobs(goals: np.ndarray, conditions: Sequence[str], seed: int,
-               sequence: str | None = None) -> list[Job]:
+               sequence: str | None = None, rules: Mapping[str, Any] | None = None
+               ) -> list[Job]:
     """Every condition on every goal: the goal as a rotation of the settled start, one
     episode seed per goal shared by the conditions; ``sequence`` in place of the served
-    chain's (e.g. "auto", to set the planner's own choice against it)."""
+    chain's (e.g. "auto", to set the planner's own choice against it), ``rules`` over the
+    chain's default rules (e.g. ``{"action_smoothing": 0.7}``)."""
     served = {**SERVED, **({"sequence": sequence} if sequence is not None else {})}
     jobs = []
     for name in conditions:
@@ -113,7 +116,8 @@ def build_jobs(goals: np.ndarray, conditions: Sequence[str], seed: int,
         for i, q in enumerate(goals):
             req = EpisodeRequest(rotation=[float(v) for v in q], seed=episode_seed(seed, i),
                                  record="summary", **served,
-                                 perturbation=None if spec.is_identity else spec)
+                                 perturbation=None if spec.is_identity else spec,
+                                 rules=None if not rules else dict(rules))
             req.validate()
             jobs.append(Job(name, i, req))
     return jobs
@@ -154,8 +158,11 @@ def markdown(summary: Sequence[dict[str, Any]], meta: dict[str, Any]) -> str:
         "# The served chain under perturbations",
         "",
         f"{meta['goals']} uniformly random goal rotations (seed {meta['seed']}), the chain "
-        f"`/episode` runs by default ({meta['served']}), one perturbation at a time "
-        "(docs/robustness.md). Success and drops are the episode records' own.",
+        f"`/episode` runs by default ({meta['served']})"
+        + ("" if not meta.get("rules") else ", with rules " + ", ".join(
+            f"{k}={v}" for k, v in meta["rules"].items()))
+        + ", one perturbation at a time (docs/robustness.md). Success and drops are the "
+        "episode records' own.",
         "",
         "| condition | perturbation | success % (95% CI) | drops | median steps (successes) |",
         "|---|---|---|---|---|",
@@ -228,12 +235,13 @@ def check_out_dir(out: Path, force: bool) -> None:
 def run_robustness(models_dir: str | Path, runner: Runner, out_dir: str | Path, *,
                    goals: int, seed: int, conditions: Sequence[str], parallel: int = 1,
                    chunk: int = 8, progress: bool = True, command: str = "",
-                   stop: Any = None, sequence: str | None = None) -> dict[str, Any]:
+                   stop: Any = None, sequence: str | None = None,
+                   rules: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Run (or resume) the suite and write its outputs; the JSON document."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     models = {k: m["digest_key"] for k, m in available_models(models_dir).items()}
-    jobs = build_jobs(uniform_goals(goals, seed), conditions, seed, sequence)
+    jobs = build_jobs(uniform_goals(goals, seed), conditions, seed, sequence, rules)
     digests = [job_digest(j.request, j.case, models.values()) for j in jobs]
     journal, done = Journal.open(out / JOURNAL, resume=True, extra=read_rows(out / ROWS))
     rows: dict[int, dict[str, Any]] = {}
@@ -265,6 +273,7 @@ def run_robustness(models_dir: str | Path, runner: Runner, out_dir: str | Path, 
     meta = {"goals": goals, "seed": seed, "models": models, "command": command,
             "served": ", ".join(f"{k}={v}" for k, v in {**SERVED, **(
                 {"sequence": sequence} if sequence else {})}.items() if v is not None),
+            "rules": dict(rules or {}),
             "conditions": {n: CONDITIONS[n].changed() for n in conditions},
             "episode_seeds": [episode_seed(seed, 0), episode_seed(seed, goals - 1)],
             "complete": stopped is None, "stopped": stopped}
@@ -287,6 +296,18 @@ def parse_conditions(text: str | None) -> list[str]:
     return list(dict.fromkeys(names))
 
 
+def parse_rules(text: str | None) -> dict[str, Any]:
+    """``--rules``: a JSON object of ``ChainRules`` fields, checked now (a bad one names
+    itself before any episode runs)."""
+    if not text:
+        return {}
+    given = json.loads(text)
+    if not isinstance(given, dict):
+        raise ValueError(f"--rules takes a JSON object of rule fields, not {text!r}")
+    ChainRules.coerce(given)
+    return given
+
+
 def cmd_robustness(args: argparse.Namespace) -> int:
     from trainer.evaluation.runners import make_runner
 
@@ -301,7 +322,7 @@ def cmd_robustness(args: argparse.Namespace) -> int:
         doc = run_robustness(args.models, runner, out, goals=args.goals, seed=args.seed,
                              conditions=conditions, parallel=parallel, chunk=args.chunk,
                              progress=not args.no_progress, command=command, stop=stop,
-                             sequence=args.sequence)
+                             sequence=args.sequence, rules=parse_rules(args.rules))
     print((out / MARKDOWN).read_text())
     print(f"wrote {out / JSON}, {out / MARKDOWN}"
           + (f", {out / PLOT}" if doc["plot"] else " (no delay condition ran: no plot)"))
@@ -319,6 +340,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help=f"comma-separated, default all: {', '.join(CONDITIONS)}")
     p.add_argument("--sequence", default=None, choices=["auto", *SEQUENCES],
                    help="the first plan's sequence in place of the served chain's (zyz)")
+    p.add_argument("--rules", default=None,
+                   help='JSON object of chain rules over the defaults, e.g. '
+                        '\'{"action_smoothing": 0.7}\' (trainer.chain.rules)')
     p.add_argument("--out", default=DEFAULT_OUT, help=f"output directory ({DEFAULT_OUT})")
     p.add_argument("--force", action="store_true",
                    help="replace output files that git tracks (a committed result)")
