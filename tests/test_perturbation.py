@@ -237,7 +237,7 @@ def test_action_smoothing_filters_what_the_hand_is_sent(served_models):
     assert np.all(np.abs(raw) <= 1 + 1e-9) and not np.allclose(raw, a1[1:])
     assert plain == ex.run(served_request(record="full", rules={"action_smoothing": 0.0})
                            ).to_dict()
-    with pytest.raises(RequestError, match="rules.action_smoothing"):
+    with pytest.raises(RequestError, match=r"rules\.action_smoothing"):
         served_request(rules={"action_smoothing": 1.0}).validate()
 
 
