@@ -133,6 +133,8 @@ def test_the_table_applies_only_to_its_models_and_setting(measured, tmp_path):
         assert planner.calibration(req) is not None
         assert planner.calibration(replace(req, steps_per_stage=9)) is None
         assert planner.calibration(replace(req, rules={"route_margin": 0.1})) is None
+        assert planner.calibration(replace(req, rules={"action_smoothing": 0.6})) is None
+        assert planner.calibration(replace(req, rules={"action_smoothing": 0.0})) is not None
         assert planner.calibration(replace(req, mode="open_loop")) is None
         save_untrained(tmp_path / "rotate-x", "rotate-x", hidden=32, seed=11)  # retrained
         swapped = _models(measured)
@@ -147,6 +149,29 @@ def test_the_table_applies_only_to_its_models_and_setting(measured, tmp_path):
     finally:
         (measured / TABLE_FILE).unlink()
     assert all("+sequences" not in m["digest_key"] for m in available_models(measured).values())
+
+
+def test_the_shipped_table_applies_to_the_served_auto_request():
+    """The table beside the shipped models calibrates what ``/episode`` runs with
+    ``sequence: auto``, though it was measured before rules it does not name (each at the
+    default that keeps its episodes), and not a request that changes one of them."""
+    from pathlib import Path
+
+    from trainer.chain.sequence_table import completed
+    from trainer.evaluation.robustness import SERVED
+
+    models = Path(__file__).resolve().parents[1] / "models"
+    table = load_sequence_table([models / "rotate-z"])
+    assert table is not None
+    from trainer.evaluation.runners import load_models
+
+    planner = Executor(load_models(models)).planner  # every shipped model, as served
+    req = EpisodeRequest(rotation=[1.0, 0, 0, 0], **{**SERVED, "sequence": "auto"})
+    assert planner.calibration(req) is not None
+    assert planner.calibration(replace(req, rules={"action_smoothing": 0.6})) is None
+    older = {**table.config, "rules": {k: v for k, v in table.config["rules"].items()
+                                      if k != "route_margin"}}
+    assert completed(older) == completed(table.config)
 
 
 def _planner_of(models, root):

@@ -12,6 +12,10 @@ Each default says where it came from. The stage hold and the stall cut predate t
 dev-set protocol (chosen on the paper's test set; ``docs/evaluation.md`` lists which set
 chose what); the margins, ``retry_failed`` and the last move aimed at the target were
 chosen on the dev set (``docs/results.md``).
+
+A rule added later takes a default that keeps the episodes before it bit for bit (as
+``action_smoothing`` 0 does), so what was measured before it (a sequence table's setting,
+``sequence_table.completed``) still describes them.
 """
 
 from __future__ import annotations

@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from trainer.chain.request import CHAINED
+from trainer.chain.rules import DEFAULT_RULES
 
 TABLE_FILE = "sequence_table.json"
 """Where a models directory keeps its sequence table (beside the model folders)."""
@@ -122,6 +123,17 @@ def episode_config(req: Any) -> dict[str, Any]:
             "split_large": bool(req.split_large), "rules": req.chain_rules.as_dict()}
 
 
+def completed(config: Mapping[str, Any]) -> dict[str, Any]:
+    """A measured ``episode_config`` with the rules added since it was measured at their
+    defaults: a new rule's default keeps the old episodes bit for bit
+    (``trainer.chain.rules``), so a table measured before it still describes them."""
+    out = dict(config)
+    rules = out.get("rules")
+    if isinstance(rules, Mapping):
+        out["rules"] = {**DEFAULT_RULES.as_dict(), **rules}
+    return out
+
+
 @dataclass
 class SequenceTable:
     """Per sequence, its first plans' calibration for one model set and episode setting."""
@@ -139,7 +151,7 @@ class SequenceTable:
         """Whether this table measured these models (their weights hashes, all of them) and
         this request's episode setting."""
         return sorted(set(hashes)) == sorted(set(self.models.values())) \
-            and episode_config(req) == self.config
+            and episode_config(req) == completed(self.config)
 
     def incumbent(self, candidates: Sequence[str]) -> str | None:
         """Of ``candidates``, the sequence whose first plans succeeded most often (one
