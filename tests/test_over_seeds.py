@@ -85,7 +85,10 @@ def _doc(rate3: float, with_e2e: bool = True) -> dict:
 
 
 def test_table_rows_over_seeds():
-    rows = table_over_seeds({0: _doc(0.94), 1: _doc(0.96), 2: _doc(0.95, with_e2e=False)})
+    unrun = _doc(0.95, with_e2e=False)
+    unrun["tables"]["xyz"][0]["cells"]["2"] = {"episodes": 0, "success": None}
+    rows = table_over_seeds({0: _doc(0.94), 1: _doc(0.96), 2: unrun})
+    assert "2" not in rows[0]["cells"]  # a cell one seed did not run has no figure
     assert [r["variant"] for r in rows] == ["converge+aware"]  # e2e is not in every seed's
     cell = rows[0]["cells"]["3"]
     assert cell["seeds"] == [0, 1, 2] and cell["rates"] == [0.94, 0.96, 0.95]

@@ -177,6 +177,9 @@ def table_over_seeds(docs: Mapping[int, Mapping[str, Any]]) -> list[dict[str, An
                 continue
             cells = {}
             for cell in row["cells"]:
+                if any(not m["cells"].get(cell, {}).get("episodes")
+                       or m["cells"][cell].get("success") is None for m in matches.values()):
+                    continue  # a cell some seed did not run (--limit, a missing model)
                 cells[cell] = over_seeds([
                     SeedCounts(seed, (round(m["cells"][cell]["success"]
                                             * m["cells"][cell]["episodes"]),),
