@@ -6,6 +6,8 @@ gymnasium-robotics' ``utils/rotations.py``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 Quat = tuple[float, float, float, float]
@@ -22,6 +24,41 @@ AXES: dict[str, np.ndarray] = {
 }
 
 
+def _single(q: object) -> list[float] | None:
+    """One quaternion's four floats, for the scalar paths below; None for anything else
+    (a batch, another dtype), which takes the vectorised path."""
+    if isinstance(q, np.ndarray):
+        return q.astype(np.float64, copy=False).tolist() if q.shape == (4,) else None
+    if isinstance(q, tuple | list) and len(q) == 4 and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in q):
+        return [float(v) for v in q]
+    return None
+
+
+def _sum4(a: float, b: float, c: float, d: float) -> float:
+    """a + b + c + d in numpy's order for a reduction of four (((a + b) + c) + d), so the
+    scalar paths give the vectorised ones' bits (tests/test_rotation.py checks)."""
+    return ((a + b) + c) + d
+
+
+def _angle_between_single(a: list[float], b: list[float]) -> float | None:
+    """``angle_between`` of two single quaternions in plain floats (about 5x numpy's speed
+    on four numbers, ``benchmarks/bench_quaternion.py``: the chain checks it every env
+    step); None for a zero norm, which the vectorised path answers."""
+    na = math.sqrt(_sum4(a[0] * a[0], a[1] * a[1], a[2] * a[2], a[3] * a[3]))
+    nb = math.sqrt(_sum4(b[0] * b[0], b[1] * b[1], b[2] * b[2], b[3] * b[3]))
+    if na == 0.0 or nb == 0.0:
+        return None
+    a = [v / na for v in a]
+    b = [v / nb for v in b]
+    s = -1.0 if _sum4(a[0] * b[0], a[1] * b[1], a[2] * b[2], a[3] * b[3]) < 0 else 1.0
+    d = [a[i] - s * b[i] for i in range(4)]
+    u = [a[i] + s * b[i] for i in range(4)]
+    diff = math.sqrt(_sum4(d[0] * d[0], d[1] * d[1], d[2] * d[2], d[3] * d[3]))
+    summ = math.sqrt(_sum4(u[0] * u[0], u[1] * u[1], u[2] * u[2], u[3] * u[3]))
+    return 4.0 * math.atan2(diff, summ)
+
+
 def angle_between(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     """Sign-invariant rotation angle between two quaternions, in [0, pi].
 
@@ -33,6 +70,11 @@ def angle_between(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
     cannot resolve angles below ~3e-8 (so the decomposition's 1e-9 recomposition
     bound is checked with it too). Inputs of any non-zero norm; (..., 4) arrays.
     """
+    a, b = _single(q1), _single(q2)
+    if a is not None and b is not None:
+        angle = _angle_between_single(a, b)
+        if angle is not None:
+            return np.float64(angle)  # type: ignore[return-value]
     q1 = np.asarray(q1, dtype=np.float64)
     q2 = np.asarray(q2, dtype=np.float64)
     q1 = q1 / np.linalg.norm(q1, axis=-1, keepdims=True)
@@ -80,6 +122,14 @@ def within_threshold(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b of (..., 4) quaternions: rotate by b, then by a."""
+    one, two = _single(a), _single(b)
+    if one is not None and two is not None:  # plain floats: the same bits, ~14x faster
+        aw, ax, ay, az = one
+        bw, bx, by, bz = two
+        return np.array([aw * bw - ax * bx - ay * by - az * bz,
+                         aw * bx + ax * bw + ay * bz - az * by,
+                         aw * by - ax * bz + ay * bw + az * bx,
+                         aw * bz + ax * by - ay * bx + az * bw])
     aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
     bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
     return np.stack(
