@@ -56,7 +56,9 @@ def _angle_between_single(a: list[float], b: list[float]) -> float | None:
     u = [a[i] + s * b[i] for i in range(4)]
     diff = math.sqrt(_sum4(d[0] * d[0], d[1] * d[1], d[2] * d[2], d[3] * d[3]))
     summ = math.sqrt(_sum4(u[0] * u[0], u[1] * u[1], u[2] * u[2], u[3] * u[3]))
-    return 4.0 * math.atan2(diff, summ)
+    # numpy's own arctan2 (SVML on some AVX-512 builds, not libm's), so every platform gets
+    # its vectorised path's bits; sqrt is correctly rounded everywhere
+    return 4.0 * float(np.arctan2(diff, summ))
 
 
 def angle_between(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
