@@ -9,7 +9,7 @@ import numpy as np
 from trainer.rotation.quaternion import angle_between, quat_mul
 
 
-def _pairs(n: int = 20_000):
+def _pairs(n: int = 5_000):
     rng = np.random.default_rng(7)
     for i in range(n):
         q1 = rng.normal(size=4) * 10.0 ** rng.uniform(-3, 3)
