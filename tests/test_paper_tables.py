@@ -372,13 +372,8 @@ def test_rows_run_exactly_the_named_families_and_a_bad_name_is_refused(models_di
     assert not (tmp_path / "bad").exists()  # refused before any work
 
 
-@pytest.mark.slow
-def test_only_loads_just_the_named_models_and_a_name_not_there_is_refused(
-        models_dir, tmp_path, capsys, monkeypatch):
-    """Without rotate-x loaded no plan takes an x stage, and the row's cost leaves it out.
-
-    The subset reaches the runner as data (name -> the model's own directory), and the
-    rows are those of a directory that holds only those models."""
+def loaded_model_sets(monkeypatch) -> list:
+    """The model sets ``paper-tables`` hands its runner, recorded as it runs them."""
     loaded: list = []
 
     def recording(backend, models, *rest):
@@ -386,6 +381,17 @@ def test_only_loads_just_the_named_models_and_a_name_not_there_is_refused(
         return make_runner(backend, models, *rest)
 
     monkeypatch.setattr(paper_args, "make_runner", recording)
+    return loaded
+
+
+@pytest.mark.slow
+def test_only_loads_just_the_named_models_and_a_name_not_there_is_refused(
+        models_dir, tmp_path, capsys, monkeypatch):
+    """Without rotate-x loaded no plan takes an x stage, and the row's cost leaves it out.
+
+    The subset reaches the runner as data (name -> the model's own directory), and the
+    rows are those of a directory that holds only those models."""
+    loaded = loaded_model_sets(monkeypatch)
     out = tmp_path / "yz"
     argv = ["--limit", "1", "--workers", "1", "--steps-per-stage", str(SPS), "--no-progress",
             "--sequences", "zyz", "--rows", "converge"]
@@ -456,13 +462,7 @@ def test_recipe_seed_runs_one_seeds_chain_and_refuses_a_mix(models_dir, tmp_path
         paper_args.recipe_seed_models(root, 1)
     assert paper_args.recipe_seed_models(root, 1, "rotate-z") == {
         "rotate-z": root / "rotate-z" / "seed-1"}
-    loaded: list = []
-
-    def recording(backend, models, *rest):
-        loaded.append(models)
-        return make_runner(backend, models, *rest)
-
-    monkeypatch.setattr(paper_args, "make_runner", recording)
+    loaded = loaded_model_sets(monkeypatch)
     out = tmp_path / "seed-1"
     assert main(["paper-tables", "--models", str(root), "--out", str(out), "--limit", "1",
                  "--workers", "1", "--steps-per-stage", str(SPS), "--no-progress",

@@ -309,12 +309,13 @@ def cmd_seeds_summary(args: argparse.Namespace) -> int:
                               f"replace them, or another --out")
     models_dir = Path(args.models)
     primitives = recipe_seeds(models_dir)
-    docs = {seed: json.loads(p.read_text()) for seed, p in parse_tables(args.tables).items()}
+    table_files = parse_tables(args.tables)
+    docs = {seed: json.loads(p.read_text()) for seed, p in table_files.items()}
     tables = table_over_seeds(docs)
     out.mkdir(parents=True, exist_ok=True)
     (out / JSON).write_text(json.dumps({"recipes": primitives, "tables": tables,
                                         "table_files": {str(k): str(v) for k, v in
-                                                        parse_tables(args.tables).items()},
+                                                        table_files.items()},
                                         "bootstrap_reps": BOOTSTRAP_REPS}, indent=1) + "\n")
     (out / MARKDOWN).write_text(markdown(primitives, tables))
     drew = plot_curves(models_dir, out / PLOT)
